@@ -1,0 +1,165 @@
+//! `pushbox bench`: measured speed of the stages, reported as medians with ratios against a
+//! baseline run in the same process (absolute times on a shared machine are noisy).
+
+use std::time::Instant;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use crate::config::Config;
+use crate::error::{Error, Result};
+use crate::sim::explore::explore;
+use crate::sim::shapes::SHAPE_COUNT;
+use crate::sim::world::{BoxPlacement, World};
+
+#[derive(Debug, Clone)]
+pub struct SimBenchOptions {
+    pub config: Config,
+    pub resolutions: Vec<u32>,
+    pub episodes: u32,
+    pub renders: usize,
+    pub seed: u64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct SimBenchResult {
+    pub resolution: u32,
+    /// Median time of one HM1 render by footprint rasterization, milliseconds.
+    pub render_ms_median: f64,
+    /// Median time of one HM1 render by a vertical ray cast per pixel (the baseline), milliseconds.
+    pub raycast_ms_median: f64,
+    /// Largest difference between the two renders over all timed scenes, metres.
+    pub render_max_abs_diff_m: f64,
+    /// Median physics time of one push (stroke, lift, settle), milliseconds.
+    pub physics_ms_per_push_median: f64,
+    /// End-to-end single-thread throughput: simulate + render + log to MCAP.
+    pub pushes_per_second_per_core: f64,
+    pub pushes_timed: u64,
+}
+
+fn median(values: &mut [f64]) -> f64 {
+    if values.is_empty() {
+        return f64::NAN;
+    }
+    values.sort_by(|a, b| a.total_cmp(b));
+    let mid = values.len() / 2;
+    if values.len() % 2 == 1 {
+        values[mid]
+    } else {
+        (values[mid - 1] + values[mid]) / 2.0
+    }
+}
+
+/// A scene with the configured number of blocks dropped on the table.
+fn scene(config: &Config, seed: u64) -> Result<World> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let placement = BoxPlacement::draw(&config.world, &mut rng);
+    let mut world = World::new(&config.world, &config.simulation, placement);
+    let shapes: Vec<usize> = (0..config.world.blocks_per_scenario)
+        .map(|_| rng.random_range(0..SHAPE_COUNT))
+        .collect();
+    world.drop_blocks(&shapes, &mut rng)?;
+    Ok(world)
+}
+
+pub fn bench_sim(options: &SimBenchOptions) -> Result<Vec<SimBenchResult>> {
+    let mut results = Vec::new();
+    for &resolution in &options.resolutions {
+        let mut config = options.config.clone();
+        config.world.heightmap_resolution = resolution;
+        config
+            .validate()
+            .map_err(|(field, problem)| Error::Invalid(format!("--resolutions: {field} {problem}")))?;
+        tracing::info!("bench sim at {resolution} x {resolution}");
+
+        // Rendering: several scenes, each rendered repeatedly by both methods.
+        let scenes = 6;
+        let per_scene = options.renders.div_ceil(scenes).max(1);
+        let (mut raster, mut raycast) = (Vec::new(), Vec::new());
+        let mut max_diff = 0.0f64;
+        let (mut map, mut reference) = (Vec::new(), Vec::new());
+        for s in 0..scenes {
+            let world = scene(&config, options.seed.wrapping_add(s as u64))?;
+            for _ in 0..per_scene {
+                let t = Instant::now();
+                world.render_hm1(&mut map);
+                raster.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+            for _ in 0..per_scene.div_ceil(10) {
+                let t = Instant::now();
+                world.render_hm1_raycast(&mut reference);
+                raycast.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+            for (a, b) in map.iter().zip(&reference) {
+                max_diff = max_diff.max((a - b).abs() as f64);
+            }
+        }
+
+        // Physics per push, on exploration pushes.
+        let mut physics = Vec::new();
+        for e in 0..options.episodes {
+            let mut world = scene(&config, options.seed.wrapping_add(1000 + e as u64))?;
+            let mut rng = ChaCha8Rng::seed_from_u64(options.seed.wrapping_add(2000 + e as u64));
+            let mut hm = Vec::new();
+            for _ in 0..config.simulation.max_pushes {
+                if world.blocks_on_table() == 0 {
+                    break;
+                }
+                world.render_hm1(&mut hm);
+                let (action, _) = explore(&hm, &world.frame, &config.world, &config.simulation, &mut rng);
+                let plan = world.plan_push(action, &hm);
+                let t = Instant::now();
+                world.push(&plan, |_| {});
+                physics.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+
+        // End to end, one thread, into a scratch directory.
+        let dir = std::env::temp_dir().join(format!("pushbox-bench-{}-{resolution}", std::process::id()));
+        std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+        let mut run_config = config.clone();
+        run_config.simulation.seed = options.seed;
+        let toml = run_config.to_toml();
+        let sha = crate::config::sha256_hex(toml.as_bytes());
+        let mut pushes = 0u64;
+        let t = Instant::now();
+        for index in 0..options.episodes {
+            let path = dir.join(crate::simulate::episode_file_name(index));
+            let summary = crate::simulate::simulate_episode(&run_config, &sha, &toml, index, &path)?;
+            pushes += summary.pushes as u64;
+        }
+        let elapsed = t.elapsed().as_secs_f64();
+        let _ = std::fs::remove_dir_all(&dir);
+
+        results.push(SimBenchResult {
+            resolution,
+            render_ms_median: median(&mut raster),
+            raycast_ms_median: median(&mut raycast),
+            render_max_abs_diff_m: max_diff,
+            physics_ms_per_push_median: median(&mut physics),
+            pushes_per_second_per_core: pushes as f64 / elapsed,
+            pushes_timed: pushes,
+        });
+    }
+    Ok(results)
+}
+
+pub fn render_sim_table(results: &[SimBenchResult]) -> String {
+    let mut out = String::from(
+        "res   render ms (median)  ray-cast ms (median)  speed-up  max |diff| m  physics ms/push (median)  pushes/s/core (end to end)\n",
+    );
+    for r in results {
+        out.push_str(&format!(
+            "{:<5} {:>18.3}  {:>20.3}  {:>7.1}x  {:>12.2e}  {:>24.2}  {:>26.1}\n",
+            r.resolution,
+            r.render_ms_median,
+            r.raycast_ms_median,
+            r.raycast_ms_median / r.render_ms_median,
+            r.render_max_abs_diff_m,
+            r.physics_ms_per_push_median,
+            r.pushes_per_second_per_core
+        ));
+    }
+    out
+}

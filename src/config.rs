@@ -1,0 +1,411 @@
+//! The pipeline configuration (`pipelines/*.toml`): one section per stage, unknown keys rejected,
+//! every value validated with an error that names the file and the field.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::error::{Error, Result};
+
+/// The whole configuration file. Later stages add their own sections.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// Which profile this file describes (tiny, quick, paper, ...); informational.
+    #[serde(default = "default_profile")]
+    pub profile: String,
+    #[serde(default)]
+    pub world: WorldConfig,
+    #[serde(default)]
+    pub simulation: SimulationConfig,
+}
+
+fn default_profile() -> String {
+    "custom".to_string()
+}
+
+/// Geometry and physical properties of the tabletop (see `schemas/README.md`). Metres, kilograms.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WorldConfig {
+    /// Heightmap pixels per side; a positive multiple of 16.
+    pub heightmap_resolution: u32,
+    /// Side of the square the heightmap covers, centred on the table.
+    pub workspace_side_m: f64,
+    /// Side of the square table top, centred at the origin.
+    pub table_side_m: f64,
+    /// World z of the table top.
+    pub table_height_m: f64,
+    /// Inner width of the box along the table side it touches.
+    pub box_inner_width_m: f64,
+    /// When set, each scenario draws the box inner width uniformly in [min, max].
+    pub box_inner_width_range_m: Option<[f64; 2]>,
+    /// Inner depth of the box, outward from the table.
+    pub box_inner_depth_m: f64,
+    pub box_wall_height_m: f64,
+    pub box_wall_thickness_m: f64,
+    /// Height painted over the box footprint in HM2 (between floor and table).
+    pub hm2_box_height_m: f64,
+    /// Blocks dropped at the start of every scenario.
+    pub blocks_per_scenario: u32,
+    pub block_density_kg_m3: f64,
+    pub block_friction: f64,
+    /// Angular damping of blocks: stands in for rolling resistance, so curved blocks come to rest.
+    pub block_angular_damping: f64,
+    pub block_linear_damping: f64,
+    /// Drop height above the table top.
+    pub drop_height_m: f64,
+    /// Drop positions are uniform inside the table shrunk by this margin on each side.
+    pub drop_margin_m: f64,
+    /// Fingertip size (x, y, z) of the kinematic pusher.
+    pub pusher_size_m: [f64; 3],
+    pub push_length_m: f64,
+    pub push_speed_m_s: f64,
+    /// Extra height above the highest surface near the start pixel.
+    pub push_clearance_m: f64,
+    /// Half-width of the square around the start pixel whose highest value sets the fingertip height.
+    pub push_height_window_m: f64,
+    /// A block whose centre ends this far below the table top (and not in the box) is on the floor.
+    pub floor_drop_m: f64,
+}
+
+impl Default for WorldConfig {
+    fn default() -> Self {
+        Self {
+            heightmap_resolution: 224,
+            workspace_side_m: 0.448,
+            table_side_m: 0.336,
+            table_height_m: 0.2,
+            box_inner_width_m: 0.15,
+            box_inner_width_range_m: None,
+            box_inner_depth_m: 0.15,
+            box_wall_height_m: 0.12,
+            box_wall_thickness_m: 0.005,
+            hm2_box_height_m: 0.1,
+            blocks_per_scenario: 5,
+            block_density_kg_m3: 800.0,
+            block_friction: 0.5,
+            block_angular_damping: 2.0,
+            block_linear_damping: 0.1,
+            drop_height_m: 0.15,
+            drop_margin_m: 0.05,
+            pusher_size_m: [0.02, 0.02, 0.05],
+            push_length_m: 0.10,
+            push_speed_m_s: 0.10,
+            push_clearance_m: 0.005,
+            push_height_window_m: 0.01,
+            floor_drop_m: 0.03,
+        }
+    }
+}
+
+/// Physics stepping, exploration and logging of the `simulate` stage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimulationConfig {
+    /// Episodes to simulate when `--episodes` is not given.
+    pub episodes: u32,
+    /// Run seed when `--seed` is not given.
+    pub seed: u64,
+    /// Physics steps per second (dt = 1 / rate).
+    pub physics_rate_hz: u32,
+    pub solver_iterations: u32,
+    /// Longest settle phase after a push (and after each drop), simulated seconds.
+    pub settle_max_s: f64,
+    /// A collection episode ends after this many pushes unless the table is empty before.
+    pub max_pushes: u32,
+    /// Share of exploration pushes drawn uniformly at random; the rest use the edge heuristic.
+    pub random_push_fraction: f64,
+    /// Canny hysteresis thresholds on the object-height image (8-bit, 1 unit = 0.5 mm).
+    pub canny_low: f32,
+    pub canny_high: f32,
+    /// Half-length of the rise test around an edge pixel, in 224-scale pixels (2 mm each).
+    pub edge_rise_px_224: f64,
+    /// Distance behind the edge pixel where a heuristic push starts.
+    pub edge_push_offset_m: f64,
+    /// Heuristic starts closer than this to any edge pixel are dropped.
+    pub edge_clearance_m: f64,
+    /// Sampling rate of `/tf` during pushes.
+    pub tf_rate_hz: u32,
+    /// MCAP chunk size in bytes (zstd-compressed chunks).
+    pub mcap_chunk_bytes: u64,
+}
+
+impl Default for SimulationConfig {
+    fn default() -> Self {
+        Self {
+            episodes: 10,
+            seed: 1,
+            physics_rate_hz: 240,
+            solver_iterations: 8,
+            settle_max_s: 1.5,
+            max_pushes: 30,
+            random_push_fraction: 0.5,
+            canny_low: 20.0,
+            canny_high: 50.0,
+            edge_rise_px_224: 3.0,
+            edge_push_offset_m: 0.03,
+            edge_clearance_m: 0.02,
+            tf_rate_hz: 30,
+            mcap_chunk_bytes: 1 << 20,
+        }
+    }
+}
+
+/// A configuration as loaded from disk, with what provenance needs.
+#[derive(Debug, Clone)]
+pub struct LoadedConfig {
+    pub path: PathBuf,
+    pub config: Config,
+    /// sha256 of the file's bytes as read.
+    pub file_sha256: String,
+}
+
+impl Config {
+    /// Reads, parses and validates a TOML configuration file.
+    pub fn load(path: &Path) -> Result<LoadedConfig> {
+        let bytes = std::fs::read(path).map_err(|source| Error::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let text = String::from_utf8(bytes.clone()).map_err(|_| Error::Config {
+            path: path.to_path_buf(),
+            field: "(file)".into(),
+            problem: "is not valid UTF-8 text".into(),
+        })?;
+        let config: Config = toml::from_str(&text).map_err(|e| Error::Config {
+            path: path.to_path_buf(),
+            field: e
+                .span()
+                .map(|s| describe_span(&text, s))
+                .unwrap_or_else(|| "(file)".into()),
+            problem: e.message().to_string(),
+        })?;
+        config.validate().map_err(|(field, problem)| Error::Config {
+            path: path.to_path_buf(),
+            field,
+            problem,
+        })?;
+        Ok(LoadedConfig {
+            path: path.to_path_buf(),
+            config,
+            file_sha256: sha256_hex(&bytes),
+        })
+    }
+
+    /// The resolved configuration as TOML (what each log attaches as `config.toml`).
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a Config always serializes to TOML")
+    }
+
+    /// sha256 of the resolved configuration's TOML text: equal for equal settings, whatever the
+    /// file's comments and layout.
+    pub fn resolved_sha256(&self) -> String {
+        sha256_hex(self.to_toml().as_bytes())
+    }
+
+    /// Checks every value; on failure returns the dotted field name and what was expected.
+    pub fn validate(&self) -> std::result::Result<(), (String, String)> {
+        let w = &self.world;
+        let s = &self.simulation;
+        let field = |name: &str, problem: String| Err((name.to_string(), problem));
+        if w.heightmap_resolution == 0 || w.heightmap_resolution % 16 != 0 {
+            return field(
+                "world.heightmap_resolution",
+                format!(
+                    "is {}; expected a positive multiple of 16 (the hourglass halves it four times)",
+                    w.heightmap_resolution
+                ),
+            );
+        }
+        let positive = [
+            ("world.workspace_side_m", w.workspace_side_m),
+            ("world.table_side_m", w.table_side_m),
+            ("world.table_height_m", w.table_height_m),
+            ("world.box_inner_width_m", w.box_inner_width_m),
+            ("world.box_inner_depth_m", w.box_inner_depth_m),
+            ("world.box_wall_height_m", w.box_wall_height_m),
+            ("world.box_wall_thickness_m", w.box_wall_thickness_m),
+            ("world.block_density_kg_m3", w.block_density_kg_m3),
+            ("world.pusher_size_m[0]", w.pusher_size_m[0]),
+            ("world.pusher_size_m[1]", w.pusher_size_m[1]),
+            ("world.pusher_size_m[2]", w.pusher_size_m[2]),
+            ("world.push_length_m", w.push_length_m),
+            ("world.push_speed_m_s", w.push_speed_m_s),
+            ("world.floor_drop_m", w.floor_drop_m),
+            ("simulation.settle_max_s", s.settle_max_s),
+            ("simulation.edge_rise_px_224", s.edge_rise_px_224),
+            ("simulation.edge_push_offset_m", s.edge_push_offset_m),
+        ];
+        for (name, value) in positive {
+            if !(value.is_finite() && value > 0.0) {
+                return field(name, format!("is {value}; expected a positive number"));
+            }
+        }
+        let non_negative = [
+            ("world.block_friction", w.block_friction),
+            ("world.block_angular_damping", w.block_angular_damping),
+            ("world.block_linear_damping", w.block_linear_damping),
+            ("world.drop_height_m", w.drop_height_m),
+            ("world.drop_margin_m", w.drop_margin_m),
+            ("world.push_clearance_m", w.push_clearance_m),
+            ("world.push_height_window_m", w.push_height_window_m),
+            ("simulation.edge_clearance_m", s.edge_clearance_m),
+        ];
+        for (name, value) in non_negative {
+            if !(value.is_finite() && value >= 0.0) {
+                return field(name, format!("is {value}; expected a number >= 0"));
+            }
+        }
+        let counts = [
+            ("world.blocks_per_scenario", w.blocks_per_scenario as u64),
+            ("simulation.physics_rate_hz", s.physics_rate_hz as u64),
+            ("simulation.solver_iterations", s.solver_iterations as u64),
+            ("simulation.max_pushes", s.max_pushes as u64),
+            ("simulation.tf_rate_hz", s.tf_rate_hz as u64),
+            ("simulation.mcap_chunk_bytes", s.mcap_chunk_bytes),
+        ];
+        for (name, value) in counts {
+            if value == 0 {
+                return field(name, "is 0; expected a positive count".into());
+            }
+        }
+        if w.table_side_m >= w.workspace_side_m {
+            return field(
+                "world.table_side_m",
+                format!(
+                    "is {}; expected less than world.workspace_side_m ({}) so the floor shows around the table",
+                    w.table_side_m, w.workspace_side_m
+                ),
+            );
+        }
+        let widths = match w.box_inner_width_range_m {
+            Some([lo, hi]) => {
+                if !(lo.is_finite() && hi.is_finite() && lo > 0.0 && lo <= hi) {
+                    return field(
+                        "world.box_inner_width_range_m",
+                        format!("is [{lo}, {hi}]; expected 0 < min <= max"),
+                    );
+                }
+                vec![("world.box_inner_width_range_m", hi)]
+            }
+            None => vec![("world.box_inner_width_m", w.box_inner_width_m)],
+        };
+        for (name, width) in widths {
+            let outer = width + 2.0 * w.box_wall_thickness_m;
+            if outer > w.table_side_m {
+                return field(
+                    name,
+                    format!(
+                        "gives an outer box width of {outer} m; expected at most the table side ({} m)",
+                        w.table_side_m
+                    ),
+                );
+            }
+        }
+        if w.box_wall_height_m >= w.table_height_m {
+            return field(
+                "world.box_wall_height_m",
+                format!(
+                    "is {}; expected below world.table_height_m ({}) so pushed blocks fall in",
+                    w.box_wall_height_m, w.table_height_m
+                ),
+            );
+        }
+        if !(w.hm2_box_height_m > 0.0 && w.hm2_box_height_m < w.table_height_m) {
+            return field(
+                "world.hm2_box_height_m",
+                format!("is {}; expected between the floor (0) and the table top", w.hm2_box_height_m),
+            );
+        }
+        if 2.0 * w.drop_margin_m >= w.table_side_m {
+            return field("world.drop_margin_m", "leaves no room to drop blocks on the table".into());
+        }
+        if !(0.0..=1.0).contains(&s.random_push_fraction) {
+            return field(
+                "simulation.random_push_fraction",
+                format!("is {}; expected a share in [0, 1]", s.random_push_fraction),
+            );
+        }
+        if !(s.canny_low > 0.0 && s.canny_low <= s.canny_high) {
+            return field(
+                "simulation.canny_low",
+                format!(
+                    "is {} (canny_high {}); expected 0 < canny_low <= canny_high",
+                    s.canny_low, s.canny_high
+                ),
+            );
+        }
+        if s.tf_rate_hz > s.physics_rate_hz {
+            return field(
+                "simulation.tf_rate_hz",
+                format!("is {}; expected at most simulation.physics_rate_hz", s.tf_rate_hz),
+            );
+        }
+        Ok(())
+    }
+}
+
+/// Lowercase hex sha256 of some bytes.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    let digest = Sha256::digest(bytes);
+    digest.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Names the line of a TOML parse error: toml's spans point at the offending key or value.
+fn describe_span(text: &str, span: std::ops::Range<usize>) -> String {
+    let start = span.start.min(text.len());
+    let line = text[..start].matches('\n').count() + 1;
+    let snippet: String = text[start..span.end.min(text.len())].chars().take(60).collect();
+    format!("line {line} (`{snippet}`)")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(text: &str) -> std::result::Result<Config, String> {
+        let config: Config = toml::from_str(text).map_err(|e| e.to_string())?;
+        config.validate().map_err(|(f, p)| format!("{f} {p}"))?;
+        Ok(config)
+    }
+
+    #[test]
+    fn defaults_are_valid_and_round_trip() {
+        let config = parse("").unwrap();
+        let again: Config = toml::from_str(&config.to_toml()).unwrap();
+        assert_eq!(config, again);
+    }
+
+    #[test]
+    fn unknown_keys_are_errors() {
+        let err = parse("[world]\nheightmap_resolutoin = 64\n").unwrap_err();
+        assert!(err.contains("heightmap_resolutoin"), "{err}");
+        let err = parse("[simulaton]\n").unwrap_err();
+        assert!(err.contains("simulaton"), "{err}");
+    }
+
+    #[test]
+    fn bad_values_name_their_field() {
+        let cases = [
+            ("[world]\nheightmap_resolution = 30\n", "world.heightmap_resolution"),
+            ("[world]\nheightmap_resolution = 0\n", "world.heightmap_resolution"),
+            ("[world]\nblocks_per_scenario = 0\n", "world.blocks_per_scenario"),
+            ("[simulation]\nmax_pushes = 0\n", "simulation.max_pushes"),
+            ("[world]\npush_length_m = -0.1\n", "world.push_length_m"),
+            ("[world]\nbox_inner_width_m = 0.4\n", "world.box_inner_width_m"),
+            ("[world]\nbox_inner_width_range_m = [0.1, 0.5]\n", "world.box_inner_width_range_m"),
+            ("[simulation]\nrandom_push_fraction = 1.5\n", "simulation.random_push_fraction"),
+        ];
+        for (text, name) in cases {
+            let err = parse(text).unwrap_err();
+            assert!(err.starts_with(name), "{text:?} gave {err}");
+        }
+    }
+
+    #[test]
+    fn negative_counts_fail_to_parse() {
+        assert!(parse("[simulation]\nmax_pushes = -3\n").is_err());
+    }
+}

@@ -1,0 +1,129 @@
+//! `pushbox inspect FILE`: a human summary of a pushbox file. For an MCAP log: its channels with
+//! schemas and message counts (read back in full, so damage shows), time span, attachments and
+//! the `episode` metadata record.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::Path;
+
+use crate::error::{Error, Result};
+
+/// The summary of one MCAP file, as `inspect` reports it.
+#[derive(Debug, Clone)]
+pub struct McapReport {
+    /// (topic, schema name, message encoding, messages read)
+    pub channels: Vec<(String, String, String, u64)>,
+    pub messages: u64,
+    pub start_ns: u64,
+    pub end_ns: u64,
+    pub attachments: Vec<(String, String, u64)>,
+    pub metadata: BTreeMap<String, BTreeMap<String, String>>,
+    pub chunks: usize,
+}
+
+/// Reads an MCAP file completely and summarizes it.
+pub fn read_mcap(path: &Path) -> Result<McapReport> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let mcap_err = |source| Error::Mcap {
+        path: path.to_path_buf(),
+        source,
+    };
+    let summary = mcap::Summary::read(&bytes).map_err(mcap_err)?.ok_or_else(|| Error::Input {
+        path: path.to_path_buf(),
+        problem: "has no summary section: it was never finished (interrupted writer?)".into(),
+    })?;
+    let mut counts: BTreeMap<u16, u64> = BTreeMap::new();
+    let (mut start_ns, mut end_ns) = (u64::MAX, 0u64);
+    for message in mcap::MessageStream::new(&bytes).map_err(mcap_err)? {
+        let message = message.map_err(mcap_err)?;
+        *counts.entry(message.channel.id).or_default() += 1;
+        start_ns = start_ns.min(message.log_time);
+        end_ns = end_ns.max(message.log_time);
+    }
+    if let Some(stats) = &summary.stats {
+        let read: u64 = counts.values().sum();
+        if stats.message_count != read {
+            return Err(Error::Input {
+                path: path.to_path_buf(),
+                problem: format!(
+                    "statistics record {} messages but {read} could be read",
+                    stats.message_count
+                ),
+            });
+        }
+    }
+    let mut channels: Vec<(String, String, String, u64)> = summary
+        .channels
+        .values()
+        .map(|c| {
+            (
+                c.topic.clone(),
+                c.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
+                c.message_encoding.clone(),
+                counts.get(&c.id).copied().unwrap_or(0),
+            )
+        })
+        .collect();
+    channels.sort();
+    let mut metadata = BTreeMap::new();
+    for index in &summary.metadata_indexes {
+        let record = mcap::read::metadata(&bytes, index).map_err(mcap_err)?;
+        metadata.insert(record.name, record.metadata);
+    }
+    let mut attachments = Vec::new();
+    for index in &summary.attachment_indexes {
+        let attachment = mcap::read::attachment(&bytes, index).map_err(mcap_err)?;
+        attachments.push((attachment.name, attachment.media_type, attachment.data.len() as u64));
+    }
+    Ok(McapReport {
+        messages: counts.values().sum(),
+        channels,
+        start_ns: if start_ns == u64::MAX { 0 } else { start_ns },
+        end_ns,
+        attachments,
+        metadata,
+        chunks: summary.chunk_indexes.len(),
+    })
+}
+
+impl McapReport {
+    pub fn render(&self, path: &Path) -> String {
+        let mut out = String::new();
+        let _ = writeln!(out, "{}: MCAP, {} messages in {} chunks", path.display(), self.messages, self.chunks);
+        let _ = writeln!(
+            out,
+            "time span: {:.3} s (log time {} .. {} ns)",
+            (self.end_ns.saturating_sub(self.start_ns)) as f64 / 1e9,
+            self.start_ns,
+            self.end_ns
+        );
+        let _ = writeln!(out, "\n{:<22} {:<28} {:<10} {:>9}", "topic", "schema", "encoding", "messages");
+        for (topic, schema, encoding, count) in &self.channels {
+            let _ = writeln!(out, "{topic:<22} {schema:<28} {encoding:<10} {count:>9}");
+        }
+        if !self.attachments.is_empty() {
+            let _ = writeln!(out, "\nattachments:");
+            for (name, media_type, size) in &self.attachments {
+                let _ = writeln!(out, "  {name} ({media_type}, {size} bytes)");
+            }
+        }
+        for (name, entries) in &self.metadata {
+            let _ = writeln!(out, "\nmetadata `{name}`:");
+            for (key, value) in entries {
+                let _ = writeln!(out, "  {key:<22} {value}");
+            }
+        }
+        out
+    }
+}
+
+/// Inspects any supported file, choosing by extension.
+pub fn inspect(path: &Path) -> Result<String> {
+    match path.extension().and_then(|e| e.to_str()) {
+        Some("mcap") => Ok(read_mcap(path)?.render(path)),
+        _ => Err(Error::Input {
+            path: path.to_path_buf(),
+            problem: "unsupported file type; expected an .mcap episode log".into(),
+        }),
+    }
+}

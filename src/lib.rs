@@ -1,0 +1,17 @@
+//! pushbox: a data-pipeline toolkit that reproduces Ewerton et al.'s target-parameterized
+//! multi-head DQN for pushing objects into a box. Each stage reads files and writes files; this
+//! library holds the stages and the shared core (world, formats, provenance); the `pushbox`
+//! binary is a thin CLI over it.
+
+pub mod bench;
+pub mod config;
+pub mod error;
+pub mod formats;
+pub mod inspect;
+pub mod output;
+pub mod provenance;
+pub mod seed;
+pub mod sim;
+pub mod simulate;
+
+pub use error::{Error, Result};

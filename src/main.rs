@@ -1,0 +1,160 @@
+//! The `pushbox` command line: thin argument structs that become library options.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::{Args, Parser, Subcommand};
+
+use pushbox::config::Config;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "pushbox",
+    version,
+    about = "Learn to push objects into a box: simulate, extract, train, evaluate, report",
+    long_about = "pushbox reproduces Ewerton et al.'s target-parameterized multi-head DQN as a pipeline of \
+                  file-to-file stages. Logs go to stderr (RUST_LOG=debug for more); data goes to files."
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Simulate collection episodes and write one MCAP log per episode.
+    #[command(after_help = "Example:\n  pushbox simulate --config pipelines/quick.toml --out runs/quick/episodes --episodes 200 --seed 1")]
+    Simulate(SimulateArgs),
+    /// Print a human summary of a pushbox file (.mcap episode log).
+    #[command(after_help = "Example:\n  pushbox inspect runs/quick/episodes/episode-000000.mcap")]
+    Inspect(InspectArgs),
+    /// Measure the speed of a stage.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+#[derive(Args, Debug)]
+struct SimulateArgs {
+    /// Pipeline configuration (TOML; its [world] and [simulation] sections are used).
+    #[arg(long)]
+    config: PathBuf,
+    /// Directory for the episode logs; must be empty or absent unless --force.
+    #[arg(long)]
+    out: PathBuf,
+    /// Number of episodes (default: simulation.episodes of the config).
+    #[arg(long)]
+    episodes: Option<u32>,
+    /// Run seed; episode i uses a seed derived from it and i (default: simulation.seed).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Worker threads (default: all cores). Outputs do not depend on it.
+    #[arg(long)]
+    jobs: Option<usize>,
+    /// Replace the outputs of an earlier run in --out.
+    #[arg(long)]
+    force: bool,
+}
+
+#[derive(Args, Debug)]
+struct InspectArgs {
+    /// The file to describe.
+    file: PathBuf,
+}
+
+#[derive(Subcommand, Debug)]
+enum BenchCommand {
+    /// Heightmap rendering, physics per push and end-to-end simulation throughput.
+    #[command(after_help = "Example:\n  pushbox bench sim --config pipelines/paper.toml --resolutions 224,64")]
+    Sim(BenchSimArgs),
+}
+
+#[derive(Args, Debug)]
+struct BenchSimArgs {
+    /// Configuration whose world is measured (its resolution is replaced by --resolutions).
+    #[arg(long)]
+    config: PathBuf,
+    /// Heightmap resolutions to measure.
+    #[arg(long, value_delimiter = ',', default_value = "224,64")]
+    resolutions: Vec<u32>,
+    /// Episodes simulated end to end per resolution (single thread).
+    #[arg(long, default_value_t = 8)]
+    episodes: u32,
+    /// Renders timed per resolution.
+    #[arg(long, default_value_t = 300)]
+    renders: usize,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Also write the figures as JSON to this file.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+fn main() {
+    init_tracing();
+    if let Err(error) = run(Cli::parse()) {
+        eprintln!("error: {error:#}");
+        std::process::exit(1);
+    }
+}
+
+fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .init();
+}
+
+fn load_config(path: &PathBuf) -> Result<pushbox::config::LoadedConfig> {
+    Config::load(path).context("invalid configuration")
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Simulate(args) => {
+            let config = load_config(&args.config)?;
+            let options = pushbox::simulate::SimulateOptions {
+                episodes: args.episodes.unwrap_or(config.config.simulation.episodes),
+                seed: args.seed.unwrap_or(config.config.simulation.seed),
+                config,
+                out: args.out.clone(),
+                jobs: args.jobs,
+                force: args.force,
+                progress: true,
+            };
+            tracing::info!(
+                "simulating {} episodes (seed {}) into {}",
+                options.episodes,
+                options.seed,
+                options.out.display()
+            );
+            let summary = pushbox::simulate::run(&options)
+                .with_context(|| format!("simulate into {} failed", args.out.display()))?;
+            print!("{}", summary.table());
+            println!("logs: {}", args.out.display());
+        }
+        Command::Inspect(args) => {
+            let text = pushbox::inspect::inspect(&args.file)?;
+            print!("{text}");
+        }
+        Command::Bench(BenchCommand::Sim(args)) => {
+            let config = load_config(&args.config)?;
+            let options = pushbox::bench::SimBenchOptions {
+                config: config.config,
+                resolutions: args.resolutions,
+                episodes: args.episodes,
+                renders: args.renders,
+                seed: args.seed,
+            };
+            let results = pushbox::bench::bench_sim(&options)?;
+            print!("{}", pushbox::bench::render_sim_table(&results));
+            if let Some(path) = args.json {
+                let json = serde_json::to_vec_pretty(&results)?;
+                pushbox::output::write_atomic(&path, &json)?;
+            }
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,60 @@
+//! Output hygiene shared by the stages: prepare an output directory (refuse to clobber, clear
+//! stale temporary files) and write small files atomically (temporary name, then rename).
+
+use std::path::Path;
+
+use crate::error::{Error, Result};
+
+/// Suffix of files still being written.
+pub const TEMP_SUFFIX: &str = ".tmp";
+
+/// Makes `dir` ready for a stage's outputs. Leftover temporary files of an interrupted run are
+/// removed. Existing files are refused unless `force`, and then only files the stage owns
+/// (`owned(name)`) are removed: anything else stops the run, so a mistyped `--out` never deletes
+/// foreign data.
+pub fn prepare_dir(dir: &Path, force: bool, owned: impl Fn(&str) -> bool) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    let mut existing = Vec::new();
+    for entry in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
+        let entry = entry.map_err(|e| Error::io(dir, e))?;
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if name.ends_with(TEMP_SUFFIX) && owned(name.trim_end_matches(TEMP_SUFFIX)) {
+            std::fs::remove_file(entry.path()).map_err(|e| Error::io(entry.path(), e))?;
+            tracing::info!("removed {} left by an interrupted run", entry.path().display());
+        } else {
+            existing.push((name, entry.path()));
+        }
+    }
+    if existing.is_empty() {
+        return Ok(());
+    }
+    if !force {
+        return Err(Error::Output {
+            path: dir.to_path_buf(),
+            problem: format!(
+                "is not empty ({} entries, e.g. {}); choose another --out or pass --force to replace its outputs",
+                existing.len(),
+                existing[0].0
+            ),
+        });
+    }
+    if let Some((name, _)) = existing.iter().find(|(name, _)| !owned(name)) {
+        return Err(Error::Output {
+            path: dir.to_path_buf(),
+            problem: format!("holds `{name}`, which this stage did not write; refusing to replace it even with --force"),
+        });
+    }
+    for (_, path) in existing {
+        std::fs::remove_file(&path).map_err(|e| Error::io(&path, e))?;
+    }
+    Ok(())
+}
+
+/// Writes `bytes` to `path` through a temporary file renamed into place when complete.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let mut temp = path.as_os_str().to_owned();
+    temp.push(TEMP_SUFFIX);
+    let temp = std::path::PathBuf::from(temp);
+    std::fs::write(&temp, bytes).map_err(|e| Error::io(&temp, e))?;
+    std::fs::rename(&temp, path).map_err(|e| Error::io(path, e))
+}
