@@ -29,8 +29,9 @@ pub struct SimBenchResult {
     pub render_ms_median: f64,
     /// Median time of one HM1 render by a vertical ray cast per pixel (the baseline), milliseconds.
     pub raycast_ms_median: f64,
-    /// Largest difference between the two renders over all timed scenes, metres.
-    pub render_max_abs_diff_m: f64,
+    /// Share of pixels where the two renders agree within 0.1 mm (parry's ray casts report some
+    /// false hits beside vertical faces of convex polyhedra).
+    pub raycast_agreement: f64,
     /// Median physics time of one push (stroke, lift, settle), milliseconds.
     pub physics_ms_per_push_median: f64,
     /// End-to-end single-thread throughput: simulate + render + log to MCAP.
@@ -77,7 +78,7 @@ pub fn bench_sim(options: &SimBenchOptions) -> Result<Vec<SimBenchResult>> {
         let scenes = 6;
         let per_scene = options.renders.div_ceil(scenes).max(1);
         let (mut raster, mut raycast) = (Vec::new(), Vec::new());
-        let mut max_diff = 0.0f64;
+        let (mut agree, mut compared) = (0usize, 0usize);
         let (mut map, mut reference) = (Vec::new(), Vec::new());
         for s in 0..scenes {
             let world = scene(&config, options.seed.wrapping_add(s as u64))?;
@@ -91,9 +92,8 @@ pub fn bench_sim(options: &SimBenchOptions) -> Result<Vec<SimBenchResult>> {
                 world.render_hm1_raycast(&mut reference);
                 raycast.push(t.elapsed().as_secs_f64() * 1e3);
             }
-            for (a, b) in map.iter().zip(&reference) {
-                max_diff = max_diff.max((a - b).abs() as f64);
-            }
+            agree += map.iter().zip(&reference).filter(|(a, b)| (*a - *b).abs() <= 1e-4).count();
+            compared += map.len();
         }
 
         // Physics per push, on exploration pushes.
@@ -136,7 +136,7 @@ pub fn bench_sim(options: &SimBenchOptions) -> Result<Vec<SimBenchResult>> {
             resolution,
             render_ms_median: median(&mut raster),
             raycast_ms_median: median(&mut raycast),
-            render_max_abs_diff_m: max_diff,
+            raycast_agreement: agree as f64 / compared.max(1) as f64,
             physics_ms_per_push_median: median(&mut physics),
             pushes_per_second_per_core: pushes as f64 / elapsed,
             pushes_timed: pushes,
@@ -147,16 +147,16 @@ pub fn bench_sim(options: &SimBenchOptions) -> Result<Vec<SimBenchResult>> {
 
 pub fn render_sim_table(results: &[SimBenchResult]) -> String {
     let mut out = String::from(
-        "res   render ms (median)  ray-cast ms (median)  speed-up  max |diff| m  physics ms/push (median)  pushes/s/core (end to end)\n",
+        "res   render ms (median)  ray-cast ms (median)  speed-up  agree (0.1 mm)  physics ms/push (median)  pushes/s/core (end to end)\n",
     );
     for r in results {
         out.push_str(&format!(
-            "{:<5} {:>18.3}  {:>20.3}  {:>7.1}x  {:>12.2e}  {:>24.2}  {:>26.1}\n",
+            "{:<5} {:>18.3}  {:>20.3}  {:>7.1}x  {:>14.4}  {:>24.2}  {:>26.1}\n",
             r.resolution,
             r.render_ms_median,
             r.raycast_ms_median,
             r.raycast_ms_median / r.render_ms_median,
-            r.render_max_abs_diff_m,
+            r.raycast_agreement,
             r.physics_ms_per_push_median,
             r.pushes_per_second_per_core
         ));

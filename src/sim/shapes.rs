@@ -1,8 +1,9 @@
 //! The eight VPG blocks: geometry as convex parts, from which the collider, the exact heightmap
 //! rasterizer (half-space form) and the Foxglove meshes are all built, so the three always agree.
 //!
-//! Curved blocks are convex hulls of fine polygons (the cylinder a 32-gon, about 0.1 mm from the
-//! true circle); the rasterizer is then exact for the collider that rapier simulates.
+//! Curved blocks are convex hulls of fine polygons (disc 12-gon, half-cylinder 16 segments), so the
+//! rasterizer is exact for the collider rapier simulates. The cylinder is the exception: its
+//! collider is rapier's exact cylinder and it renders as a 64-gon prism, within 0.03 mm of it.
 
 use rapier3d::parry::shape::ConvexPolyhedron;
 use rapier3d::prelude::*;
@@ -55,6 +56,9 @@ pub struct BlockShape {
     pub id: usize,
     pub parts: Vec<ConvexPart>,
     pub cuboid_half_extents: Option<[f64; 3]>,
+    /// (half height, radius) when the collider is a true cylinder about local z; its parts are
+    /// then a 64-gon prism within 0.03 mm of it, used for rendering and drawing only.
+    pub round_cylinder: Option<(f64, f64)>,
 }
 
 impl BlockShape {
@@ -66,6 +70,11 @@ impl BlockShape {
     pub fn collider(&self) -> ColliderBuilder {
         if let Some([hx, hy, hz]) = self.cuboid_half_extents {
             return ColliderBuilder::cuboid(hx as f32, hy as f32, hz as f32);
+        }
+        if let Some((half_height, radius)) = self.round_cylinder {
+            // rapier's cylinder axis is local Y; ours is local z.
+            return ColliderBuilder::cylinder(half_height as f32, radius as f32)
+                .rotation(Vector::new(std::f32::consts::FRAC_PI_2, 0.0, 0.0));
         }
         let shapes: Vec<(Pose, SharedShape)> = self
             .parts
@@ -182,6 +191,7 @@ fn cuboid_shape(id: usize, hx: f64, hy: f64, hz: f64) -> BlockShape {
         id,
         parts: vec![convex_part(cuboid_points(hx, hy, hz))],
         cuboid_half_extents: Some([hx, hy, hz]),
+        round_cylinder: None,
     }
 }
 
@@ -192,6 +202,7 @@ pub fn block_set() -> Vec<BlockShape> {
         id,
         parts: vec![convex_part(points)],
         cuboid_half_extents: None,
+        round_cylinder: None,
     };
     // 0: triangular prism, base 0.093, height 0.049, length 0.05.
     let prism = single(
@@ -226,6 +237,7 @@ pub fn block_set() -> Vec<BlockShape> {
             id: 1,
             parts,
             cuboid_half_extents: None,
+            round_cylinder: None,
         }
     };
     // 2: rounded polygonal disc, diameter 0.0605, 0.025 thick.
@@ -241,8 +253,15 @@ pub fn block_set() -> Vec<BlockShape> {
             .collect();
         single(6, extrude_xz(&polygon, 0.025))
     };
-    // 7: cylinder of diameter 0.045 and height 0.05, axis along local z.
-    let cylinder = single(7, extrude_xy(&regular_polygon(32, 0.0225), 0.025));
+    // 7: cylinder of diameter 0.045 and height 0.05, axis along local z. A hull of a polygon
+    // balances badly on its many-vertex end face (it rocked with growing speed in rapier), so the
+    // collider is rapier's exact cylinder.
+    let cylinder = BlockShape {
+        id: 7,
+        parts: vec![convex_part(extrude_xy(&regular_polygon(64, 0.0225), 0.025))],
+        cuboid_half_extents: None,
+        round_cylinder: Some((0.025, 0.0225)),
+    };
     vec![
         prism,
         arch,

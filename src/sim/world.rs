@@ -19,6 +19,8 @@ const MAX_DROP_ATTEMPTS: usize = 200;
 /// Simulated time the fingertip takes to lift away after a stroke.
 const LIFT_SECONDS: f64 = 0.1;
 const LIFT_HEIGHT_M: f64 = 0.1;
+/// Seconds a block must stay still before rapier puts it to sleep.
+const SLEEP_AFTER_S: f32 = 0.25;
 
 /// The table side a box touches: +x, +y, -x, -y.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -327,11 +329,15 @@ impl World {
         (self.sim.settle_max_s * self.sim.physics_rate_hz as f64).round() as usize
     }
 
+    /// The scene has settled when every block in play sleeps or has dropped below the box rim:
+    /// such a block is in the box or on the floor for good (the walls keep it from crossing), so
+    /// its rolling on the floor need not be waited for.
     fn all_blocks_asleep(&self) -> bool {
-        self.blocks
-            .iter()
-            .filter_map(|b| b.handle)
-            .all(|h| self.physics.bodies[h].is_sleeping())
+        let rim = self.world.box_wall_height_m as f32;
+        self.blocks.iter().filter_map(|b| b.handle).all(|h| {
+            let body = &self.physics.bodies[h];
+            body.is_sleeping() || body.center_of_mass().z < rim
+        })
     }
 
     /// Steps until every block in play sleeps or the settle cap; returns (seconds, settled).
@@ -349,6 +355,22 @@ impl World {
             settled = self.all_blocks_asleep();
         }
         let seconds = (self.steps - start) as f64 / self.sim.physics_rate_hz as f64;
+        if !settled && tracing::enabled!(tracing::Level::DEBUG) {
+            for b in &self.blocks {
+                let Some(h) = b.handle else { continue };
+                let body = &self.physics.bodies[h];
+                if !body.is_sleeping() {
+                    tracing::debug!(
+                        "settle cap: {} ({}) awake at z {:.3}, |v| {:.4} m/s, |w| {:.3} rad/s",
+                        b.slot,
+                        crate::sim::shapes::SHAPE_NAMES[b.shape],
+                        body.center_of_mass().z,
+                        body.linvel().length(),
+                        body.angvel().length()
+                    );
+                }
+            }
+        }
         (seconds, settled)
     }
 
@@ -378,6 +400,9 @@ impl World {
             .friction(w.block_friction as f32)
             .restitution(0.0);
         let (handle, _) = self.physics.insert(body, collider);
+        // Half a second of stillness (rapier's default) makes every settle phase that long;
+        // a quarter second is still far above the blocks' rocking period.
+        self.physics.bodies[handle].activation_mut().time_until_sleep = SLEEP_AFTER_S;
         handle
     }
 
@@ -415,20 +440,18 @@ impl World {
             self.blocks[slot].handle = Some(handle);
             self.settle(|_| {});
             // Any block that left the table (the new one or one it knocked off) goes again.
-            for block in &mut self.blocks {
-                let Some(h) = block.handle else { continue };
-                let c = self.physics.bodies[h].center_of_mass();
-                let com = [c.x as f64, c.y as f64, c.z as f64];
-                let half = self.world.table_side_m / 2.0;
-                let on = com[2] >= self.world.table_height_m - self.world.floor_drop_m
-                    && com[0].abs() <= half
-                    && com[1].abs() <= half;
-                if !on {
+            let fallen: Vec<usize> = self
+                .blocks
+                .iter()
+                .filter(|b| b.handle.is_some_and(|h| !self.on_table(self.com(h))))
+                .map(|b| b.slot)
+                .collect();
+            for slot in fallen {
+                if let Some(h) = self.blocks[slot].handle.take() {
                     self.physics.remove_body_with_colliders(h, true);
-                    block.handle = None;
-                    pending.push(block.slot);
-                    redrops += 1;
                 }
+                pending.push(slot);
+                redrops += 1;
             }
         }
         for i in 0..self.blocks.len() {
@@ -452,13 +475,15 @@ impl World {
         }
     }
 
-    /// HM1 by one vertical ray cast per pixel against the blocks: the slow, obviously exact
-    /// reference the rasterizer is checked and benchmarked against.
+    /// HM1 by one vertical ray cast per pixel against the block colliders: the slow approach the
+    /// rasterizer replaces, kept as the benchmark baseline. (parry 0.31's ray cast against convex
+    /// polyhedra reports some false hits beside vertical faces, so it is not the correctness oracle;
+    /// the tests use an exact triangle-mesh intersection instead.)
     pub fn render_hm1_raycast(&self, map: &mut Vec<f32>) {
         map.clear();
         map.extend_from_slice(&self.background);
         let n = self.frame.resolution;
-        let top = 2.0f32;
+        let top = 0.6f32;
         for row in 0..n {
             for col in 0..n {
                 let (x, y) = self.frame.pixel_center(row, col);
@@ -636,4 +661,176 @@ fn random_rotation(rng: &mut impl Rng) -> Rotation {
     let u3: f32 = rng.random::<f32>() * std::f32::consts::TAU;
     let (a, b) = ((1.0 - u1).sqrt(), u1.sqrt());
     Rotation::from_xyzw(a * u2.sin(), a * u2.cos(), b * u3.sin(), b * u3.cos()).normalize()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    fn test_world(side: TableSide) -> World {
+        let world = WorldConfig::default();
+        let sim = SimulationConfig::default();
+        World::new(&world, &sim, BoxPlacement::new(&world, side, 0.0, world.box_inner_width_m))
+    }
+
+    /// Pushes from the pixel nearest (x, y) along orientation k.
+    fn push_from(world: &mut World, x: f64, y: f64, rotation: u32) -> PushReport {
+        let (row, col) = world.frame.world_to_pixel(x, y).unwrap();
+        let mut hm = Vec::new();
+        world.render_hm1(&mut hm);
+        let plan = world.plan_push(
+            Action {
+                rotation,
+                row: row as u32,
+                col: col as u32,
+            },
+            &hm,
+        );
+        world.push(&plan, |_| {})
+    }
+
+    #[test]
+    fn a_push_moves_a_block_along_the_commanded_direction() {
+        for rotation in [0, 4, 10, 13] {
+            let mut world = test_world(TableSide::PlusX);
+            let slot = world.place_block(4, [0.0, 0.0, 0.226], push_theta(rotation));
+            let before = world.blocks[slot].last_com;
+            let theta = push_theta(rotation);
+            // Start 4.5 cm behind the cube's centre: the fingertip meets it after 1 cm.
+            let report = push_from(&mut world, before[0] - 0.045 * theta.cos(), before[1] - 0.045 * theta.sin(), rotation);
+            let after = world.blocks[slot].last_com;
+            let (dx, dy) = (after[0] - before[0], after[1] - before[1]);
+            let moved = (dx * dx + dy * dy).sqrt();
+            let along = dx * theta.cos() + dy * theta.sin();
+            assert!(moved > 0.06, "k={rotation}: the cube moved only {moved} m");
+            assert!(along / moved > 0.97, "k={rotation}: moved ({dx}, {dy}), not along theta");
+            assert_eq!(report.new_in_box + report.new_on_floor, 0);
+            assert_eq!(world.blocks[slot].place, BlockPlace::Table);
+        }
+    }
+
+    #[test]
+    fn a_block_pushed_over_the_box_side_falls_into_the_box() {
+        let mut world = test_world(TableSide::PlusX);
+        let slot = world.place_block(4, [0.13, 0.0, 0.226], 0.0);
+        let report = push_from(&mut world, 0.09, 0.0, 0);
+        assert_eq!((report.new_in_box, report.new_on_floor), (1, 0));
+        assert_eq!(world.blocks[slot].place, BlockPlace::Box);
+        assert_eq!(world.blocks_on_table(), 0);
+        assert_eq!(report.removed, vec![(slot, BlockPlace::Box)]);
+    }
+
+    #[test]
+    fn a_block_pushed_off_another_side_lands_on_the_floor() {
+        let mut world = test_world(TableSide::PlusX);
+        let slot = world.place_block(4, [0.0, -0.13, 0.226], 0.0);
+        // k = 12: theta = 270 degrees, toward -y.
+        let report = push_from(&mut world, 0.0, -0.09, 12);
+        assert_eq!((report.new_in_box, report.new_on_floor), (0, 1));
+        assert_eq!(world.blocks[slot].place, BlockPlace::Floor);
+    }
+
+    #[test]
+    fn blocks_left_alone_stay_where_they_are() {
+        for shape in 0..crate::sim::shapes::SHAPE_COUNT {
+            let mut world = test_world(TableSide::MinusY);
+            let slot = world.place_block(shape, [0.0, 0.0, 0.28], 0.4);
+            let before = world.blocks[slot].last_com;
+            // A push in the far corner of the floor band touches nothing.
+            let report = push_from(&mut world, 0.21, 0.21, 8);
+            let after = world.blocks[slot].last_com;
+            let drift = ((after[0] - before[0]).powi(2) + (after[1] - before[1]).powi(2)).sqrt();
+            assert!(drift < 5e-4, "shape {shape} drifted {drift} m while nothing touched it");
+            assert!(report.settled, "shape {shape} did not come to rest");
+        }
+    }
+
+    /// Highest intersection of the vertical line through (x, y) with a triangle mesh
+    /// (Moller-Trumbore in f64): an oracle independent of the rasterizer's half-space form.
+    fn mesh_top(vertices: &[[f64; 3]], triangles: &[[u32; 3]], x: f64, y: f64) -> Option<f64> {
+        let mut top: Option<f64> = None;
+        for t in triangles {
+            let [a, b, c] = [vertices[t[0] as usize], vertices[t[1] as usize], vertices[t[2] as usize]];
+            // Barycentric coordinates of (x, y) in the triangle's projection onto the plane.
+            let det = (b[0] - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (b[1] - a[1]);
+            if det.abs() < 1e-14 {
+                continue;
+            }
+            let u = ((x - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (y - a[1])) / det;
+            let v = ((b[0] - a[0]) * (y - a[1]) - (x - a[0]) * (b[1] - a[1])) / det;
+            if u < -1e-12 || v < -1e-12 || u + v > 1.0 + 1e-12 {
+                continue;
+            }
+            let z = a[2] + u * (b[2] - a[2]) + v * (c[2] - a[2]);
+            top = Some(top.map_or(z, |t: f64| t.max(z)));
+        }
+        top
+    }
+
+    #[test]
+    fn rasterized_heightmaps_match_a_triangle_mesh_oracle() {
+        let world_cfg = WorldConfig::default();
+        let sim = SimulationConfig::default();
+        for seed in 0..4u64 {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let placement = BoxPlacement::draw(&world_cfg, &mut rng);
+            let mut world = World::new(&world_cfg, &sim, placement);
+            let shapes: Vec<usize> = (0..5).map(|_| rng.random_range(0..8)).collect();
+            world.drop_blocks(&shapes, &mut rng).unwrap();
+            let mut raster = Vec::new();
+            world.render_hm1(&mut raster);
+            let mut oracle = world.background.clone();
+            let n = world.frame.resolution;
+            for block in &world.blocks {
+                let pose = pose_of(&world.physics.bodies[block.handle.unwrap()]);
+                for part in &world.shapes[block.shape].parts {
+                    let vertices: Vec<[f64; 3]> = part.vertices.iter().map(|v| pose.apply(*v)).collect();
+                    for row in 0..n {
+                        for col in 0..n {
+                            let (x, y) = world.frame.pixel_center(row, col);
+                            if let Some(z) = mesh_top(&vertices, &part.triangles, x, y) {
+                                let cell = &mut oracle[row * n + col];
+                                *cell = cell.max(z as f32);
+                            }
+                        }
+                    }
+                }
+            }
+            let worst = raster.iter().zip(&oracle).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+            assert!(worst < 2e-5, "seed {seed}: rasterizer and mesh oracle differ by {worst} m");
+            let on_blocks = raster.iter().filter(|&&h| h > 0.201).count();
+            assert!(on_blocks > 500, "seed {seed}: only {on_blocks} block pixels");
+        }
+    }
+
+    #[test]
+    fn every_scenario_starts_with_all_blocks_on_the_table() {
+        let world_cfg = WorldConfig::default();
+        let sim = SimulationConfig::default();
+        for seed in 0..6u64 {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let placement = BoxPlacement::draw(&world_cfg, &mut rng);
+            let mut world = World::new(&world_cfg, &sim, placement);
+            let shapes: Vec<usize> = (0..5).map(|_| rng.random_range(0..8)).collect();
+            world.drop_blocks(&shapes, &mut rng).unwrap();
+            assert_eq!(world.blocks_on_table(), 5);
+            assert!(world.all_in_play_on_table());
+        }
+    }
+
+    #[test]
+    fn box_geometry_follows_its_side() {
+        let w = WorldConfig::default();
+        let b = BoxPlacement::new(&w, TableSide::MinusY, 0.05, 0.15);
+        let (x, y) = b.p_box_m();
+        assert!((x - 0.05).abs() < 1e-12 && (y + 0.168).abs() < 1e-12);
+        let [x0, x1, y0, y1] = b.inner_rect();
+        assert!((x0 + 0.025).abs() < 1e-12 && (x1 - 0.125).abs() < 1e-12);
+        assert!((y1 + 0.173).abs() < 1e-12 && (y0 + 0.323).abs() < 1e-12);
+        assert!(b.contains(0.05, -0.25, 0.05));
+        assert!(!b.contains(0.05, -0.25, 0.15), "above the rim is not in the box");
+        assert!(!b.contains(0.05, -0.1, 0.05));
+    }
 }
