@@ -9,7 +9,7 @@ use serde::Serialize;
 
 use crate::config::Config;
 use crate::error::{Error, Result};
-use crate::sim::explore::explore;
+use crate::sim::explore::Explorer;
 use crate::sim::shapes::SHAPE_COUNT;
 use crate::sim::world::{BoxPlacement, World};
 
@@ -102,12 +102,13 @@ pub fn bench_sim(options: &SimBenchOptions) -> Result<Vec<SimBenchResult>> {
             let mut world = scene(&config, options.seed.wrapping_add(1000 + e as u64))?;
             let mut rng = ChaCha8Rng::seed_from_u64(options.seed.wrapping_add(2000 + e as u64));
             let mut hm = Vec::new();
+            let mut explorer = Explorer::new();
             for _ in 0..config.simulation.max_pushes {
                 if world.blocks_on_table() == 0 {
                     break;
                 }
                 world.render_hm1(&mut hm);
-                let (action, _) = explore(&hm, &world.frame, &config.world, &config.simulation, &mut rng);
+                let (action, _) = explorer.choose(&hm, &world.frame, &config.world, &config.simulation, &mut rng);
                 let plan = world.plan_push(action, &hm);
                 let t = Instant::now();
                 world.push(&plan, |_| {});

@@ -130,6 +130,10 @@ pub struct SimulationConfig {
     pub tf_rate_hz: u32,
     /// MCAP chunk size in bytes (zstd-compressed chunks).
     pub mcap_chunk_bytes: u64,
+    /// Skip the solver on push steps that cannot touch any block (every block asleep, the
+    /// fingertip's sweep over the step clear of them): the scene would not change, only the clock
+    /// and the fingertip advance.
+    pub skip_untouched_pushes: bool,
 }
 
 impl Default for SimulationConfig {
@@ -149,6 +153,7 @@ impl Default for SimulationConfig {
             edge_clearance_m: 0.02,
             tf_rate_hz: 30,
             mcap_chunk_bytes: 1 << 20,
+            skip_untouched_pushes: true,
         }
     }
 }

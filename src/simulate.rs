@@ -17,7 +17,7 @@ use crate::formats::proto;
 use crate::output;
 use crate::provenance;
 use crate::seed::episode_seed;
-use crate::sim::explore::explore;
+use crate::sim::explore::Explorer;
 use crate::sim::frame::PAPER_PIXEL_M;
 use crate::sim::shapes::{SHAPE_COUNT, SHAPE_NAMES};
 use crate::sim::world::{BlockPlace, BoxPlacement, World};
@@ -275,6 +275,7 @@ pub fn simulate_episode(
     let mut hm = Vec::with_capacity(resolution * resolution);
     world.render_hm1(&mut hm);
     let mut next = Vec::with_capacity(hm.len());
+    let mut explorer = Explorer::new();
     let mut summary = EpisodeSummary {
         index,
         seed,
@@ -298,7 +299,7 @@ pub fn simulate_episode(
         }
         let t = world.time_ns();
         log.heightmap(t, resolution, &hm)?;
-        let (action, source) = explore(&hm, &world.frame, world_cfg, sim_cfg, &mut rng);
+        let (action, source) = explorer.choose(&hm, &world.frame, world_cfg, sim_cfg, &mut rng);
         let plan = world.plan_push(action, &hm);
         log.scene_push_arrow(t, [plan.start[0], plan.start[1], plan.fingertip_bottom_z], plan.theta, world_cfg.push_length_m, step)?;
         log.push(

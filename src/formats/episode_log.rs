@@ -36,6 +36,22 @@ pub const CONFIG_ATTACHMENT: &str = "config.toml";
 /// Heights mapped onto the preview colour map: floor (0) to a little above the tallest stack.
 const PREVIEW_MAX_M: f64 = 0.35;
 
+/// Colour levels of the preview map (0.35 m / 1024 = 0.34 mm per level).
+const PREVIEW_LEVELS: usize = 1024;
+
+/// The viridis colour map sampled once: evaluating the spline per pixel cost more than physics.
+fn preview_lut() -> &'static [[u8; 3]; PREVIEW_LEVELS] {
+    static LUT: std::sync::OnceLock<[[u8; 3]; PREVIEW_LEVELS]> = std::sync::OnceLock::new();
+    LUT.get_or_init(|| {
+        let mut lut = [[0u8; 3]; PREVIEW_LEVELS];
+        for (i, entry) in lut.iter_mut().enumerate() {
+            let c = colorous::VIRIDIS.eval_continuous(i as f64 / (PREVIEW_LEVELS - 1) as f64);
+            *entry = [c.r, c.g, c.b];
+        }
+        lut
+    })
+}
+
 /// Schema data of our own messages: the FileDescriptorSet of `schemas/pushbox.proto` with imports.
 pub static PUSHBOX_DESCRIPTOR: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/pushbox_descriptor.bin"));
 
@@ -138,6 +154,9 @@ impl EpisodeLogWriter {
         let mut writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             .chunk_size(Some(chunk_bytes))
+            // One compression thread: episodes already run in parallel, and zstd's multi-threaded
+            // output would depend on the machine's core count.
+            .compression_threads(0)
             .profile("")
             .library(format!("pushbox {}", env!("CARGO_PKG_VERSION")))
             .create(BufWriter::new(file))
@@ -221,10 +240,12 @@ impl EpisodeLogWriter {
             data: data.into(),
         };
         self.write_foxglove(TOPIC_HEIGHTMAP, time_ns, &image)?;
+        let lut = preview_lut();
+        let scale = (PREVIEW_LEVELS - 1) as f32 / PREVIEW_MAX_M as f32;
         let mut rgb = Vec::with_capacity(map.len() * 3);
         for &h in map {
-            let c = colorous::VIRIDIS.eval_continuous((h as f64 / PREVIEW_MAX_M).clamp(0.0, 1.0));
-            rgb.extend_from_slice(&[c.r, c.g, c.b]);
+            let level = (h * scale).round().clamp(0.0, (PREVIEW_LEVELS - 1) as f32);
+            rgb.extend_from_slice(&lut[level as usize]);
         }
         let preview = fg::RawImage {
             timestamp: Some(timestamp(time_ns)),

@@ -21,6 +21,8 @@ const LIFT_SECONDS: f64 = 0.1;
 const LIFT_HEIGHT_M: f64 = 0.1;
 /// Seconds a block must stay still before rapier puts it to sleep.
 const SLEEP_AFTER_S: f32 = 0.25;
+/// Extra clearance in the untouched-push test, well above rapier's contact prediction distance.
+const CONTACT_MARGIN_M: f64 = 0.01;
 
 /// The table side a box touches: +x, +y, -x, -y.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -572,28 +574,47 @@ impl World {
         let (dx, dy) = (theta.cos(), theta.sin());
         let length = self.world.push_length_m;
         let yaw = Rotation::from_rotation_z(theta as f32);
-        self.physics.bodies[self.pusher].set_position(Pose::from_parts(to_vec(start), yaw), true);
         let rate = self.sim.physics_rate_hz as f64;
         let stroke_steps = ((length / self.world.push_speed_m_s) * rate).round().max(1.0) as usize;
         let lift_steps = (LIFT_SECONDS * rate).round().max(1.0) as usize;
-        sample(self.sample_poses());
-        for i in 1..=stroke_steps + lift_steps {
-            let target = if i <= stroke_steps {
+        let target = |i: usize| {
+            if i <= stroke_steps {
                 let f = i as f64 / stroke_steps as f64;
                 [x + dx * length * f, y + dy * length * f, z]
             } else {
                 let f = (i - stroke_steps) as f64 / lift_steps as f64;
                 [end[0], end[1], z + LIFT_HEIGHT_M * f]
-            };
-            self.physics.bodies[self.pusher].set_next_kinematic_translation(to_vec(target));
-            self.step();
+            }
+        };
+        let skip = self.sim.skip_untouched_pushes;
+        self.physics.bodies[self.pusher].set_position(Pose::from_parts(to_vec(start), yaw), true);
+        sample(self.sample_poses());
+        let mut previous = start;
+        let mut stepped = false;
+        for i in 1..=stroke_steps + lift_steps {
+            let next = target(i);
+            if skip && self.all_blocks_asleep() && !self.fingertip_can_touch(previous, next) {
+                // Every block sleeps and this step's fingertip sweep is clear of them all: the
+                // solver would leave the scene as it is, so only the clock and the fingertip move.
+                self.physics.bodies[self.pusher].set_position(Pose::from_parts(to_vec(next), yaw), false);
+                self.steps += 1;
+            } else {
+                self.physics.bodies[self.pusher].set_next_kinematic_translation(to_vec(next));
+                self.step();
+                stepped = true;
+            }
+            previous = next;
             if self.steps % self.tf_every == 0 {
                 sample(self.sample_poses());
             }
         }
         self.physics.bodies[self.pusher]
             .set_position(Pose::from_translation(Vector::from_array(PARKING)), true);
-        let (settle_seconds, settled) = self.settle(|w| sample(w.sample_poses()));
+        let (settle_seconds, settled) = if stepped {
+            self.settle(|w| sample(w.sample_poses()))
+        } else {
+            (0.0, true)
+        };
         sample(self.sample_poses());
 
         let mut report = PushReport {
@@ -626,6 +647,37 @@ impl World {
             }
         }
         report
+    }
+
+    /// Could the fingertip touch any block during this push (stroke and lift)? Conservative.
+    pub fn push_can_touch(&self, plan: &PushPlan) -> bool {
+        let lifted = [plan.end[0], plan.end[1], plan.end[2] + LIFT_HEIGHT_M];
+        !self.all_blocks_asleep()
+            || self.fingertip_can_touch(plan.start, plan.end)
+            || self.fingertip_can_touch(plan.end, lifted)
+    }
+
+    /// Could the fingertip, moving from centre `a` to centre `b`, touch a block? Conservative:
+    /// false only when the axis-aligned box it sweeps (any yaw, plus a contact margin) misses
+    /// every block's bounding box.
+    fn fingertip_can_touch(&self, a: [f64; 3], b: [f64; 3]) -> bool {
+        let [px, py, pz] = self.world.pusher_size_m;
+        let reach = (px * px + py * py).sqrt() / 2.0 + CONTACT_MARGIN_M;
+        let half_z = pz / 2.0 + CONTACT_MARGIN_M;
+        let lo = [a[0].min(b[0]) - reach, a[1].min(b[1]) - reach, a[2].min(b[2]) - half_z];
+        let hi = [a[0].max(b[0]) + reach, a[1].max(b[1]) + reach, a[2].max(b[2]) + half_z];
+        self.blocks.iter().filter_map(|b| b.handle).any(|h| {
+            self.physics.bodies[h].colliders().iter().any(|&c| {
+                let aabb = self.physics.colliders[c].compute_aabb();
+                let (mins, maxs) = (aabb.mins, aabb.maxs);
+                (mins.x as f64) <= hi[0]
+                    && (maxs.x as f64) >= lo[0]
+                    && (mins.y as f64) <= hi[1]
+                    && (maxs.y as f64) >= lo[1]
+                    && (mins.z as f64) <= hi[2]
+                    && (maxs.z as f64) >= lo[2]
+            })
+        })
     }
 
     /// Places a block of `shape` at a given pose directly (tests and tools), returning its slot.
@@ -817,6 +869,32 @@ mod tests {
             world.drop_blocks(&shapes, &mut rng).unwrap();
             assert_eq!(world.blocks_on_table(), 5);
             assert!(world.all_in_play_on_table());
+        }
+    }
+
+    #[test]
+    fn skipping_an_untouched_push_changes_nothing_but_the_clock() {
+        let mut runs = Vec::new();
+        for skip in [false, true] {
+            let mut world = test_world(TableSide::PlusY);
+            world.sim.skip_untouched_pushes = skip;
+            let a = world.place_block(3, [-0.05, 0.0, 0.23], 0.2);
+            let b = world.place_block(5, [0.06, 0.02, 0.26], 1.0);
+            let mut hm = Vec::new();
+            world.render_hm1(&mut hm);
+            let far = world.plan_push(Action { rotation: 4, row: 2, col: 2 }, &hm);
+            let near = world.plan_push(Action { rotation: 0, row: 112, col: 98 }, &hm);
+            assert!(!world.push_can_touch(&far));
+            assert!(world.push_can_touch(&near), "a push through a block must be simulated");
+            let t0 = world.time_ns();
+            let report = world.push(&far, |_| {});
+            assert!(world.time_ns() > t0 + 1_000_000_000, "the stroke still takes its time");
+            assert_eq!(report.new_in_box + report.new_on_floor, 0);
+            runs.push((world.blocks[a].last_com, world.blocks[b].last_com));
+        }
+        for axis in 0..3 {
+            assert!((runs[0].0[axis] - runs[1].0[axis]).abs() < 1e-9);
+            assert!((runs[0].1[axis] - runs[1].1[axis]).abs() < 1e-9);
         }
     }
 
