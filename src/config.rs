@@ -358,12 +358,25 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
     digest.iter().map(|b| format!("{b:02x}")).collect()
 }
 
-/// Names the line of a TOML parse error: toml's spans point at the offending key or value.
+/// Names the field of a TOML parse error: toml's span points at the offending key or value, so
+/// the key is read off that line and the table from the nearest header above it.
 fn describe_span(text: &str, span: std::ops::Range<usize>) -> String {
     let start = span.start.min(text.len());
-    let line = text[..start].matches('\n').count() + 1;
-    let snippet: String = text[start..span.end.min(text.len())].chars().take(60).collect();
-    format!("line {line} (`{snippet}`)")
+    let line_number = text[..start].matches('\n').count() + 1;
+    let line_start = text[..start].rfind('\n').map_or(0, |i| i + 1);
+    let line = text[line_start..].lines().next().unwrap_or("");
+    let key = line.split('=').next().unwrap_or("").trim();
+    let table = text[..line_start]
+        .lines()
+        .rev()
+        .map(str::trim)
+        .find(|l| l.starts_with('[') && l.ends_with(']'))
+        .map(|l| l.trim_matches(|c| c == '[' || c == ']').trim());
+    match (table, key.is_empty() || key.starts_with('[')) {
+        (_, true) => format!("line {line_number} (`{}`)", line.trim()),
+        (Some(table), false) => format!("{table}.{key} (line {line_number})"),
+        (None, false) => format!("{key} (line {line_number})"),
+    }
 }
 
 #[cfg(test)]
@@ -410,7 +423,10 @@ mod tests {
     }
 
     #[test]
-    fn negative_counts_fail_to_parse() {
-        assert!(parse("[simulation]\nmax_pushes = -3\n").is_err());
+    fn type_errors_name_the_dotted_field() {
+        let text = "profile = \"x\"\n[world]\nblocks_per_scenario = 5\n\n[simulation]\nmax_pushes = -3\n";
+        let err = toml::from_str::<Config>(text).unwrap_err();
+        let field = describe_span(text, err.span().unwrap());
+        assert_eq!(field, "simulation.max_pushes (line 6)");
     }
 }

@@ -1,0 +1,59 @@
+//! Helpers for integration tests that run the real `pushbox` binary in a temporary directory.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+pub fn pushbox() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_pushbox"))
+}
+
+pub fn repo_root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+pub fn tiny_config() -> PathBuf {
+    repo_root().join("pipelines/tiny.toml")
+}
+
+/// Runs a command and returns its output, failing the test with both streams when it fails.
+pub fn run_ok(command: &mut Command) -> Output {
+    let output = command.output().expect("the binary runs");
+    assert!(
+        output.status.success(),
+        "{command:?} failed ({}):\nstdout:\n{}\nstderr:\n{}",
+        output.status,
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    output
+}
+
+/// The Python interpreter of the test venv (scripts/setup-test-env.sh). A missing checker is a
+/// failure, never a skip.
+pub fn python() -> PathBuf {
+    let path = std::env::var_os("PUSHBOX_TEST_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| {
+            PathBuf::from(std::env::var_os("HOME").expect("HOME is set")).join(".cache/pushbox/venv/bin/python")
+        });
+    assert!(
+        path.exists(),
+        "the test checkers are not installed at {}: run `bash scripts/setup-test-env.sh` (or the README's test command)",
+        path.display()
+    );
+    path
+}
+
+/// Sorted (name, bytes) of every file in a directory.
+pub fn dir_contents(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut files: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
+        .expect("the directory exists")
+        .map(|e| {
+            let e = e.unwrap();
+            (e.file_name().to_string_lossy().into_owned(), std::fs::read(e.path()).unwrap())
+        })
+        .collect();
+    files.sort();
+    files
+}
