@@ -226,9 +226,9 @@ impl EpisodeLogWriter {
 
     /// HM1 as `32FC1` metres on `/heightmap` and a colour-mapped `rgb8` copy on `/heightmap/preview`.
     pub fn heightmap(&mut self, time_ns: u64, resolution: usize, map: &[f32]) -> Result<()> {
-        let mut data = Vec::with_capacity(map.len() * 4);
-        for h in map {
-            data.extend_from_slice(&h.to_le_bytes());
+        let mut data = vec![0u8; map.len() * 4];
+        for (bytes, h) in data.chunks_exact_mut(4).zip(map) {
+            bytes.copy_from_slice(&h.to_le_bytes());
         }
         let image = fg::RawImage {
             timestamp: Some(timestamp(time_ns)),
@@ -241,11 +241,13 @@ impl EpisodeLogWriter {
         };
         self.write_foxglove(TOPIC_HEIGHTMAP, time_ns, &image)?;
         let lut = preview_lut();
-        let scale = (PREVIEW_LEVELS - 1) as f32 / PREVIEW_MAX_M as f32;
-        let mut rgb = Vec::with_capacity(map.len() * 3);
-        for &h in map {
-            let level = (h * scale).round().clamp(0.0, (PREVIEW_LEVELS - 1) as f32);
-            rgb.extend_from_slice(&lut[level as usize]);
+        let top = (PREVIEW_LEVELS - 1) as f32;
+        let scale = top / PREVIEW_MAX_M as f32;
+        let mut rgb = vec![0u8; map.len() * 3];
+        for (pixel, &h) in rgb.chunks_exact_mut(3).zip(map) {
+            // Heights are never negative; +0.5 then truncation rounds without a libm call.
+            let level = (h * scale + 0.5).clamp(0.0, top) as usize;
+            pixel.copy_from_slice(&lut[level]);
         }
         let preview = fg::RawImage {
             timestamp: Some(timestamp(time_ns)),
