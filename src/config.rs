@@ -19,6 +19,37 @@ pub struct Config {
     pub world: WorldConfig,
     #[serde(default)]
     pub simulation: SimulationConfig,
+    #[serde(default)]
+    pub rewards: RewardConfig,
+}
+
+/// The paper's rewards (Eqs. 1-3), computed by `extract`. Pixel quantities are at the paper's
+/// 224 x 224 scale (2 mm per pixel) and converted to each resolution.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RewardConfig {
+    /// A pixel changed when its height changed by at least this much (1 mm).
+    pub change_threshold_m: f64,
+    /// tau_mask: changed pixels at 224 x 224 for R^c = 1; scaled by area at other resolutions.
+    pub tau_mask_px_224: f64,
+    /// Object pixels rise more than this above the table top.
+    pub object_threshold_m: f64,
+    /// Size of the paper's pixel, the unit of d^M (metres per 224-scale pixel).
+    pub distance_unit_m: f64,
+    /// R^box = box_reward x N^box.
+    pub box_reward: f64,
+}
+
+impl Default for RewardConfig {
+    fn default() -> Self {
+        Self {
+            change_threshold_m: 0.001,
+            tau_mask_px_224: 450.0,
+            object_threshold_m: 0.001,
+            distance_unit_m: 0.002,
+            box_reward: 10.0,
+        }
+    }
 }
 
 fn default_profile() -> String {
@@ -172,7 +203,7 @@ impl Config {
     pub fn load(path: &Path) -> Result<LoadedConfig> {
         let bytes = std::fs::read(path).map_err(|source| Error::Io {
             path: path.to_path_buf(),
-            source,
+            error: source,
         })?;
         let text = String::from_utf8(bytes.clone()).map_err(|_| Error::Config {
             path: path.to_path_buf(),
@@ -246,6 +277,21 @@ impl Config {
         for (name, value) in positive {
             if !(value.is_finite() && value > 0.0) {
                 return field(name, format!("is {value}; expected a positive number"));
+            }
+        }
+        let r = &self.rewards;
+        for (name, value) in [
+            ("rewards.change_threshold_m", r.change_threshold_m),
+            ("rewards.tau_mask_px_224", r.tau_mask_px_224),
+            ("rewards.distance_unit_m", r.distance_unit_m),
+        ] {
+            if !(value.is_finite() && value > 0.0) {
+                return field(name, format!("is {value}; expected a positive number"));
+            }
+        }
+        for (name, value) in [("rewards.object_threshold_m", r.object_threshold_m), ("rewards.box_reward", r.box_reward)] {
+            if !(value.is_finite() && value >= 0.0) {
+                return field(name, format!("is {value}; expected a number >= 0"));
             }
         }
         let non_negative = [

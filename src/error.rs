@@ -4,12 +4,10 @@ use std::path::PathBuf;
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    // The I/O error is part of the message, not a separate source, so error chains do not
+    // print it twice.
+    #[error("{path}: {error}")]
+    Io { path: PathBuf, error: std::io::Error },
     #[error("{path}: {field}: {problem}")]
     Config {
         path: PathBuf,
@@ -18,12 +16,8 @@ pub enum Error {
     },
     #[error("{path}: {problem}")]
     Output { path: PathBuf, problem: String },
-    #[error("{path}: not a valid MCAP file: {source}")]
-    Mcap {
-        path: PathBuf,
-        #[source]
-        source: mcap::McapError,
-    },
+    #[error("{path}: not a valid MCAP file: {error}")]
+    Mcap { path: PathBuf, error: mcap::McapError },
     #[error("{path}: {problem}")]
     Input { path: PathBuf, problem: String },
     #[error("{0}")]
@@ -36,7 +30,7 @@ impl Error {
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Error::Io {
             path: path.into(),
-            source,
+            error: source,
         }
     }
 }

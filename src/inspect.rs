@@ -26,7 +26,7 @@ pub fn read_mcap(path: &Path) -> Result<McapReport> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     let mcap_err = |source| Error::Mcap {
         path: path.to_path_buf(),
-        source,
+        error: source,
     };
     let summary = mcap::Summary::read(&bytes).map_err(mcap_err)?.ok_or_else(|| Error::Input {
         path: path.to_path_buf(),
@@ -121,9 +121,73 @@ impl McapReport {
 pub fn inspect(path: &Path) -> Result<String> {
     match path.extension().and_then(|e| e.to_str()) {
         Some("mcap") => Ok(read_mcap(path)?.render(path)),
+        Some("parquet") => inspect_parquet(path),
         _ => Err(Error::Input {
             path: path.to_path_buf(),
-            problem: "unsupported file type; expected an .mcap episode log".into(),
+            problem: "unsupported file type; expected an .mcap episode log or a .parquet table".into(),
         }),
     }
+}
+
+/// Schema, size, row groups and pushbox provenance of a Parquet file.
+pub fn inspect_parquet(path: &Path) -> Result<String> {
+    use parquet::file::reader::{FileReader, SerializedFileReader};
+    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let reader = SerializedFileReader::new(file).map_err(|e| Error::Input {
+        path: path.to_path_buf(),
+        problem: format!("is not a readable Parquet file: {e}"),
+    })?;
+    let meta = reader.metadata();
+    let file_meta = meta.file_metadata();
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "{}: Parquet, {} rows in {} row groups, created by {}",
+        path.display(),
+        file_meta.num_rows(),
+        meta.num_row_groups(),
+        file_meta.created_by().unwrap_or("?")
+    );
+    let arrow_schema = parquet::arrow::parquet_to_arrow_schema(file_meta.schema_descr(), file_meta.key_value_metadata())
+        .map_err(|e| Error::Input {
+            path: path.to_path_buf(),
+            problem: format!("has no Arrow schema: {e}"),
+        })?;
+    let _ = writeln!(out, "\n{:<18} type", "column");
+    for field in arrow_schema.fields() {
+        let _ = writeln!(out, "{:<18} {}", field.name(), field.data_type());
+    }
+    if meta.num_row_groups() > 0 {
+        let rg = meta.row_group(0);
+        let _ = writeln!(
+            out,
+            "\nrow group 0: {} rows, {} bytes uncompressed, {} compressed ({:?})",
+            rg.num_rows(),
+            rg.total_byte_size(),
+            rg.compressed_size(),
+            rg.column(0).compression()
+        );
+    }
+    if let Some(kv) = file_meta.key_value_metadata() {
+        for entry in kv.iter().filter(|e| e.key == "pushbox") {
+            let value = entry.value.clone().unwrap_or_default();
+            let pretty = serde_json::from_str::<serde_json::Value>(&value)
+                .ok()
+                .and_then(|v| {
+                    let mut v = v;
+                    // The input list can be long; show its size.
+                    if let Some(inputs) = v.get_mut("inputs").and_then(|i| i.as_array_mut()) {
+                        let n = inputs.len();
+                        inputs.truncate(3);
+                        if n > 3 {
+                            inputs.push(serde_json::Value::String(format!("... {} more", n - 3)));
+                        }
+                    }
+                    serde_json::to_string_pretty(&v).ok()
+                })
+                .unwrap_or(value);
+            let _ = writeln!(out, "\nkey-value metadata `pushbox`:\n{pretty}");
+        }
+    }
+    Ok(out)
 }

@@ -5,13 +5,16 @@
 
 pub mod bench;
 pub mod config;
+pub mod extract;
 pub mod error;
 pub mod formats;
 pub mod inspect;
 pub mod output;
 pub mod provenance;
+pub mod rewards;
 pub mod seed;
 pub mod sim;
 pub mod simulate;
+pub mod stats;
 
 pub use error::{Error, Result};

@@ -25,8 +25,14 @@ enum Command {
     /// Simulate collection episodes and write one MCAP log per episode.
     #[command(after_help = "Example:\n  pushbox simulate --config pipelines/quick.toml --out runs/quick/episodes --episodes 200 --seed 1")]
     Simulate(SimulateArgs),
-    /// Print a human summary of a pushbox file (.mcap episode log).
-    #[command(after_help = "Example:\n  pushbox inspect runs/quick/episodes/episode-000000.mcap")]
+    /// Turn MCAP episode logs into Parquet experience tables with the paper's rewards.
+    #[command(after_help = "Example:\n  pushbox extract --episodes runs/quick/episodes --out runs/quick")]
+    Extract(ExtractArgs),
+    /// Print the paper's Table I and reward summaries for an experience table.
+    #[command(after_help = "Example:\n  pushbox stats runs/quick/experiences.parquet --json")]
+    Stats(StatsArgs),
+    /// Print a human summary of a pushbox file (.mcap episode log or .parquet table).
+    #[command(after_help = "Examples:\n  pushbox inspect runs/quick/episodes/episode-000000.mcap\n  pushbox inspect runs/quick/experiences.parquet")]
     Inspect(InspectArgs),
     /// Measure the speed of a stage.
     #[command(subcommand)]
@@ -53,6 +59,37 @@ struct SimulateArgs {
     /// Replace the outputs of an earlier run in --out.
     #[arg(long)]
     force: bool,
+}
+
+#[derive(Args, Debug)]
+struct ExtractArgs {
+    /// Directory of episode logs (*.mcap) written by `simulate`.
+    #[arg(long)]
+    episodes: PathBuf,
+    /// Run directory: experiences.parquet, episodes.parquet and dataset.json are written here.
+    #[arg(long)]
+    out: PathBuf,
+    /// Reward parameters from this config instead of the logs' attached config.toml.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Replace existing outputs.
+    #[arg(long)]
+    force: bool,
+    /// Skip damaged or mismatched logs with a warning (listed in dataset.json) instead of failing.
+    #[arg(long)]
+    skip_bad: bool,
+    /// Worker threads (default: all cores). Outputs do not depend on it.
+    #[arg(long)]
+    jobs: Option<usize>,
+}
+
+#[derive(Args, Debug)]
+struct StatsArgs {
+    /// An experiences.parquet written by `extract`.
+    file: PathBuf,
+    /// Print JSON instead of the table.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args, Debug)]
@@ -134,6 +171,38 @@ fn run(cli: Cli) -> Result<()> {
                 .with_context(|| format!("simulate into {} failed", args.out.display()))?;
             print!("{}", summary.table());
             println!("logs: {}", args.out.display());
+        }
+        Command::Extract(args) => {
+            let config = args.config.as_ref().map(load_config).transpose()?;
+            let options = pushbox::extract::ExtractOptions {
+                episodes_dir: args.episodes.clone(),
+                out: args.out.clone(),
+                config,
+                force: args.force,
+                skip_bad: args.skip_bad,
+                jobs: args.jobs,
+                progress: true,
+            };
+            let summary = pushbox::extract::run(&options)
+                .with_context(|| format!("extract from {} failed", args.episodes.display()))?;
+            let t = &summary.table_i;
+            let pct = |n: u64| 100.0 * n as f64 / t.pushes.max(1) as f64;
+            println!("episodes {}, pushes {}", summary.episodes, t.pushes);
+            println!("- leading to changes      {} ({:.1}%)", t.leading_to_changes, pct(t.leading_to_changes));
+            println!("- an object onto the floor {} ({:.1}%)", t.with_object_on_floor, pct(t.with_object_on_floor));
+            println!("- an object into the box  {} ({:.1}%)", t.with_object_in_box, pct(t.with_object_in_box));
+            if !summary.skipped.is_empty() {
+                println!("skipped {} damaged logs (listed in dataset.json)", summary.skipped.len());
+            }
+            println!("dataset: {}", args.out.display());
+        }
+        Command::Stats(args) => {
+            let stats = pushbox::stats::dataset_stats(&args.file)?;
+            if args.json {
+                println!("{}", serde_json::to_string_pretty(&stats)?);
+            } else {
+                print!("{}", stats.render());
+            }
         }
         Command::Inspect(args) => {
             let text = pushbox::inspect::inspect(&args.file)?;

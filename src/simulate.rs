@@ -16,20 +16,15 @@ use crate::formats::episode_log::{block_frame, EpisodeLogWriter};
 use crate::formats::proto;
 use crate::output;
 use crate::provenance;
+use crate::rewards::RewardModel;
 use crate::seed::episode_seed;
 use crate::sim::explore::Explorer;
-use crate::sim::frame::PAPER_PIXEL_M;
 use crate::sim::shapes::{SHAPE_COUNT, SHAPE_NAMES};
 use crate::sim::world::{BlockPlace, BoxPlacement, World};
 use crate::sim::PushSource;
 
 /// Name of the run manifest written beside the logs once every episode is finished.
 pub const MANIFEST: &str = "simulate.json";
-/// A height change of at least this much marks a pixel as changed (the paper's 1 mm).
-pub const CHANGE_THRESHOLD_M: f32 = 0.001;
-/// tau_mask of the paper: changed pixels at 224 x 224 for a push to count as a change.
-pub const TAU_MASK_224: f64 = 450.0;
-
 /// What `simulate` is asked to do; the CLI builds it from flags and the config.
 #[derive(Debug, Clone)]
 pub struct SimulateOptions {
@@ -137,21 +132,6 @@ impl RunSummary {
             self.settle_cap_hits,
         )
     }
-}
-
-/// Changed pixels between two heightmaps (|dh| >= 1 mm): c_t of the paper.
-pub fn change_pixels(before: &[f32], after: &[f32]) -> u32 {
-    before
-        .iter()
-        .zip(after)
-        .filter(|(a, b)| (*a - *b).abs() >= CHANGE_THRESHOLD_M)
-        .count() as u32
-}
-
-/// tau_mask at a resolution: 450 pixels at 224, scaled by area.
-pub fn tau_mask(resolution: usize, workspace_side_m: f64) -> f64 {
-    let pixel = workspace_side_m / resolution as f64;
-    TAU_MASK_224 * (PAPER_PIXEL_M / pixel).powi(2)
 }
 
 /// Runs the whole stage.
@@ -271,7 +251,7 @@ pub fn simulate_episode(
         ),
     )?;
 
-    let tau = tau_mask(resolution, world_cfg.workspace_side_m);
+    let rewards = RewardModel::new(&config.rewards, world_cfg);
     let mut hm = Vec::with_capacity(resolution * resolution);
     world.render_hm1(&mut hm);
     let mut next = Vec::with_capacity(hm.len());
@@ -388,7 +368,7 @@ pub fn simulate_episode(
         }
         world.render_hm1(&mut next);
         summary.pushes += 1;
-        if change_pixels(&hm, &next) as f64 >= tau {
+        if rewards.change_reward(rewards.change_pixels(&hm, &next)) > 0.0 {
             summary.pushes_with_change += 1;
         }
         summary.pushes_into_box += (report.new_in_box > 0) as u32;

@@ -149,7 +149,7 @@ impl EpisodeLogWriter {
         let file = File::create(&temp_path).map_err(|e| Error::io(&temp_path, e))?;
         let mcap_err = |source| Error::Mcap {
             path: temp_path.clone(),
-            source,
+            error: source,
         };
         let mut writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
@@ -204,7 +204,7 @@ impl EpisodeLogWriter {
             .write_to_known_channel(&header, &self.buffer)
             .map_err(|source| Error::Mcap {
                 path: self.temp_path.clone(),
-                source,
+                error: source,
             })
     }
 
@@ -449,7 +449,7 @@ impl EpisodeLogWriter {
     pub fn finish(mut self, metadata: BTreeMap<String, String>, config_toml: &str, end_time_ns: u64) -> Result<PathBuf> {
         let mcap_err = |path: &Path, source| Error::Mcap {
             path: path.to_path_buf(),
-            source,
+            error: source,
         };
         self.writer
             .write_metadata(&mcap::records::Metadata {

@@ -1,6 +1,8 @@
-//! File formats shared by the stages: the MCAP episode log and our protobuf messages.
+//! File formats shared by the stages: the MCAP episode log (writer and reader) and our
+//! protobuf messages.
 
 pub mod episode_log;
+pub mod episode_read;
 
 /// Our own messages, generated at build time from `schemas/pushbox.proto`.
 pub mod proto {

@@ -1,0 +1,745 @@
+//! The `extract` stage: MCAP episode logs become the offline-RL dataset, `experiences.parquet`
+//! (one row per push, with the paper's rewards and change labels), `episodes.parquet` (one row per
+//! episode) and `dataset.json`. Files are decoded in parallel and written in episode order,
+//! streamed in bounded batches, so memory does not grow with the dataset.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use arrow::array::{
+    ArrayRef, BooleanArray, DictionaryArray, FixedSizeListArray, Float32Array, ListArray, RecordBatch, StringArray,
+    UInt16Array, UInt32Array, UInt64Array, UInt8Array,
+};
+use arrow::buffer::OffsetBuffer;
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef, UInt8Type};
+use parquet::arrow::ArrowWriter;
+use parquet::basic::{Compression, ZstdLevel};
+use parquet::file::metadata::KeyValue;
+use parquet::file::properties::WriterProperties;
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::config::{sha256_hex, Config, LoadedConfig};
+use crate::error::{Error, Result};
+use crate::formats::episode_read::EpisodeLog;
+use crate::formats::proto;
+use crate::output::{write_atomic, TEMP_SUFFIX};
+use crate::provenance;
+use crate::rewards::RewardModel;
+
+pub const EXPERIENCES: &str = "experiences.parquet";
+pub const EPISODES: &str = "episodes.parquet";
+pub const DATASET: &str = "dataset.json";
+/// Format tag of the three files.
+pub const FORMAT: &str = "pushbox.dataset/1";
+/// Push sources, in dictionary order (the proto enum's values 1, 2, 3).
+pub const SOURCES: [&str; 3] = ["random", "edge", "policy"];
+/// Uncompressed bytes of heightmap data aimed at per row group.
+const ROW_GROUP_BYTES: usize = 64 << 20;
+
+#[derive(Debug, Clone)]
+pub struct ExtractOptions {
+    pub episodes_dir: PathBuf,
+    pub out: PathBuf,
+    /// Reward parameters override; by default they come from the logs' attached config.
+    pub config: Option<LoadedConfig>,
+    pub force: bool,
+    pub skip_bad: bool,
+    pub jobs: Option<usize>,
+    pub progress: bool,
+}
+
+/// One decoded episode with its rewards, ready to append.
+struct EpisodeRows {
+    log: EpisodeLog,
+    box_u: f64,
+    box_v: f64,
+    box_side: u8,
+    box_width_m: f32,
+    box_offset_m: f32,
+    rewards: Vec<crate::rewards::TransitionRewards>,
+}
+
+/// A file that `--skip-bad` left out.
+#[derive(Debug, Clone, Serialize)]
+pub struct Skipped {
+    pub file: String,
+    pub reason: String,
+}
+
+/// Table I of the paper for a dataset.
+#[derive(Debug, Clone, Default, Serialize, serde::Deserialize, PartialEq)]
+pub struct TableI {
+    pub pushes: u64,
+    pub leading_to_changes: u64,
+    pub with_object_on_floor: u64,
+    pub with_object_in_box: u64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ExtractSummary {
+    pub episodes: u64,
+    pub pushes: u64,
+    pub table_i: TableI,
+    pub skipped: Vec<Skipped>,
+    pub input_bytes: u64,
+    pub heightmap_bytes: u64,
+}
+
+/// The columns of experiences.parquet (see schemas/README.md).
+pub fn experience_schema(resolution: usize) -> SchemaRef {
+    let pixels = (resolution * resolution) as i32;
+    let heightmap_field = |name: &str, meaning: &str| {
+        let item = Arc::new(Field::new("item", DataType::Float32, false));
+        let metadata: BTreeMap<String, String> = [
+            ("pushbox.shape".to_string(), format!("[{resolution}, {resolution}]")),
+            ("pushbox.layout".to_string(), "row-major; row 0 = y min, columns grow with x".to_string()),
+            ("pushbox.unit".to_string(), "m (world z)".to_string()),
+            ("pushbox.meaning".to_string(), meaning.to_string()),
+        ]
+        .into_iter()
+        .collect();
+        Field::new(name, DataType::FixedSizeList(item, pixels), false).with_metadata(metadata)
+    };
+    let dictionary = DataType::Dictionary(Box::new(DataType::UInt8), Box::new(DataType::Utf8));
+    Arc::new(Schema::new(vec![
+        Field::new("index", DataType::UInt64, false),
+        Field::new("episode_index", DataType::UInt32, false),
+        Field::new("step", DataType::UInt32, false),
+        Field::new("is_first", DataType::Boolean, false),
+        Field::new("is_last", DataType::Boolean, false),
+        Field::new("terminated", DataType::Boolean, false),
+        Field::new("truncated", DataType::Boolean, false),
+        Field::new("box_u", DataType::Float32, false),
+        Field::new("box_v", DataType::Float32, false),
+        Field::new("box_side", DataType::UInt8, false),
+        Field::new("box_width_m", DataType::Float32, false),
+        Field::new("action_rot", DataType::UInt8, false),
+        Field::new("action_row", DataType::UInt16, false),
+        Field::new("action_col", DataType::UInt16, false),
+        Field::new("action_source", dictionary, false),
+        heightmap_field("heightmap", "HM1 before the push"),
+        heightmap_field("next_heightmap", "HM1 after the push"),
+        Field::new("change_pixels", DataType::UInt32, false),
+        Field::new("reward_change", DataType::Float32, false),
+        Field::new("mean_dist", DataType::Float32, false),
+        Field::new("next_mean_dist", DataType::Float32, false),
+        Field::new("reward_dist", DataType::Float32, false),
+        Field::new("new_in_box", DataType::UInt8, false),
+        Field::new("new_on_floor", DataType::UInt8, false),
+        Field::new("reward_box", DataType::Float32, false),
+        Field::new("reward_push", DataType::Float32, false),
+    ]))
+}
+
+/// The columns of episodes.parquet.
+pub fn episode_schema() -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        Field::new("episode_index", DataType::UInt32, false),
+        Field::new("seed", DataType::UInt64, false),
+        Field::new("first_index", DataType::UInt64, false),
+        Field::new("length", DataType::UInt32, false),
+        Field::new("box_side", DataType::UInt8, false),
+        Field::new("box_offset_m", DataType::Float32, false),
+        Field::new("box_width_m", DataType::Float32, false),
+        Field::new("box_u", DataType::Float32, false),
+        Field::new("box_v", DataType::Float32, false),
+        Field::new(
+            "block_shapes",
+            DataType::List(Arc::new(Field::new("item", DataType::UInt8, false))),
+            false,
+        ),
+        Field::new("end_reason", DataType::Utf8, false),
+        Field::new("n_in_box", DataType::UInt8, false),
+        Field::new("n_on_floor", DataType::UInt8, false),
+        Field::new("n_left_on_table", DataType::UInt8, false),
+        Field::new("source_file", DataType::Utf8, false),
+        Field::new("source_sha256", DataType::Utf8, false),
+    ]))
+}
+
+fn parquet_error(path: &Path, e: impl std::fmt::Display) -> Error {
+    Error::Output {
+        path: path.to_path_buf(),
+        problem: format!("writing Parquet failed: {e}"),
+    }
+}
+
+fn writer_properties(row_group_rows: usize, provenance_json: Option<&str>) -> WriterProperties {
+    WriterProperties::builder()
+        .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("zstd level 3 exists")))
+        .set_max_row_group_row_count(Some(row_group_rows))
+        .set_created_by(format!("pushbox {}", provenance::VERSION))
+        .set_key_value_metadata(
+            provenance_json.map(|json| vec![KeyValue::new("pushbox".to_string(), json.to_string())]),
+        )
+        .build()
+}
+
+fn temp(path: &Path) -> PathBuf {
+    let mut name = path.as_os_str().to_owned();
+    name.push(TEMP_SUFFIX);
+    PathBuf::from(name)
+}
+
+/// Lists the `*.mcap` files of a directory in name order.
+pub fn list_logs(dir: &Path) -> Result<Vec<PathBuf>> {
+    let entries = std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))?;
+    let mut files = Vec::new();
+    for entry in entries {
+        let path = entry.map_err(|e| Error::io(dir, e))?.path();
+        if path.extension().is_some_and(|e| e == "mcap") && path.is_file() {
+            files.push(path);
+        }
+    }
+    files.sort();
+    if files.is_empty() {
+        return Err(Error::Input {
+            path: dir.to_path_buf(),
+            problem: "holds no episode logs (*.mcap)".into(),
+        });
+    }
+    Ok(files)
+}
+
+/// The parts of a configuration that must agree across the episodes of one dataset.
+fn dataset_key(config: &Config) -> String {
+    let mut world = config.world.clone();
+    world.box_inner_width_range_m = None;
+    format!("{:?}|{:?}", world, config.rewards)
+}
+
+fn decode(path: &Path, model: &RewardModel) -> Result<EpisodeRows> {
+    let log = EpisodeLog::read(path)?;
+    let box_u: f64 = log.meta("box_u")?;
+    let box_v: f64 = log.meta("box_v")?;
+    let rewards = log
+        .pushes
+        .iter()
+        .zip(&log.outcomes)
+        .enumerate()
+        .map(|(t, (_, outcome))| {
+            model.transition(
+                &log.heightmaps[t],
+                &log.heightmaps[t + 1],
+                box_u,
+                box_v,
+                outcome.new_in_box,
+                outcome.new_on_floor,
+            )
+        })
+        .collect();
+    Ok(EpisodeRows {
+        box_side: log.meta("box_side")?,
+        box_width_m: log.meta("box_inner_width_m")?,
+        box_offset_m: log.meta("box_offset_m")?,
+        box_u,
+        box_v,
+        rewards,
+        log,
+    })
+}
+
+/// Appends the rows of several episodes as one record batch.
+fn experience_batch(schema: &SchemaRef, episodes: &[EpisodeRows], first_index: u64) -> Result<RecordBatch> {
+    let rows: usize = episodes.iter().map(|e| e.rewards.len()).sum();
+    let mut index = Vec::with_capacity(rows);
+    let mut episode_index = Vec::with_capacity(rows);
+    let mut step = Vec::with_capacity(rows);
+    let (mut is_first, mut is_last, mut terminated, mut truncated) = (vec![], vec![], vec![], vec![]);
+    let (mut box_u, mut box_v, mut box_side, mut box_width) = (vec![], vec![], vec![], vec![]);
+    let (mut rot, mut row, mut col, mut source) = (vec![], vec![], vec![], vec![]);
+    let (mut hm, mut next_hm) = (Vec::new(), Vec::new());
+    let (mut change, mut r_change, mut dist, mut next_dist, mut r_dist) = (vec![], vec![], vec![], vec![], vec![]);
+    let (mut in_box, mut on_floor, mut r_box, mut r_push) = (vec![], vec![], vec![], vec![]);
+    let mut next = first_index;
+    for e in episodes {
+        let n = e.rewards.len();
+        let ep: u32 = e.log.meta("episode_index")?;
+        for (t, ((push, outcome), r)) in e.log.pushes.iter().zip(&e.log.outcomes).zip(&e.rewards).enumerate() {
+            index.push(next);
+            next += 1;
+            episode_index.push(ep);
+            step.push(t as u32);
+            is_first.push(t == 0);
+            is_last.push(t + 1 == n);
+            let done = outcome.on_table == 0;
+            terminated.push(done);
+            truncated.push(t + 1 == n && !done);
+            box_u.push(e.box_u as f32);
+            box_v.push(e.box_v as f32);
+            box_side.push(e.box_side);
+            box_width.push(e.box_width_m);
+            rot.push(push.rotation as u8);
+            row.push(push.row as u16);
+            col.push(push.col as u16);
+            source.push(match proto::PushSource::try_from(push.source) {
+                Ok(proto::PushSource::Edge) => 1u8,
+                Ok(proto::PushSource::Policy) => 2,
+                _ => 0,
+            });
+            hm.extend_from_slice(&e.log.heightmaps[t]);
+            next_hm.extend_from_slice(&e.log.heightmaps[t + 1]);
+            change.push(r.change_pixels);
+            r_change.push(r.reward_change);
+            dist.push(r.mean_dist);
+            next_dist.push(r.next_mean_dist);
+            r_dist.push(r.reward_dist);
+            in_box.push(outcome.new_in_box as u8);
+            on_floor.push(outcome.new_on_floor as u8);
+            r_box.push(r.reward_box);
+            r_push.push(r.reward_push);
+        }
+    }
+    let pixels = match schema.field_with_name("heightmap").map(|f| f.data_type().clone()) {
+        Ok(DataType::FixedSizeList(_, n)) => n,
+        _ => unreachable!("the experience schema has a fixed-size heightmap"),
+    };
+    let list = |values: Vec<f32>| -> Result<ArrayRef> {
+        let item = Arc::new(Field::new("item", DataType::Float32, false));
+        Ok(Arc::new(
+            FixedSizeListArray::try_new(item, pixels, Arc::new(Float32Array::from(values)), None)
+                .map_err(|e| Error::Invalid(format!("building a heightmap column: {e}")))?,
+        ))
+    };
+    let sources = DictionaryArray::<UInt8Type>::try_new(
+        UInt8Array::from(source),
+        Arc::new(StringArray::from(SOURCES.to_vec())),
+    )
+    .map_err(|e| Error::Invalid(format!("building action_source: {e}")))?;
+    let columns: Vec<ArrayRef> = vec![
+        Arc::new(UInt64Array::from(index)),
+        Arc::new(UInt32Array::from(episode_index)),
+        Arc::new(UInt32Array::from(step)),
+        Arc::new(BooleanArray::from(is_first)),
+        Arc::new(BooleanArray::from(is_last)),
+        Arc::new(BooleanArray::from(terminated)),
+        Arc::new(BooleanArray::from(truncated)),
+        Arc::new(Float32Array::from(box_u)),
+        Arc::new(Float32Array::from(box_v)),
+        Arc::new(UInt8Array::from(box_side)),
+        Arc::new(Float32Array::from(box_width)),
+        Arc::new(UInt8Array::from(rot)),
+        Arc::new(UInt16Array::from(row)),
+        Arc::new(UInt16Array::from(col)),
+        Arc::new(sources),
+        list(hm)?,
+        list(next_hm)?,
+        Arc::new(UInt32Array::from(change)),
+        Arc::new(Float32Array::from(r_change)),
+        Arc::new(Float32Array::from(dist)),
+        Arc::new(Float32Array::from(next_dist)),
+        Arc::new(Float32Array::from(r_dist)),
+        Arc::new(UInt8Array::from(in_box)),
+        Arc::new(UInt8Array::from(on_floor)),
+        Arc::new(Float32Array::from(r_box)),
+        Arc::new(Float32Array::from(r_push)),
+    ];
+    RecordBatch::try_new(schema.clone(), columns).map_err(|e| Error::Invalid(format!("building a record batch: {e}")))
+}
+
+/// One row of episodes.parquet.
+struct EpisodeRow {
+    episode_index: u32,
+    seed: u64,
+    first_index: u64,
+    length: u32,
+    box_side: u8,
+    box_offset_m: f32,
+    box_width_m: f32,
+    box_u: f32,
+    box_v: f32,
+    block_shapes: Vec<u8>,
+    end_reason: String,
+    n_in_box: u8,
+    n_on_floor: u8,
+    n_left_on_table: u8,
+    source_file: String,
+    source_sha256: String,
+}
+
+fn episode_batch(rows: &[EpisodeRow]) -> Result<RecordBatch> {
+    let shapes: Vec<u8> = rows.iter().flat_map(|r| r.block_shapes.iter().copied()).collect();
+    let offsets = OffsetBuffer::from_lengths(rows.iter().map(|r| r.block_shapes.len()));
+    let item = Arc::new(Field::new("item", DataType::UInt8, false));
+    let block_shapes = ListArray::try_new(item, offsets, Arc::new(UInt8Array::from(shapes)), None)
+        .map_err(|e| Error::Invalid(format!("building block_shapes: {e}")))?;
+    let columns: Vec<ArrayRef> = vec![
+        Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.episode_index))),
+        Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.seed))),
+        Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.first_index))),
+        Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.length))),
+        Arc::new(UInt8Array::from_iter_values(rows.iter().map(|r| r.box_side))),
+        Arc::new(Float32Array::from_iter_values(rows.iter().map(|r| r.box_offset_m))),
+        Arc::new(Float32Array::from_iter_values(rows.iter().map(|r| r.box_width_m))),
+        Arc::new(Float32Array::from_iter_values(rows.iter().map(|r| r.box_u))),
+        Arc::new(Float32Array::from_iter_values(rows.iter().map(|r| r.box_v))),
+        Arc::new(block_shapes),
+        Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.end_reason.as_str()))),
+        Arc::new(UInt8Array::from_iter_values(rows.iter().map(|r| r.n_in_box))),
+        Arc::new(UInt8Array::from_iter_values(rows.iter().map(|r| r.n_on_floor))),
+        Arc::new(UInt8Array::from_iter_values(rows.iter().map(|r| r.n_left_on_table))),
+        Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.source_file.as_str()))),
+        Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.source_sha256.as_str()))),
+    ];
+    RecordBatch::try_new(episode_schema(), columns).map_err(|e| Error::Invalid(format!("building episodes: {e}")))
+}
+
+/// Removes temporary outputs if the stage fails before renaming them.
+struct TempFiles(Vec<PathBuf>);
+
+impl Drop for TempFiles {
+    fn drop(&mut self) {
+        for path in &self.0 {
+            let _ = std::fs::remove_file(path);
+        }
+    }
+}
+
+/// Runs the whole stage.
+pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
+    let files = list_logs(&options.episodes_dir)?;
+    let outputs = [EXPERIENCES, EPISODES, DATASET].map(|name| options.out.join(name));
+    std::fs::create_dir_all(&options.out).map_err(|e| Error::io(&options.out, e))?;
+    for path in &outputs {
+        let stale = temp(path);
+        if stale.exists() {
+            std::fs::remove_file(&stale).map_err(|e| Error::io(&stale, e))?;
+        }
+        if path.exists() && !options.force {
+            return Err(Error::Output {
+                path: path.clone(),
+                problem: "exists; pass --force to replace it".into(),
+            });
+        }
+    }
+
+    // The reference configuration: --config, or the first readable log's attached config.
+    let mut skipped = Vec::new();
+    let (config, config_origin) = match &options.config {
+        Some(loaded) => (loaded.config.clone(), loaded.path.display().to_string()),
+        None => {
+            let mut found = None;
+            for path in &files {
+                match EpisodeLog::read(path).and_then(|log| attached_config(&log)) {
+                    Ok(config) => {
+                        found = Some((config, format!("{} (attached config.toml)", path.file_name().map(|n| n.to_string_lossy()).unwrap_or_default())));
+                        break;
+                    }
+                    Err(e) if options.skip_bad => {
+                        tracing::warn!("skipping {}: {e}", path.display());
+                    }
+                    Err(e) => return Err(e),
+                }
+            }
+            found.ok_or_else(|| Error::Input {
+                path: options.episodes_dir.clone(),
+                problem: "holds no readable episode log".into(),
+            })?
+        }
+    };
+    let model = RewardModel::new(&config.rewards, &config.world);
+    let resolution = config.world.heightmap_resolution as usize;
+    let key = dataset_key(&config);
+    let schema = experience_schema(resolution);
+    let row_bytes = resolution * resolution * 8;
+    let row_group_rows = (ROW_GROUP_BYTES / row_bytes).clamp(64, 1 << 16);
+
+    let inputs: Vec<(String, PathBuf)> = files
+        .iter()
+        .map(|p| (p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(), p.clone()))
+        .collect();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(options.jobs.unwrap_or(0))
+        .build()
+        .map_err(|e| Error::Invalid(format!("cannot start worker threads: {e}")))?;
+    let batch_files = 2 * pool.current_num_threads().max(1);
+    let progress = if options.progress {
+        indicatif::ProgressBar::new(files.len() as u64)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    progress.set_style(
+        indicatif::ProgressStyle::with_template("{spinner} extract [{bar:30}] {pos}/{len} logs {msg} ({eta})")
+            .expect("a valid progress template")
+            .progress_chars("=> "),
+    );
+
+    let mut guard = TempFiles(outputs.iter().map(|p| temp(p)).collect());
+    let experiences_tmp = temp(&outputs[0]);
+    let file = File::create(&experiences_tmp).map_err(|e| Error::io(&experiences_tmp, e))?;
+    // Provenance needs every input's hash, known only at the end; Parquet writes key-value
+    // metadata with the footer, so it is appended just before closing.
+    let mut writer = ArrowWriter::try_new(file, schema.clone(), Some(writer_properties(row_group_rows, None)))
+        .map_err(|e| parquet_error(&experiences_tmp, e))?;
+    let mut episode_rows: Vec<EpisodeRow> = Vec::new();
+    let mut used_inputs: Vec<(String, String)> = Vec::new();
+    let mut table_i = TableI::default();
+    let (mut next_index, mut input_bytes, mut last_episode) = (0u64, 0u64, None::<(u32, String)>);
+
+    for chunk in inputs.chunks(batch_files) {
+        let decoded: Vec<Result<EpisodeRows>> =
+            pool.install(|| chunk.par_iter().map(|(_, path)| decode(path, &model)).collect());
+        let mut good = Vec::with_capacity(decoded.len());
+        for ((name, path), result) in chunk.iter().zip(decoded) {
+            progress.inc(1);
+            let checked = result.and_then(|rows| {
+                if rows.log.resolution != resolution {
+                    return Err(Error::Input {
+                        path: path.clone(),
+                        problem: format!(
+                            "has {0} x {0} heightmaps but the dataset is {resolution} x {resolution} (logs of two resolutions are mixed)",
+                            rows.log.resolution
+                        ),
+                    });
+                }
+                let attached = attached_config(&rows.log)?;
+                if options.config.is_none() && dataset_key(&attached) != key {
+                    return Err(Error::Input {
+                        path: path.clone(),
+                        problem: format!("was simulated with another world or reward configuration than {config_origin}"),
+                    });
+                }
+                Ok(rows)
+            });
+            match checked {
+                Ok(rows) => good.push((name.clone(), rows)),
+                Err(e) if options.skip_bad => {
+                    tracing::warn!("skipping {}: {e}", path.display());
+                    skipped.push(Skipped {
+                        file: name.clone(),
+                        reason: e.to_string(),
+                    });
+                }
+                Err(e) => return Err(e),
+            }
+        }
+        for (name, rows) in &good {
+            let ep: u32 = rows.log.meta("episode_index")?;
+            if let Some((last, last_name)) = &last_episode {
+                if ep <= *last {
+                    return Err(Error::Input {
+                        path: rows.log.path.clone(),
+                        problem: format!("has episode index {ep}, not after {last} of {last_name}: duplicate or out-of-order episodes"),
+                    });
+                }
+            }
+            last_episode = Some((ep, name.clone()));
+            let n = rows.rewards.len() as u64;
+            table_i.pushes += n;
+            table_i.leading_to_changes += rows.rewards.iter().filter(|r| r.reward_change > 0.0).count() as u64;
+            table_i.with_object_on_floor += rows.log.outcomes.iter().filter(|o| o.new_on_floor > 0).count() as u64;
+            table_i.with_object_in_box += rows.log.outcomes.iter().filter(|o| o.new_in_box > 0).count() as u64;
+            input_bytes += rows.log.bytes;
+            episode_rows.push(EpisodeRow {
+                episode_index: ep,
+                seed: rows.log.meta("seed")?,
+                first_index: table_i.pushes - n,
+                length: n as u32,
+                box_side: rows.box_side,
+                box_offset_m: rows.box_offset_m,
+                box_width_m: rows.box_width_m,
+                box_u: rows.box_u as f32,
+                box_v: rows.box_v as f32,
+                block_shapes: rows
+                    .log
+                    .meta::<String>("block_shapes")?
+                    .split(',')
+                    .filter(|s| !s.is_empty())
+                    .map(|s| s.parse::<u8>().unwrap_or(u8::MAX))
+                    .collect(),
+                end_reason: rows.log.meta("end_reason")?,
+                n_in_box: rows.log.meta("n_in_box")?,
+                n_on_floor: rows.log.meta("n_on_floor")?,
+                n_left_on_table: rows.log.meta("n_left_on_table")?,
+                source_file: name.clone(),
+                source_sha256: rows.log.sha256.clone(),
+            });
+            used_inputs.push((name.clone(), rows.log.sha256.clone()));
+        }
+        let episodes: Vec<EpisodeRows> = good.into_iter().map(|(_, rows)| rows).collect();
+        if episodes.iter().all(|e| e.rewards.is_empty()) {
+            continue;
+        }
+        let batch = experience_batch(&schema, &episodes, next_index)?;
+        next_index += batch.num_rows() as u64;
+        writer.write(&batch).map_err(|e| parquet_error(&experiences_tmp, e))?;
+        progress.set_message(format!("{next_index} pushes"));
+    }
+    progress.finish_and_clear();
+    if used_inputs.is_empty() {
+        return Err(Error::Input {
+            path: options.episodes_dir.clone(),
+            problem: "no episode log could be used".into(),
+        });
+    }
+
+    let config_sha = sha256_hex(config.to_toml().as_bytes());
+    let provenance = Provenance {
+        format: FORMAT,
+        pushbox_version: provenance::VERSION,
+        git_revision: provenance::git_revision(),
+        config_source: config_origin.clone(),
+        config_sha256: config_sha.clone(),
+        rewards: RewardsRecord::new(&model),
+        inputs: used_inputs
+            .iter()
+            .map(|(file, sha256)| InputRecord {
+                file: file.clone(),
+                sha256: sha256.clone(),
+            })
+            .collect(),
+        skipped: skipped.clone(),
+    };
+    let provenance_json = serde_json::to_string(&provenance).expect("provenance serializes");
+    writer.append_key_value_metadata(KeyValue::new("pushbox".to_string(), provenance_json.clone()));
+    writer.close().map_err(|e| parquet_error(&experiences_tmp, e))?;
+
+    let episodes_tmp = temp(&outputs[1]);
+    {
+        let file = File::create(&episodes_tmp).map_err(|e| Error::io(&episodes_tmp, e))?;
+        let mut writer = ArrowWriter::try_new(file, episode_schema(), Some(writer_properties(1 << 16, Some(&provenance_json))))
+            .map_err(|e| parquet_error(&episodes_tmp, e))?;
+        writer
+            .write(&episode_batch(&episode_rows)?)
+            .map_err(|e| parquet_error(&episodes_tmp, e))?;
+        writer.close().map_err(|e| parquet_error(&episodes_tmp, e))?;
+    }
+
+    let heightmap_bytes = table_i.pushes * row_bytes as u64;
+    let info = DatasetInfo {
+        format: FORMAT,
+        pushbox_version: provenance::VERSION,
+        git_revision: provenance::git_revision(),
+        resolution,
+        pixel_size_m: model.frame().pixel_m(),
+        workspace_side_m: config.world.workspace_side_m,
+        table_side_m: config.world.table_side_m,
+        table_height_m: config.world.table_height_m,
+        hm2_box_height_m: config.world.hm2_box_height_m,
+        rewards: RewardsRecord::new(&model),
+        total_episodes: episode_rows.len() as u64,
+        total_pushes: table_i.pushes,
+        table_i: table_i.clone(),
+        files: DatasetFiles {
+            experiences: EXPERIENCES,
+            episodes: EPISODES,
+        },
+        columns: schema
+            .fields()
+            .iter()
+            .map(|f| ColumnRecord {
+                name: f.name().clone(),
+                r#type: format!("{}", f.data_type()),
+                shape: matches!(f.data_type(), DataType::FixedSizeList(..)).then(|| vec![resolution, resolution]),
+            })
+            .collect(),
+        provenance,
+    };
+    let dataset_tmp = temp(&outputs[2]);
+    std::fs::write(&dataset_tmp, serde_json::to_vec_pretty(&info).expect("dataset info serializes"))
+        .map_err(|e| Error::io(&dataset_tmp, e))?;
+    for path in &outputs {
+        std::fs::rename(temp(path), path).map_err(|e| Error::io(path, e))?;
+    }
+    guard.0.clear();
+    Ok(ExtractSummary {
+        episodes: episode_rows.len() as u64,
+        pushes: table_i.pushes,
+        table_i,
+        skipped,
+        input_bytes,
+        heightmap_bytes,
+    })
+}
+
+fn attached_config(log: &EpisodeLog) -> Result<Config> {
+    let config: Config = toml::from_str(&log.config_toml).map_err(|e| Error::Input {
+        path: log.path.clone(),
+        problem: format!("its attached config.toml does not parse: {}", e.message()),
+    })?;
+    Ok(config)
+}
+
+#[derive(Debug, Clone, Serialize)]
+struct InputRecord {
+    file: String,
+    sha256: String,
+}
+
+#[derive(Debug, Clone, Serialize)]
+struct RewardsRecord {
+    change_threshold_m: f64,
+    tau_mask_px_224: f64,
+    tau_mask_px: f64,
+    object_threshold_m: f64,
+    distance_unit_m: f64,
+    box_reward: f64,
+}
+
+impl RewardsRecord {
+    fn new(model: &RewardModel) -> Self {
+        let c = &model.config;
+        Self {
+            change_threshold_m: c.change_threshold_m,
+            tau_mask_px_224: c.tau_mask_px_224,
+            tau_mask_px: model.tau_mask,
+            object_threshold_m: c.object_threshold_m,
+            distance_unit_m: c.distance_unit_m,
+            box_reward: c.box_reward,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+struct Provenance {
+    format: &'static str,
+    pushbox_version: &'static str,
+    git_revision: &'static str,
+    config_source: String,
+    config_sha256: String,
+    rewards: RewardsRecord,
+    inputs: Vec<InputRecord>,
+    skipped: Vec<Skipped>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+struct ColumnRecord {
+    name: String,
+    r#type: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    shape: Option<Vec<usize>>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+struct DatasetFiles {
+    experiences: &'static str,
+    episodes: &'static str,
+}
+
+#[derive(Debug, Clone, Serialize)]
+struct DatasetInfo {
+    format: &'static str,
+    pushbox_version: &'static str,
+    git_revision: &'static str,
+    resolution: usize,
+    pixel_size_m: f64,
+    workspace_side_m: f64,
+    table_side_m: f64,
+    table_height_m: f64,
+    hm2_box_height_m: f64,
+    rewards: RewardsRecord,
+    total_episodes: u64,
+    total_pushes: u64,
+    table_i: TableI,
+    files: DatasetFiles,
+    columns: Vec<ColumnRecord>,
+    provenance: Provenance,
+}
+
+/// Writes a small JSON file atomically (re-exported for the CLI's `--json` outputs).
+pub fn write_json(path: &Path, value: &impl Serialize) -> Result<()> {
+    write_atomic(path, &serde_json::to_vec_pretty(value).expect("serializes"))
+}

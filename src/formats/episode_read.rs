@@ -1,0 +1,169 @@
+//! Reads an MCAP episode log back into memory: the heightmaps, pushes, outcomes, the `episode`
+//! metadata and the attached config. Damage (truncation, bad CRCs, missing topics, inconsistent
+//! counts) is an error that names the file and what is wrong.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use foxglove::messages as fg;
+use prost::Message;
+
+use crate::error::{Error, Result};
+use crate::formats::episode_log::{
+    CONFIG_ATTACHMENT, EPISODE_METADATA, TOPIC_HEIGHTMAP, TOPIC_OUTCOME, TOPIC_PUSH,
+};
+use crate::formats::proto;
+
+/// One episode as logged.
+#[derive(Debug, Clone)]
+pub struct EpisodeLog {
+    pub path: PathBuf,
+    pub sha256: String,
+    pub bytes: u64,
+    pub resolution: usize,
+    /// HM1 before every push and after the last, row-major metres.
+    pub heightmaps: Vec<Vec<f32>>,
+    pub pushes: Vec<proto::Push>,
+    pub outcomes: Vec<proto::PushOutcome>,
+    pub metadata: BTreeMap<String, String>,
+    pub config_toml: String,
+}
+
+impl EpisodeLog {
+    fn input_error(path: &Path, problem: impl Into<String>) -> Error {
+        Error::Input {
+            path: path.to_path_buf(),
+            problem: problem.into(),
+        }
+    }
+
+    /// A metadata value, parsed.
+    pub fn meta<T: std::str::FromStr>(&self, key: &str) -> Result<T> {
+        let raw = self
+            .metadata
+            .get(key)
+            .ok_or_else(|| Self::input_error(&self.path, format!("metadata `episode` lacks `{key}`")))?;
+        raw.parse().map_err(|_| {
+            Self::input_error(&self.path, format!("metadata `episode`.{key} = {raw:?} is not a valid value"))
+        })
+    }
+
+    /// Reads and validates one log.
+    pub fn read(path: &Path) -> Result<Self> {
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        let mcap_err = |source| Error::Mcap {
+            path: path.to_path_buf(),
+            error: source,
+        };
+        let summary = mcap::Summary::read(&bytes)
+            .map_err(|e| Self::input_error(path, format!("is truncated or damaged (no readable summary: {e})")))?
+            .ok_or_else(|| Self::input_error(path, "has no summary section: it was never finished"))?;
+        let mut metadata = None;
+        for index in &summary.metadata_indexes {
+            let record = mcap::read::metadata(&bytes, index).map_err(mcap_err)?;
+            if record.name == EPISODE_METADATA {
+                metadata = Some(record.metadata);
+            }
+        }
+        let metadata =
+            metadata.ok_or_else(|| Self::input_error(path, "has no `episode` metadata record (not a pushbox episode log?)"))?;
+        let mut config_toml = None;
+        for index in &summary.attachment_indexes {
+            let attachment = mcap::read::attachment(&bytes, index).map_err(mcap_err)?;
+            if attachment.name == CONFIG_ATTACHMENT {
+                config_toml = Some(String::from_utf8_lossy(&attachment.data).into_owned());
+            }
+        }
+        let config_toml = config_toml.ok_or_else(|| Self::input_error(path, "has no config.toml attachment"))?;
+        for topic in [TOPIC_HEIGHTMAP, TOPIC_PUSH, TOPIC_OUTCOME] {
+            if !summary.channels.values().any(|c| c.topic == topic) {
+                return Err(Self::input_error(path, format!("has no `{topic}` channel")));
+            }
+        }
+
+        let mut heightmaps = Vec::new();
+        let mut pushes = Vec::new();
+        let mut outcomes = Vec::new();
+        let mut resolution = None;
+        let stream = mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::ValidateChunkCrcs.into())
+            .map_err(mcap_err)?;
+        for message in stream {
+            let message = message.map_err(|e| Self::input_error(path, format!("is damaged: {e}")))?;
+            let decode_error = |e: prost::DecodeError| {
+                Self::input_error(path, format!("{}: message {} does not decode: {e}", message.channel.topic, message.sequence))
+            };
+            match message.channel.topic.as_str() {
+                TOPIC_HEIGHTMAP => {
+                    let image = fg::RawImage::decode(message.data.as_ref()).map_err(decode_error)?;
+                    if image.encoding != "32FC1" || image.width != image.height || image.step != image.width * 4 {
+                        return Err(Self::input_error(
+                            path,
+                            format!(
+                                "{TOPIC_HEIGHTMAP}: expected square 32FC1 images with step = 4 x width, found {} {}x{} step {}",
+                                image.encoding, image.width, image.height, image.step
+                            ),
+                        ));
+                    }
+                    let n = image.width as usize;
+                    if *resolution.get_or_insert(n) != n || image.data.len() != n * n * 4 {
+                        return Err(Self::input_error(path, format!("{TOPIC_HEIGHTMAP}: images change size or are short")));
+                    }
+                    heightmaps.push(
+                        image
+                            .data
+                            .chunks_exact(4)
+                            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                            .collect(),
+                    );
+                }
+                TOPIC_PUSH => pushes.push(proto::Push::decode(message.data.as_ref()).map_err(decode_error)?),
+                TOPIC_OUTCOME => outcomes.push(proto::PushOutcome::decode(message.data.as_ref()).map_err(decode_error)?),
+                _ => {}
+            }
+        }
+        let log = Self {
+            path: path.to_path_buf(),
+            sha256: crate::config::sha256_hex(&bytes),
+            bytes: bytes.len() as u64,
+            resolution: resolution.unwrap_or(0),
+            heightmaps,
+            pushes,
+            outcomes,
+            metadata,
+            config_toml,
+        };
+        log.check_consistency()?;
+        Ok(log)
+    }
+
+    fn check_consistency(&self) -> Result<()> {
+        let n: usize = self.meta("pushes")?;
+        let res: usize = self.meta("heightmap_resolution")?;
+        if self.pushes.len() != n || self.outcomes.len() != n || self.heightmaps.len() != n + 1 {
+            return Err(Self::input_error(
+                &self.path,
+                format!(
+                    "the metadata records {n} pushes but the log holds {} {TOPIC_PUSH}, {} {TOPIC_OUTCOME} and {} {TOPIC_HEIGHTMAP} messages (expected pushes + 1)",
+                    self.pushes.len(),
+                    self.outcomes.len(),
+                    self.heightmaps.len()
+                ),
+            ));
+        }
+        if self.resolution != res {
+            return Err(Self::input_error(
+                &self.path,
+                format!("heightmaps are {} px but the metadata says {res}", self.resolution),
+            ));
+        }
+        for (i, (push, outcome)) in self.pushes.iter().zip(&self.outcomes).enumerate() {
+            if push.step as usize != i || outcome.step as usize != i {
+                return Err(Self::input_error(&self.path, format!("push {i} is out of order")));
+            }
+            if push.rotation >= crate::sim::ROTATIONS || push.row as usize >= res || push.col as usize >= res {
+                return Err(Self::input_error(&self.path, format!("push {i} has an action outside the action space")));
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,191 @@
+//! `pushbox stats`: the paper's Table I for an experience table, plus reward summaries. Reads
+//! only the scalar columns it needs, so it is cheap on any dataset size.
+
+use std::fmt::Write as _;
+use std::fs::File;
+use std::path::Path;
+
+use arrow::array::{Array, AsArray};
+use arrow::datatypes::{Float32Type, UInt32Type, UInt8Type};
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::ProjectionMask;
+use serde::Serialize;
+
+use crate::error::{Error, Result};
+use crate::extract::TableI;
+
+/// Summary of one reward column.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct RewardSummary {
+    pub mean: f64,
+    pub min: f64,
+    pub max: f64,
+    pub nonzero: u64,
+    pub nan: u64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct DatasetStats {
+    pub file: String,
+    pub episodes: u64,
+    pub table_i: TableI,
+    pub percent: TableIPercent,
+    pub rewards: std::collections::BTreeMap<String, RewardSummary>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct TableIPercent {
+    pub leading_to_changes: f64,
+    pub with_object_on_floor: f64,
+    pub with_object_in_box: f64,
+}
+
+const REWARD_COLUMNS: [&str; 6] = [
+    "reward_change",
+    "reward_dist",
+    "reward_box",
+    "reward_push",
+    "mean_dist",
+    "next_mean_dist",
+];
+
+#[derive(Default)]
+struct Accumulator {
+    sum: f64,
+    count: u64,
+    min: f64,
+    max: f64,
+    nonzero: u64,
+    nan: u64,
+}
+
+impl Accumulator {
+    fn add(&mut self, v: f32) {
+        if v.is_nan() {
+            self.nan += 1;
+            return;
+        }
+        let v = v as f64;
+        if self.count == 0 {
+            self.min = v;
+            self.max = v;
+        }
+        self.min = self.min.min(v);
+        self.max = self.max.max(v);
+        self.sum += v;
+        self.count += 1;
+        self.nonzero += (v != 0.0) as u64;
+    }
+
+    fn summary(&self) -> RewardSummary {
+        RewardSummary {
+            mean: if self.count == 0 { f64::NAN } else { self.sum / self.count as f64 },
+            min: self.min,
+            max: self.max,
+            nonzero: self.nonzero,
+            nan: self.nan,
+        }
+    }
+}
+
+/// Computes the statistics of an experiences.parquet file.
+pub fn dataset_stats(path: &Path) -> Result<DatasetStats> {
+    let input = |problem: String| Error::Input {
+        path: path.to_path_buf(),
+        problem,
+    };
+    let file = File::open(path).map_err(|e| Error::io(path, e))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(|e| input(format!("is not a readable Parquet file: {e}")))?;
+    let mut wanted: Vec<&str> = vec!["episode_index", "new_in_box", "new_on_floor"];
+    wanted.extend(REWARD_COLUMNS);
+    let arrow_schema = builder.schema().clone();
+    for name in &wanted {
+        if arrow_schema.field_with_name(name).is_err() {
+            return Err(input(format!("lacks the column `{name}` (not a pushbox experience table?)")));
+        }
+    }
+    let mask = ProjectionMask::columns(builder.parquet_schema(), wanted.iter().copied());
+    let reader = builder
+        .with_projection(mask)
+        .build()
+        .map_err(|e| input(format!("cannot be read: {e}")))?;
+    let mut table = TableI::default();
+    let mut accumulators: Vec<Accumulator> = REWARD_COLUMNS.iter().map(|_| Accumulator::default()).collect();
+    let mut episodes = std::collections::BTreeSet::new();
+    for batch in reader {
+        let batch = batch.map_err(|e| input(format!("cannot be read: {e}")))?;
+        let column = |name: &str| batch.column_by_name(name).expect("projected columns are present");
+        let type_error = |name: &str| input(format!("column `{name}` has an unexpected type"));
+        let change = column("reward_change")
+            .as_primitive_opt::<Float32Type>()
+            .ok_or_else(|| type_error("reward_change"))?;
+        let in_box = column("new_in_box").as_primitive_opt::<UInt8Type>().ok_or_else(|| type_error("new_in_box"))?;
+        let on_floor = column("new_on_floor")
+            .as_primitive_opt::<UInt8Type>()
+            .ok_or_else(|| type_error("new_on_floor"))?;
+        let episode = column("episode_index")
+            .as_primitive_opt::<UInt32Type>()
+            .ok_or_else(|| type_error("episode_index"))?;
+        table.pushes += batch.num_rows() as u64;
+        table.leading_to_changes += change.values().iter().filter(|&&v| v > 0.0).count() as u64;
+        table.with_object_in_box += in_box.values().iter().filter(|&&v| v > 0).count() as u64;
+        table.with_object_on_floor += on_floor.values().iter().filter(|&&v| v > 0).count() as u64;
+        episodes.extend(episode.values().iter().copied());
+        for (acc, name) in accumulators.iter_mut().zip(REWARD_COLUMNS) {
+            let values = column(name).as_primitive_opt::<Float32Type>().ok_or_else(|| type_error(name))?;
+            if values.null_count() > 0 {
+                return Err(input(format!("column `{name}` has nulls")));
+            }
+            values.values().iter().for_each(|&v| acc.add(v));
+        }
+    }
+    let percent = |n: u64| if table.pushes == 0 { 0.0 } else { 100.0 * n as f64 / table.pushes as f64 };
+    Ok(DatasetStats {
+        file: path.display().to_string(),
+        episodes: episodes.len() as u64,
+        percent: TableIPercent {
+            leading_to_changes: percent(table.leading_to_changes),
+            with_object_on_floor: percent(table.with_object_on_floor),
+            with_object_in_box: percent(table.with_object_in_box),
+        },
+        table_i: table,
+        rewards: REWARD_COLUMNS
+            .iter()
+            .zip(&accumulators)
+            .map(|(name, acc)| (name.to_string(), acc.summary()))
+            .collect(),
+    })
+}
+
+impl DatasetStats {
+    /// The human table: Table I as the paper prints it, then the reward columns.
+    pub fn render(&self) -> String {
+        let t = &self.table_i;
+        let p = &self.percent;
+        let mut out = String::new();
+        let _ = writeln!(out, "{} ({} episodes)\n", self.file, self.episodes);
+        let _ = writeln!(out, "TABLE I  DATASET");
+        let _ = writeln!(out, "Total number of pushes                          {}", t.pushes);
+        let _ = writeln!(out, "- leading to changes                            {} ({:.1}%)", t.leading_to_changes, p.leading_to_changes);
+        let _ = writeln!(
+            out,
+            "- where at least one object fell to the ground  {} ({:.1}%)",
+            t.with_object_on_floor, p.with_object_on_floor
+        );
+        let _ = writeln!(
+            out,
+            "- where at least one object fell into the box   {} ({:.1}%)",
+            t.with_object_in_box, p.with_object_in_box
+        );
+        let _ = writeln!(out, "\n{:<16} {:>10} {:>10} {:>10} {:>9} {:>6}", "column", "mean", "min", "max", "nonzero", "NaN");
+        for (name, r) in &self.rewards {
+            let _ = writeln!(
+                out,
+                "{name:<16} {:>10.4} {:>10.4} {:>10.4} {:>9} {:>6}",
+                r.mean, r.min, r.max, r.nonzero, r.nan
+            );
+        }
+        out
+    }
+}

@@ -1,0 +1,201 @@
+//! `pushbox extract` and `pushbox stats` end to end on the tiny profile, checked by pyarrow and
+//! DuckDB, plus the bad-input cases.
+
+mod common;
+
+use common::*;
+use std::path::{Path, PathBuf};
+
+const OUTPUTS: [&str; 3] = ["experiences.parquet", "episodes.parquet", "dataset.json"];
+
+fn simulate(out: &Path, config: &Path, episodes: u32, seed: u32) {
+    run_ok(
+        pushbox()
+            .args(["simulate", "--config"])
+            .arg(config)
+            .arg("--out")
+            .arg(out)
+            .args(["--episodes", &episodes.to_string(), "--seed", &seed.to_string()]),
+    );
+}
+
+fn extract(episodes: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    pushbox()
+        .args(["extract", "--episodes"])
+        .arg(episodes)
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
+/// Asserts a failed extract: non-zero exit, the message names `names`, and no output (final or
+/// temporary) was left in `out`.
+fn assert_refused(output: &std::process::Output, out: &Path, names: &str) {
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success(), "extract succeeded:\n{stderr}");
+    assert!(stderr.contains(names), "the error does not name {names}:\n{stderr}");
+    if out.exists() {
+        for entry in std::fs::read_dir(out).unwrap() {
+            let name = entry.unwrap().file_name().to_string_lossy().into_owned();
+            assert!(
+                !OUTPUTS.iter().any(|o| name.starts_with(o)),
+                "a failed extract left {name}"
+            );
+        }
+    }
+}
+
+fn tiny_episodes(dir: &Path, n: u32) -> PathBuf {
+    let episodes = dir.join("episodes");
+    simulate(&episodes, &tiny_config(), n, 3);
+    episodes
+}
+
+#[test]
+fn extracted_tables_are_read_by_pyarrow_and_duckdb_and_match_the_logs() {
+    let dir = tempfile::tempdir().unwrap();
+    let episodes = tiny_episodes(dir.path(), 4);
+    let output = extract(&episodes, dir.path(), &[]);
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let checked = run_ok(
+        std::process::Command::new(python())
+            .arg(repo_root().join("tests/checkers/check_dataset.py"))
+            .arg(dir.path())
+            .arg(&episodes),
+    );
+    let report: serde_json::Value = serde_json::from_slice(&checked.stdout).unwrap();
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(episodes.join("simulate.json")).unwrap()).unwrap();
+    assert_eq!(report["rows"], manifest["pushes"], "one row per logged push");
+    assert_eq!(report["episodes"], 4);
+
+    // stats agrees with dataset.json and with the simulator's own counts.
+    let stats = run_ok(pushbox().arg("stats").arg(dir.path().join("experiences.parquet")).arg("--json"));
+    let stats: serde_json::Value = serde_json::from_slice(&stats.stdout).unwrap();
+    let info: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.path().join("dataset.json")).unwrap()).unwrap();
+    assert_eq!(stats["table_i"], info["table_i"]);
+    assert_eq!(stats["table_i"]["pushes"], manifest["pushes"]);
+    assert_eq!(stats["table_i"]["leading_to_changes"], manifest["pushes_with_change"]);
+    assert_eq!(stats["table_i"]["with_object_on_floor"], manifest["pushes_onto_floor"]);
+    assert_eq!(stats["table_i"]["with_object_in_box"], manifest["pushes_into_box"]);
+    let text = run_ok(pushbox().arg("stats").arg(dir.path().join("experiences.parquet")));
+    assert!(String::from_utf8_lossy(&text.stdout).contains("leading to changes"));
+    let inspected = run_ok(pushbox().arg("inspect").arg(dir.path().join("experiences.parquet")));
+    let inspected = String::from_utf8_lossy(&inspected.stdout);
+    assert!(inspected.contains("next_heightmap") && inspected.contains("tau_mask_px"), "{inspected}");
+}
+
+#[test]
+fn the_same_inputs_give_byte_identical_outputs() {
+    let dir = tempfile::tempdir().unwrap();
+    let episodes = tiny_episodes(dir.path(), 3);
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    assert!(extract(&episodes, &a, &["--jobs", "1"]).status.success());
+    assert!(extract(&episodes, &b, &["--jobs", "2"]).status.success());
+    assert!(dir_contents(&a) == dir_contents(&b), "two extractions of the same logs differ");
+    // Existing outputs are refused without --force, replaced with it.
+    let again = extract(&episodes, &a, &[]);
+    assert_refused_keeping(&again, "--force");
+    assert!(extract(&episodes, &a, &["--force"]).status.success());
+    assert!(dir_contents(&a) == dir_contents(&b));
+}
+
+fn assert_refused_keeping(output: &std::process::Output, names: &str) {
+    assert!(!output.status.success());
+    assert!(String::from_utf8_lossy(&output.stderr).contains(names));
+}
+
+#[test]
+fn damaged_or_mismatched_logs_are_refused_with_the_file_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let episodes = tiny_episodes(dir.path(), 3);
+    let pristine = std::fs::read(episodes.join("episode-000001.mcap")).unwrap();
+    let case = |name: &str, bytes: &[u8]| {
+        let case_dir = dir.path().join(name);
+        std::fs::create_dir_all(&case_dir).unwrap();
+        for f in ["episode-000000.mcap", "episode-000002.mcap"] {
+            std::fs::copy(episodes.join(f), case_dir.join(f)).unwrap();
+        }
+        std::fs::write(case_dir.join("episode-000001.mcap"), bytes).unwrap();
+        case_dir
+    };
+
+    // Truncated.
+    let truncated = case("truncated", &pristine[..pristine.len() * 2 / 3]);
+    let out = dir.path().join("out-truncated");
+    assert_refused(&extract(&truncated, &out, &[]), &out, "episode-000001.mcap");
+
+    // A corrupted chunk: flip bytes inside the compressed data.
+    let mut corrupt = pristine.clone();
+    let middle = corrupt.len() / 2;
+    for b in &mut corrupt[middle..middle + 64] {
+        *b ^= 0x5a;
+    }
+    let corrupted = case("corrupted", &corrupt);
+    let out = dir.path().join("out-corrupted");
+    assert_refused(&extract(&corrupted, &out, &[]), &out, "episode-000001.mcap");
+
+    // --skip-bad goes on without it and lists it.
+    let out = dir.path().join("out-skip");
+    let output = extract(&corrupted, &out, &["--skip-bad"]);
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let info: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("dataset.json")).unwrap()).unwrap();
+    assert_eq!(info["total_episodes"], 2);
+    assert_eq!(info["provenance"]["skipped"][0]["file"], "episode-000001.mcap");
+
+    // A log that lacks a required topic.
+    let no_push = case("no-push", &log_without_push_topic());
+    let out = dir.path().join("out-no-push");
+    assert_refused(&extract(&no_push, &out, &[]), &out, "/push");
+
+    // Logs of two resolutions mixed.
+    let config48 = dir.path().join("tiny48.toml");
+    let text = std::fs::read_to_string(tiny_config()).unwrap();
+    std::fs::write(&config48, text.replacen("heightmap_resolution = 32", "heightmap_resolution = 48", 1)).unwrap();
+    let other = dir.path().join("episodes48");
+    simulate(&other, &config48, 2, 3);
+    let mixed = case("mixed", &std::fs::read(other.join("episode-000001.mcap")).unwrap());
+    let out = dir.path().join("out-mixed");
+    assert_refused(&extract(&mixed, &out, &[]), &out, "two resolutions");
+
+    // An empty directory.
+    let empty = dir.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let out = dir.path().join("out-empty");
+    assert_refused(&extract(&empty, &out, &[]), &out, "no episode logs");
+}
+
+/// A finished MCAP file with the episode metadata but no `/push` channel.
+fn log_without_push_topic() -> Vec<u8> {
+    let mut cursor = std::io::Cursor::new(Vec::new());
+    {
+        let mut writer = mcap::Writer::new(&mut cursor).unwrap();
+        let schema = writer.add_schema("foxglove.RawImage", "protobuf", b"").unwrap();
+        writer
+            .add_channel(schema, "/heightmap", "protobuf", &Default::default())
+            .unwrap();
+        let metadata = [("pushes", "0"), ("heightmap_resolution", "32"), ("episode_index", "1")]
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v.to_string()))
+            .collect();
+        writer
+            .write_metadata(&mcap::records::Metadata {
+                name: "episode".into(),
+                metadata,
+            })
+            .unwrap();
+        writer
+            .attach(&mcap::Attachment {
+                log_time: 0,
+                create_time: 0,
+                name: "config.toml".into(),
+                media_type: "application/toml".into(),
+                data: std::borrow::Cow::Borrowed(b""),
+            })
+            .unwrap();
+        writer.finish().unwrap();
+    }
+    cursor.into_inner()
+}
