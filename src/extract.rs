@@ -15,7 +15,9 @@ use arrow::array::{
 use arrow::buffer::OffsetBuffer;
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef, UInt8Type};
 use parquet::arrow::ArrowWriter;
-use parquet::basic::{Compression, ZstdLevel};
+use parquet::basic::{Compression, Encoding, ZstdLevel};
+use parquet::file::properties::EnabledStatistics;
+use parquet::schema::types::ColumnPath;
 use parquet::file::metadata::KeyValue;
 use parquet::file::properties::WriterProperties;
 use rayon::prelude::*;
@@ -37,7 +39,7 @@ pub const FORMAT: &str = "pushbox.dataset/1";
 /// Push sources, in dictionary order (the proto enum's values 1, 2, 3).
 pub const SOURCES: [&str; 3] = ["random", "edge", "policy"];
 /// Uncompressed bytes of heightmap data aimed at per row group.
-const ROW_GROUP_BYTES: usize = 64 << 20;
+const ROW_GROUP_BYTES: usize = 16 << 20;
 
 #[derive(Debug, Clone)]
 pub struct ExtractOptions {
@@ -168,7 +170,18 @@ fn parquet_error(path: &Path, e: impl std::fmt::Display) -> Error {
 }
 
 fn writer_properties(row_group_rows: usize, provenance_json: Option<&str>) -> WriterProperties {
-    WriterProperties::builder()
+    let mut builder = WriterProperties::builder();
+    // Heightmaps are nearly all of the data. Dictionary encoding them cost a third of extract's
+    // time; byte-stream-split floats compress about as well under zstd and encode far faster.
+    // Per-page min/max statistics of heightmap pixels are of no use to readers.
+    for column in ["heightmap", "next_heightmap"] {
+        let path = ColumnPath::new(vec![column.to_string(), "list".to_string(), "item".to_string()]);
+        builder = builder
+            .set_column_dictionary_enabled(path.clone(), false)
+            .set_column_encoding(path.clone(), Encoding::BYTE_STREAM_SPLIT)
+            .set_column_statistics_enabled(path, EnabledStatistics::None);
+    }
+    builder
         .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("zstd level 3 exists")))
         .set_max_row_group_row_count(Some(row_group_rows))
         .set_created_by(format!("pushbox {}", provenance::VERSION))
@@ -387,6 +400,85 @@ fn episode_batch(rows: &[EpisodeRow]) -> Result<RecordBatch> {
     RecordBatch::try_new(episode_schema(), columns).map_err(|e| Error::Invalid(format!("building episodes: {e}")))
 }
 
+/// A Parquet writer that encodes the columns of each row group in parallel (rayon), appending
+/// the chunks in column order: the bytes are those of a serial writer, in a fraction of the
+/// time (the two heightmap columns are nearly all of the work).
+struct ParallelWriter {
+    writer: parquet::file::writer::SerializedFileWriter<File>,
+    factory: parquet::arrow::arrow_writer::ArrowRowGroupWriterFactory,
+    schema: SchemaRef,
+    row_group_rows: usize,
+    /// Rows not yet making a full row group.
+    pending: Vec<RecordBatch>,
+    pending_rows: usize,
+    row_groups: usize,
+}
+
+impl ParallelWriter {
+    fn new(file: File, schema: &SchemaRef, properties: WriterProperties, row_group_rows: usize) -> parquet::errors::Result<Self> {
+        // ArrowWriter converts the schema and embeds it (ARROW:schema) so readers restore the
+        // fixed-size lists and dictionaries; its lower-level parts then write in parallel.
+        let (writer, factory) = ArrowWriter::try_new(file, schema.clone(), Some(properties))?.into_serialized_writer()?;
+        Ok(Self {
+            writer,
+            factory,
+            schema: schema.clone(),
+            row_group_rows,
+            pending: Vec::new(),
+            pending_rows: 0,
+            row_groups: 0,
+        })
+    }
+
+    fn write(&mut self, batch: &RecordBatch) -> parquet::errors::Result<()> {
+        self.pending.push(batch.clone());
+        self.pending_rows += batch.num_rows();
+        while self.pending_rows >= self.row_group_rows {
+            let all = arrow::compute::concat_batches(&self.schema, &self.pending)?;
+            let group = all.slice(0, self.row_group_rows);
+            let rest = all.slice(self.row_group_rows, all.num_rows() - self.row_group_rows);
+            self.write_row_group(&group)?;
+            self.pending_rows = rest.num_rows();
+            self.pending = vec![rest];
+        }
+        Ok(())
+    }
+
+    fn write_row_group(&mut self, batch: &RecordBatch) -> parquet::errors::Result<()> {
+        let writers = self.factory.create_column_writers(self.row_groups)?;
+        self.row_groups += 1;
+        // Leaves in schema order; every column of ours has exactly one leaf.
+        let mut leaves = Vec::with_capacity(writers.len());
+        for (field, column) in self.schema.fields().iter().zip(batch.columns()) {
+            leaves.extend(parquet::arrow::arrow_writer::compute_leaves(field, column)?);
+        }
+        let chunks: Vec<parquet::errors::Result<_>> = writers
+            .into_par_iter()
+            .zip(leaves.into_par_iter())
+            .map(|(mut writer, leaf)| {
+                writer.write(&leaf)?;
+                writer.close()
+            })
+            .collect();
+        let mut row_group = self.writer.next_row_group()?;
+        for chunk in chunks {
+            chunk?.append_to_row_group(&mut row_group)?;
+        }
+        row_group.close()?;
+        Ok(())
+    }
+
+    fn close(mut self, provenance: KeyValue) -> parquet::errors::Result<()> {
+        if self.pending_rows > 0 {
+            let all = arrow::compute::concat_batches(&self.schema, &self.pending)?;
+            self.write_row_group(&all)?;
+        }
+        self.writer.append_key_value_metadata(provenance);
+        self.writer.close()?;
+        Ok(())
+    }
+}
+
 /// Removes temporary outputs if the stage fails before renaming them.
 struct TempFiles(Vec<PathBuf>);
 
@@ -472,7 +564,7 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
     let file = File::create(&experiences_tmp).map_err(|e| Error::io(&experiences_tmp, e))?;
     // Provenance needs every input's hash, known only at the end; Parquet writes key-value
     // metadata with the footer, so it is appended just before closing.
-    let mut writer = ArrowWriter::try_new(file, schema.clone(), Some(writer_properties(row_group_rows, None)))
+    let mut writer = ParallelWriter::new(file, &schema, writer_properties(row_group_rows, None), row_group_rows)
         .map_err(|e| parquet_error(&experiences_tmp, e))?;
     let mut episode_rows: Vec<EpisodeRow> = Vec::new();
     let mut used_inputs: Vec<(String, String)> = Vec::new();
@@ -565,7 +657,7 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
         }
         let batch = experience_batch(&schema, &episodes, next_index)?;
         next_index += batch.num_rows() as u64;
-        writer.write(&batch).map_err(|e| parquet_error(&experiences_tmp, e))?;
+        pool.install(|| writer.write(&batch)).map_err(|e| parquet_error(&experiences_tmp, e))?;
         progress.set_message(format!("{next_index} pushes"));
     }
     progress.finish_and_clear();
@@ -594,8 +686,8 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
         skipped: skipped.clone(),
     };
     let provenance_json = serde_json::to_string(&provenance).expect("provenance serializes");
-    writer.append_key_value_metadata(KeyValue::new("pushbox".to_string(), provenance_json.clone()));
-    writer.close().map_err(|e| parquet_error(&experiences_tmp, e))?;
+    pool.install(|| writer.close(KeyValue::new("pushbox".to_string(), provenance_json.clone())))
+        .map_err(|e| parquet_error(&experiences_tmp, e))?;
 
     let episodes_tmp = temp(&outputs[1]);
     {

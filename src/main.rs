@@ -7,6 +7,12 @@ use clap::{Args, Parser, Subcommand};
 
 use pushbox::config::Config;
 
+// The stages allocate and free many large buffers (heightmaps, Arrow columns, Parquet pages);
+// glibc's allocator returned them to the kernel and paid page faults each time (a third of
+// extract's wall time went to the kernel).
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[derive(Parser, Debug)]
 #[command(
     name = "pushbox",
