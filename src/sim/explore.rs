@@ -34,17 +34,22 @@ const CANNY_MARGIN: u32 = 8;
 /// The edge-detection input: heights above the table top, only inside the table (so the table's
 /// own border and the floor band do not count as object edges), in 8-bit levels.
 pub fn object_image(hm1: &[f32], frame: &HeightmapFrame, world: &WorldConfig) -> GrayImage {
-    let n = frame.resolution as u32;
+    let n = frame.resolution;
     let half = world.table_side_m / 2.0;
-    let table = world.table_height_m;
-    GrayImage::from_fn(n, n, |col, row| {
-        let (x, y) = frame.pixel_center(row as usize, col as usize);
-        if x.abs() > half || y.abs() > half {
-            return Luma([0]);
+    let table = world.table_height_m as f32;
+    let per_level = 1.0 / EDGE_IMAGE_M_PER_LEVEL as f32;
+    let mut image = GrayImage::new(n as u32, n as u32);
+    if let Some((first, last)) = frame.centers_within(-half, half) {
+        for row in first..=last {
+            for col in first..=last {
+                let above = (hm1[row * n + col] - table).max(0.0);
+                // +0.5 then truncation: round half up without a libm call.
+                let level = (above * per_level + 0.5).min(255.0) as u8;
+                image.put_pixel(col as u32, row as u32, Luma([level]));
+            }
         }
-        let above = (hm1[(row * n + col) as usize] as f64 - table).max(0.0);
-        Luma([(above / EDGE_IMAGE_M_PER_LEVEL).round().min(255.0) as u8])
-    })
+    }
+    image
 }
 
 /// An inclusive pixel rectangle (r0, c0, r1, c1).
@@ -129,7 +134,18 @@ pub fn edge_proposals(hm1: &[f32], frame: &HeightmapFrame, world: &WorldConfig, 
     if edge_pixels.is_empty() {
         return Vec::new();
     }
-    let distance_sq = euclidean_squared_distance_transform(&edges);
+    // Distances only matter within the clearance of some edge pixel: the transform runs on the
+    // edges' bounding box grown by the clearance, and starts outside it are clear.
+    let margin = clearance_px.ceil() as i64 + 1;
+    let (mut r0, mut c0, mut r1, mut c1) = (n, n, 0, 0);
+    for &(r, c) in &edge_pixels {
+        (r0, c0, r1, c1) = (r0.min(r), c0.min(c), r1.max(r), c1.max(c));
+    }
+    let (r0, c0) = ((r0 - margin).max(0), (c0 - margin).max(0));
+    let (r1, c1) = ((r1 + margin).min(n - 1), (c1 + margin).min(n - 1));
+    let window = image::imageops::crop_imm(&edges, c0 as u32, r0 as u32, (c1 - c0 + 1) as u32, (r1 - r0 + 1) as u32)
+        .to_image();
+    let distance_sq = euclidean_squared_distance_transform(&window);
     let clearance_sq = clearance_px * clearance_px;
     let height_at = |r: i64, c: i64| hm1[(r.clamp(0, n - 1) * n + c.clamp(0, n - 1)) as usize];
     let mut proposals = Vec::new();
@@ -148,7 +164,8 @@ pub fn edge_proposals(hm1: &[f32], frame: &HeightmapFrame, world: &WorldConfig, 
             if qr < 0 || qc < 0 || qr >= n || qc >= n {
                 continue;
             }
-            if distance_sq.get_pixel(qc as u32, qr as u32)[0] < clearance_sq {
+            let inside = qr >= r0 && qr <= r1 && qc >= c0 && qc <= c1;
+            if inside && distance_sq.get_pixel((qc - c0) as u32, (qr - r0) as u32)[0] < clearance_sq {
                 continue;
             }
             proposals.push(Action {
@@ -235,6 +252,61 @@ mod tests {
             let cropped = object_edges(&image, &sim).unwrap();
             assert_eq!(cropped, full, "seed {seed}");
             assert!(full.pixels().filter(|p| p[0] > 0).count() > 100);
+        }
+    }
+
+    /// The heuristic written plainly: full-image Canny and brute-force distances to every edge.
+    fn reference_proposals(hm: &[f32], world: &World) -> Vec<Action> {
+        let frame = &world.frame;
+        let edges = canny(&object_image(hm, frame, &world.world), world.sim.canny_low, world.sim.canny_high);
+        let edge_pixels: Vec<(f64, f64)> = edges
+            .enumerate_pixels()
+            .filter(|(_, _, p)| p[0] > 0)
+            .map(|(c, r, _)| (r as f64, c as f64))
+            .collect();
+        let n = frame.resolution as i64;
+        let s = frame.pixel_m();
+        let rise = frame.from_paper_px(world.sim.edge_rise_px_224).max(1.0);
+        let offset = world.sim.edge_push_offset_m / s;
+        let clearance = world.sim.edge_clearance_m / s;
+        let h = |r: i64, c: i64| hm[(r.clamp(0, n - 1) * n + c.clamp(0, n - 1)) as usize];
+        let mut out = Vec::new();
+        for rotation in 0..ROTATIONS {
+            let theta = push_theta(rotation);
+            let (dc, dr) = (theta.cos(), theta.sin());
+            for &(r, c) in &edge_pixels {
+                let (ri, ci) = (r as i64, c as i64);
+                let (rr, rc) = ((dr * rise).round() as i64, (dc * rise).round() as i64);
+                if h(ri + rr, ci + rc) - h(ri - rr, ci - rc) <= MIN_RISE_M {
+                    continue;
+                }
+                let (qr, qc) = ((r - dr * offset).round(), (c - dc * offset).round());
+                if qr < 0.0 || qc < 0.0 || qr >= n as f64 || qc >= n as f64 {
+                    continue;
+                }
+                let nearest = edge_pixels
+                    .iter()
+                    .map(|&(er, ec)| (er - qr).powi(2) + (ec - qc).powi(2))
+                    .fold(f64::MAX, f64::min);
+                if nearest >= clearance * clearance {
+                    out.push(Action {
+                        rotation,
+                        row: qr as u32,
+                        col: qc as u32,
+                    });
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn edge_proposals_equal_the_plain_reference() {
+        for seed in 5..8 {
+            let (world, hm) = scene(seed);
+            let fast = edge_proposals(&hm, &world.frame, &world.world, &world.sim);
+            assert!(!fast.is_empty());
+            assert_eq!(fast, reference_proposals(&hm, &world), "seed {seed}");
         }
     }
 
