@@ -34,7 +34,7 @@ pub struct SimBenchResult {
     pub raycast_agreement: f64,
     /// Median physics time of one push (stroke, lift, settle), milliseconds.
     pub physics_ms_per_push_median: f64,
-    /// End-to-end single-thread throughput: simulate + render + log to MCAP.
+    /// End-to-end single-thread throughput (median of three runs): simulate + render + log to MCAP.
     pub pushes_per_second_per_core: f64,
     pub pushes_timed: u64,
 }
@@ -123,14 +123,19 @@ pub fn bench_sim(options: &SimBenchOptions) -> Result<Vec<SimBenchResult>> {
         run_config.simulation.seed = options.seed;
         let toml = run_config.to_toml();
         let sha = crate::config::sha256_hex(toml.as_bytes());
+        // Three timed repetitions of the same episodes; the median run is reported.
+        let mut rates = Vec::new();
         let mut pushes = 0u64;
-        let t = Instant::now();
-        for index in 0..options.episodes {
-            let path = dir.join(crate::simulate::episode_file_name(index));
-            let summary = crate::simulate::simulate_episode(&run_config, &sha, &toml, index, &path)?;
-            pushes += summary.pushes as u64;
+        for _ in 0..3 {
+            pushes = 0;
+            let t = Instant::now();
+            for index in 0..options.episodes {
+                let path = dir.join(crate::simulate::episode_file_name(index));
+                let summary = crate::simulate::simulate_episode(&run_config, &sha, &toml, index, &path)?;
+                pushes += summary.pushes as u64;
+            }
+            rates.push(pushes as f64 / t.elapsed().as_secs_f64());
         }
-        let elapsed = t.elapsed().as_secs_f64();
         let _ = std::fs::remove_dir_all(&dir);
 
         results.push(SimBenchResult {
@@ -139,7 +144,7 @@ pub fn bench_sim(options: &SimBenchOptions) -> Result<Vec<SimBenchResult>> {
             raycast_ms_median: median(&mut raycast),
             raycast_agreement: agree as f64 / compared.max(1) as f64,
             physics_ms_per_push_median: median(&mut physics),
-            pushes_per_second_per_core: pushes as f64 / elapsed,
+            pushes_per_second_per_core: median(&mut rates),
             pushes_timed: pushes,
         });
     }

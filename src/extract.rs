@@ -228,17 +228,17 @@ fn decode(path: &Path, model: &RewardModel) -> Result<EpisodeRows> {
     let log = EpisodeLog::read(path)?;
     let box_u: f64 = log.meta("box_u")?;
     let box_v: f64 = log.meta("box_v")?;
+    let distances: Vec<f32> = log.heightmaps.iter().map(|hm| model.mean_distance(hm, box_u, box_v)).collect();
     let rewards = log
-        .pushes
+        .outcomes
         .iter()
-        .zip(&log.outcomes)
         .enumerate()
-        .map(|(t, (_, outcome))| {
-            model.transition(
+        .map(|(t, outcome)| {
+            model.transition_with_distances(
                 &log.heightmaps[t],
                 &log.heightmaps[t + 1],
-                box_u,
-                box_v,
+                distances[t],
+                distances[t + 1],
                 outcome.new_in_box,
                 outcome.new_on_floor,
             )

@@ -102,9 +102,28 @@ impl RewardModel {
         new_in_box: u32,
         new_on_floor: u32,
     ) -> TransitionRewards {
+        self.transition_with_distances(
+            before,
+            after,
+            self.mean_distance(before, box_u, box_v),
+            self.mean_distance(after, box_u, box_v),
+            new_in_box,
+            new_on_floor,
+        )
+    }
+
+    /// The same with d^M of both heightmaps already known (an episode's heightmaps each serve
+    /// as "after" of one push and "before" of the next).
+    pub fn transition_with_distances(
+        &self,
+        before: &[f32],
+        after: &[f32],
+        mean_dist: f32,
+        next_mean_dist: f32,
+        new_in_box: u32,
+        new_on_floor: u32,
+    ) -> TransitionRewards {
         let change_pixels = self.change_pixels(before, after);
-        let mean_dist = self.mean_distance(before, box_u, box_v);
-        let next_mean_dist = self.mean_distance(after, box_u, box_v);
         let reward_dist = if mean_dist.is_nan() || next_mean_dist.is_nan() {
             0.0
         } else {

@@ -157,6 +157,9 @@ impl EpisodeLogWriter {
             // One compression thread: episodes already run in parallel, and zstd's multi-threaded
             // output would depend on the machine's core count.
             .compression_threads(0)
+            // zstd level 1: heightmaps are mostly constant, so it compresses nearly as well as
+            // the default level 3 at a fraction of its cost (compression was 5% of simulate).
+            .compression_level(1)
             .profile("")
             .library(format!("pushbox {}", env!("CARGO_PKG_VERSION")))
             .create(BufWriter::new(file))
