@@ -430,33 +430,33 @@ impl ParallelWriter {
         })
     }
 
-    fn write(&mut self, batch: &RecordBatch) -> parquet::errors::Result<()> {
-        self.pending.push(batch.clone());
+    /// Queues a batch; whole batches make up row groups of at least `row_group_rows` rows (one
+    /// episode's batch is never split), so no rows are copied to assemble a row group.
+    fn write(&mut self, batch: RecordBatch) -> parquet::errors::Result<()> {
         self.pending_rows += batch.num_rows();
-        while self.pending_rows >= self.row_group_rows {
-            let all = arrow::compute::concat_batches(&self.schema, &self.pending)?;
-            let group = all.slice(0, self.row_group_rows);
-            let rest = all.slice(self.row_group_rows, all.num_rows() - self.row_group_rows);
-            self.write_row_group(&group)?;
-            self.pending_rows = rest.num_rows();
-            self.pending = vec![rest];
+        self.pending.push(batch);
+        if self.pending_rows >= self.row_group_rows {
+            self.write_row_group()?;
         }
         Ok(())
     }
 
-    fn write_row_group(&mut self, batch: &RecordBatch) -> parquet::errors::Result<()> {
+    fn write_row_group(&mut self) -> parquet::errors::Result<()> {
+        let batches = std::mem::take(&mut self.pending);
+        self.pending_rows = 0;
         let writers = self.factory.create_column_writers(self.row_groups)?;
         self.row_groups += 1;
-        // Leaves in schema order; every column of ours has exactly one leaf.
-        let mut leaves = Vec::with_capacity(writers.len());
-        for (field, column) in self.schema.fields().iter().zip(batch.columns()) {
-            leaves.extend(parquet::arrow::arrow_writer::compute_leaves(field, column)?);
-        }
+        // Every column of ours is one leaf: column i is encoded by writer i, batch after batch.
+        let fields: Vec<_> = self.schema.fields().iter().cloned().collect();
         let chunks: Vec<parquet::errors::Result<_>> = writers
             .into_par_iter()
-            .zip(leaves.into_par_iter())
-            .map(|(mut writer, leaf)| {
-                writer.write(&leaf)?;
+            .enumerate()
+            .map(|(i, mut writer)| {
+                for batch in &batches {
+                    for leaf in parquet::arrow::arrow_writer::compute_leaves(&fields[i], batch.column(i))? {
+                        writer.write(&leaf)?;
+                    }
+                }
                 writer.close()
             })
             .collect();
@@ -470,8 +470,7 @@ impl ParallelWriter {
 
     fn close(mut self, provenance: KeyValue) -> parquet::errors::Result<()> {
         if self.pending_rows > 0 {
-            let all = arrow::compute::concat_batches(&self.schema, &self.pending)?;
-            self.write_row_group(&all)?;
+            self.write_row_group()?;
         }
         self.writer.append_key_value_metadata(provenance);
         self.writer.close()?;
@@ -651,13 +650,23 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
             });
             used_inputs.push((name.clone(), rows.log.sha256.clone()));
         }
-        let episodes: Vec<EpisodeRows> = good.into_iter().map(|(_, rows)| rows).collect();
-        if episodes.iter().all(|e| e.rewards.is_empty()) {
-            continue;
+        // One record batch per episode, built in parallel; their global indices follow in order.
+        let mut firsts = Vec::with_capacity(good.len());
+        for (_, rows) in &good {
+            firsts.push(next_index);
+            next_index += rows.rewards.len() as u64;
         }
-        let batch = experience_batch(&schema, &episodes, next_index)?;
-        next_index += batch.num_rows() as u64;
-        pool.install(|| writer.write(&batch)).map_err(|e| parquet_error(&experiences_tmp, e))?;
+        let batches: Vec<Result<RecordBatch>> = pool.install(|| {
+            good.par_iter()
+                .zip(firsts.par_iter())
+                .filter(|((_, rows), _)| !rows.rewards.is_empty())
+                .map(|((_, rows), &first)| experience_batch(&schema, std::slice::from_ref(rows), first))
+                .collect()
+        });
+        for batch in batches {
+            let batch = batch?;
+            pool.install(|| writer.write(batch)).map_err(|e| parquet_error(&experiences_tmp, e))?;
+        }
         progress.set_message(format!("{next_index} pushes"));
     }
     progress.finish_and_clear();
