@@ -9,6 +9,7 @@ pub mod extract;
 pub mod error;
 pub mod formats;
 pub mod inspect;
+pub mod model;
 pub mod output;
 pub mod provenance;
 pub mod rewards;

@@ -1,0 +1,337 @@
+//! The hourglass push network of the paper (Sec. II-B, after its reference [4] and Newell et al.):
+//! a front, a four-level hourglass with skip branches and bilinear upsampling, and a Q head and/or
+//! a mask head with one output channel per push orientation. BotEnc adds a target-parameter
+//! branch (FC -> (res/16)^2 x 2 -> conv -> 8 channels) concatenated at the bottleneck and,
+//! upsampled, at every higher decoder level.
+
+use burn::module::Module;
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::interpolate::{Interpolate2d, Interpolate2dConfig, InterpolateMode};
+use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
+use burn::nn::{BatchNorm, BatchNormConfig, Linear, LinearConfig, PaddingConfig2d};
+use burn::tensor::activation::{relu, sigmoid};
+use burn::tensor::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::sim::ROTATIONS;
+
+/// Hourglass levels: the bottleneck is res / 2^LEVELS.
+pub const LEVELS: usize = 4;
+/// Channels of the BotEnc target tensor.
+pub const TARGET_CHANNELS: usize = 8;
+
+/// How the target parameters p_box reach the network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Encoding {
+    /// HM1 input, p_box through the bottleneck branch.
+    BotEnc,
+    /// HM2 input (the box painted in), no branch.
+    VisEnc,
+    /// HM2 input and the bottleneck branch.
+    Combined,
+}
+
+impl Encoding {
+    pub fn uses_branch(&self) -> bool {
+        matches!(self, Encoding::BotEnc | Encoding::Combined)
+    }
+
+    pub fn uses_hm2(&self) -> bool {
+        matches!(self, Encoding::VisEnc | Encoding::Combined)
+    }
+}
+
+/// Everything needed to build one network (saved beside the weights).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NetworkConfig {
+    pub resolution: usize,
+    /// Channels of the front (F).
+    pub front_channels: usize,
+    /// Channels of the hourglass (C; the paper's bottleneck has 64).
+    pub channels: usize,
+    /// Kernel size of both head convolutions (7 in the reference code).
+    pub head_kernel: usize,
+    pub encoding: Encoding,
+    pub q_head: bool,
+    pub mask_head: bool,
+}
+
+/// Newell et al.'s residual block: 1x1 to half the channels, 3x3, 1x1, with a 1x1 shortcut when
+/// the channel count changes; out = ReLU(BN(body + shortcut)).
+#[derive(Module, Debug)]
+pub struct Residual {
+    reduce: Conv2d,
+    reduce_bn: BatchNorm,
+    spatial: Conv2d,
+    spatial_bn: BatchNorm,
+    expand: Conv2d,
+    expand_bn: BatchNorm,
+    shortcut: Option<Conv2d>,
+    out_bn: BatchNorm,
+}
+
+fn conv(input: usize, output: usize, kernel: usize, device: &Device) -> Conv2d {
+    Conv2dConfig::new([input, output], [kernel, kernel])
+        .with_padding(PaddingConfig2d::Explicit(kernel / 2, kernel / 2, kernel / 2, kernel / 2))
+        .init(device)
+}
+
+fn bn(channels: usize, device: &Device) -> BatchNorm {
+    BatchNormConfig::new(channels).init(device)
+}
+
+impl Residual {
+    pub fn new(input: usize, output: usize, device: &Device) -> Self {
+        let mid = (output / 2).max(1);
+        Self {
+            reduce: conv(input, mid, 1, device),
+            reduce_bn: bn(mid, device),
+            spatial: conv(mid, mid, 3, device),
+            spatial_bn: bn(mid, device),
+            expand: conv(mid, output, 1, device),
+            expand_bn: bn(output, device),
+            shortcut: (input != output).then(|| conv(input, output, 1, device)),
+            out_bn: bn(output, device),
+        }
+    }
+
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let body = relu(self.reduce_bn.forward(self.reduce.forward(x.clone())));
+        let body = relu(self.spatial_bn.forward(self.spatial.forward(body)));
+        let body = self.expand_bn.forward(self.expand.forward(body));
+        let shortcut = match &self.shortcut {
+            Some(c) => c.forward(x),
+            None => x,
+        };
+        relu(self.out_bn.forward(body + shortcut))
+    }
+}
+
+/// A stack of residual blocks.
+#[derive(Module, Debug)]
+pub struct Stack {
+    blocks: Vec<Residual>,
+}
+
+impl Stack {
+    pub fn new(input: usize, output: usize, count: usize, device: &Device) -> Self {
+        let blocks = (0..count)
+            .map(|i| Residual::new(if i == 0 { input } else { output }, output, device))
+            .collect();
+        Self { blocks }
+    }
+
+    pub fn forward(&self, mut x: Tensor<4>) -> Tensor<4> {
+        for block in &self.blocks {
+            x = block.forward(x);
+        }
+        x
+    }
+}
+
+/// A prediction head: k x k conv C -> 16, BN, ReLU, k x k conv 16 -> 16 (one channel per
+/// orientation).
+#[derive(Module, Debug)]
+pub struct Head {
+    first: Conv2d,
+    first_bn: BatchNorm,
+    second: Conv2d,
+}
+
+impl Head {
+    pub fn new(channels: usize, kernel: usize, device: &Device) -> Self {
+        let k = ROTATIONS as usize;
+        Self {
+            first: conv(channels, k, kernel, device),
+            first_bn: bn(k, device),
+            second: conv(k, k, kernel, device),
+        }
+    }
+
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        self.second.forward(relu(self.first_bn.forward(self.first.forward(x))))
+    }
+}
+
+/// The BotEnc branch: p_box -> FC -> (res/16)^2 x 2 -> 3x3 conv -> 8 channels.
+#[derive(Module, Debug)]
+pub struct TargetBranch {
+    fc: Linear,
+    conv: Conv2d,
+    side: usize,
+}
+
+impl TargetBranch {
+    pub fn new(side: usize, device: &Device) -> Self {
+        Self {
+            fc: LinearConfig::new(2, side * side * 2).init(device),
+            conv: conv(2, TARGET_CHANNELS, 3, device),
+            side,
+        }
+    }
+
+    /// `p_box`: [batch, 2], normalized by the resolution.
+    pub fn forward(&self, p_box: Tensor<2>) -> Tensor<4> {
+        let [batch, _] = p_box.dims();
+        let x = relu(self.fc.forward(p_box)).reshape([batch, 2, self.side, self.side]);
+        relu(self.conv.forward(x))
+    }
+}
+
+/// Network outputs, [batch, 16, res, res] each.
+#[derive(Debug, Clone)]
+pub struct Outputs {
+    pub q: Option<Tensor<4>>,
+    /// Mask probabilities (after the sigmoid).
+    pub mask: Option<Tensor<4>>,
+    /// Mask logits (for a numerically stable BCE).
+    pub mask_logits: Option<Tensor<4>>,
+}
+
+impl Outputs {
+    /// Q_m = Q (Hadamard) M, when both heads exist.
+    pub fn q_masked(&self) -> Option<Tensor<4>> {
+        match (&self.q, &self.mask) {
+            (Some(q), Some(m)) => Some(q.clone() * m.clone()),
+            _ => None,
+        }
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct PushNetwork {
+    front_conv: Conv2d,
+    front_bn: BatchNorm,
+    front: Stack,
+    encoder: Vec<Stack>,
+    skips: Vec<Stack>,
+    bottleneck: Stack,
+    decoder: Vec<Residual>,
+    pool: MaxPool2d,
+    up: Interpolate2d,
+    target: Option<TargetBranch>,
+    q_head: Option<Head>,
+    mask_head: Option<Head>,
+}
+
+impl PushNetwork {
+    pub fn new(config: &NetworkConfig, device: &Device) -> Self {
+        let (f, c) = (config.front_channels, config.channels);
+        let extra = if config.encoding.uses_branch() { TARGET_CHANNELS } else { 0 };
+        Self {
+            front_conv: conv(1, f, 7, device),
+            front_bn: bn(f, device),
+            front: Stack::new(f, c, 3, device),
+            encoder: (0..LEVELS).map(|_| Stack::new(c, c, 3, device)).collect(),
+            skips: (0..LEVELS).map(|_| Stack::new(c, c, 2, device)).collect(),
+            bottleneck: Stack::new(c + extra, c, 3, device),
+            decoder: (0..LEVELS).map(|_| Residual::new(c + extra, c, device)).collect(),
+            pool: MaxPool2dConfig::new([2, 2]).with_strides([2, 2]).init(),
+            up: Interpolate2dConfig::new()
+                .with_scale_factor(Some([2.0, 2.0]))
+                .with_mode(InterpolateMode::Linear)
+                .with_align_corners(true)
+                .init(),
+            target: config
+                .encoding
+                .uses_branch()
+                .then(|| TargetBranch::new(config.resolution >> LEVELS, device)),
+            q_head: config.q_head.then(|| Head::new(c, config.head_kernel, device)),
+            mask_head: config.mask_head.then(|| Head::new(c, config.head_kernel, device)),
+        }
+    }
+
+    /// `heightmap`: [batch, 1, res, res] normalized input; `p_box`: [batch, 2] normalized.
+    pub fn forward(&self, heightmap: Tensor<4>, p_box: Tensor<2>) -> Outputs {
+        let x = relu(self.front_bn.forward(self.front_conv.forward(heightmap)));
+        let mut x = self.front.forward(x);
+        let mut skips = Vec::with_capacity(LEVELS);
+        for level in 0..LEVELS {
+            skips.push(self.skips[level].forward(x.clone()));
+            x = self.pool.forward(self.encoder[level].forward(x));
+        }
+        let target = self.target.as_ref().map(|t| t.forward(p_box));
+        if let Some(t) = &target {
+            x = Tensor::cat(vec![x, t.clone()], 1);
+        }
+        x = self.bottleneck.forward(x);
+        let mut target_up = target;
+        for level in (0..LEVELS).rev() {
+            x = self.up.forward(x) + skips[level].clone();
+            if let Some(t) = target_up.take() {
+                let t = self.up.forward(t);
+                x = Tensor::cat(vec![x, t.clone()], 1);
+                target_up = Some(t);
+            }
+            x = self.decoder[LEVELS - 1 - level].forward(x);
+        }
+        let q = self.q_head.as_ref().map(|h| h.forward(x.clone()));
+        let mask_logits = self.mask_head.as_ref().map(|h| h.forward(x));
+        Outputs {
+            mask: mask_logits.clone().map(sigmoid),
+            mask_logits,
+            q,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn config(resolution: usize, encoding: Encoding, q_head: bool, mask_head: bool) -> NetworkConfig {
+        NetworkConfig {
+            resolution,
+            front_channels: 4,
+            channels: 8,
+            head_kernel: 3,
+            encoding,
+            q_head,
+            mask_head,
+        }
+    }
+
+    #[test]
+    fn output_shapes_for_every_head_set_and_encoding() {
+        let device = Device::flex();
+        for resolution in [32, 64] {
+            for encoding in [Encoding::BotEnc, Encoding::VisEnc, Encoding::Combined] {
+                for (q_head, mask_head) in [(true, false), (false, true), (true, true)] {
+                    let net = PushNetwork::new(&config(resolution, encoding, q_head, mask_head), &device);
+                    let hm = Tensor::<4>::zeros([2, 1, resolution, resolution], &device);
+                    let p = Tensor::<2>::from_floats([[0.5, 0.9], [0.1, 0.5]], &device);
+                    let out = net.forward(hm, p);
+                    let want = [2, ROTATIONS as usize, resolution, resolution];
+                    assert_eq!(out.q.as_ref().map(|t| t.dims()), q_head.then_some(want));
+                    assert_eq!(out.mask.as_ref().map(|t| t.dims()), mask_head.then_some(want));
+                    assert_eq!(out.q_masked().is_some(), q_head && mask_head);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn botenc_q_values_change_with_p_box_and_visenc_ignores_it() {
+        let device = Device::flex();
+        device.seed(3);
+        let hm = Tensor::<4>::random([1, 1, 32, 32], burn::tensor::Distribution::Default, &device);
+        for (encoding, should_change) in [(Encoding::BotEnc, true), (Encoding::VisEnc, false)] {
+            let net = PushNetwork::new(&config(32, encoding, true, false), &device);
+            let q = |p: [f32; 2]| net.forward(hm.clone(), Tensor::<2>::from_floats([p], &device)).q.unwrap();
+            let difference: f32 = (q([0.1, 0.2]) - q([0.9, 0.6])).abs().sum().into_scalar();
+            assert_eq!(difference > 1e-6, should_change, "{encoding:?}: difference {difference}");
+        }
+    }
+
+    #[test]
+    fn the_target_branch_output_depends_on_p_box() {
+        let device = Device::flex();
+        let branch = TargetBranch::new(4, &device);
+        let a = branch.forward(Tensor::<2>::from_floats([[0.2, 0.8]], &device));
+        let b = branch.forward(Tensor::<2>::from_floats([[0.7, 0.1]], &device));
+        assert_eq!(a.dims(), [1, TARGET_CHANNELS, 4, 4]);
+        let difference: f32 = (a - b).abs().sum().into_scalar();
+        assert!(difference > 1e-4, "BotEnc ignores p_box");
+    }
+}
