@@ -4,5 +4,6 @@
 //! Status: the network and the losses are built and tested; the training loop and the `train`
 //! subcommand are not written yet (see the `train` issue).
 
+pub mod data;
 pub mod loss;
 pub mod network;
