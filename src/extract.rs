@@ -27,7 +27,8 @@ use crate::config::{sha256_hex, Config, LoadedConfig};
 use crate::error::{Error, Result};
 use crate::formats::episode_read::EpisodeLog;
 use crate::formats::proto;
-use crate::output::{write_atomic, TEMP_SUFFIX};
+use crate::output::temp_path;
+use crate::progress::{progress_bar, worker_pool};
 use crate::provenance;
 use crate::rewards::RewardModel;
 
@@ -189,12 +190,6 @@ fn writer_properties(row_group_rows: usize, provenance_json: Option<&str>) -> Wr
             provenance_json.map(|json| vec![KeyValue::new("pushbox".to_string(), json.to_string())]),
         )
         .build()
-}
-
-fn temp(path: &Path) -> PathBuf {
-    let mut name = path.as_os_str().to_owned();
-    name.push(TEMP_SUFFIX);
-    PathBuf::from(name)
 }
 
 /// Lists the `*.mcap` files of a directory in name order.
@@ -495,7 +490,7 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
     let outputs = [EXPERIENCES, EPISODES, DATASET].map(|name| options.out.join(name));
     std::fs::create_dir_all(&options.out).map_err(|e| Error::io(&options.out, e))?;
     for path in &outputs {
-        let stale = temp(path);
+        let stale = temp_path(path);
         if stale.exists() {
             std::fs::remove_file(&stale).map_err(|e| Error::io(&stale, e))?;
         }
@@ -542,24 +537,12 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
         .iter()
         .map(|p| (p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(), p.clone()))
         .collect();
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(options.jobs.unwrap_or(0))
-        .build()
-        .map_err(|e| Error::Invalid(format!("cannot start worker threads: {e}")))?;
+    let pool = worker_pool(options.jobs)?;
     let batch_files = 2 * pool.current_num_threads().max(1);
-    let progress = if options.progress {
-        indicatif::ProgressBar::new(files.len() as u64)
-    } else {
-        indicatif::ProgressBar::hidden()
-    };
-    progress.set_style(
-        indicatif::ProgressStyle::with_template("{spinner} extract [{bar:30}] {pos}/{len} logs {msg} ({eta})")
-            .expect("a valid progress template")
-            .progress_chars("=> "),
-    );
+    let progress = progress_bar("extract", "logs", files.len() as u64, options.progress);
 
-    let mut guard = TempFiles(outputs.iter().map(|p| temp(p)).collect());
-    let experiences_tmp = temp(&outputs[0]);
+    let mut guard = TempFiles(outputs.iter().map(|p| temp_path(p)).collect());
+    let experiences_tmp = temp_path(&outputs[0]);
     let file = File::create(&experiences_tmp).map_err(|e| Error::io(&experiences_tmp, e))?;
     // Provenance needs every input's hash, known only at the end; Parquet writes key-value
     // metadata with the footer, so it is appended just before closing.
@@ -698,7 +681,7 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
     pool.install(|| writer.close(KeyValue::new("pushbox".to_string(), provenance_json.clone())))
         .map_err(|e| parquet_error(&experiences_tmp, e))?;
 
-    let episodes_tmp = temp(&outputs[1]);
+    let episodes_tmp = temp_path(&outputs[1]);
     {
         let file = File::create(&episodes_tmp).map_err(|e| Error::io(&episodes_tmp, e))?;
         let mut writer = ArrowWriter::try_new(file, episode_schema(), Some(writer_properties(1 << 16, Some(&provenance_json))))
@@ -739,11 +722,11 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
             .collect(),
         provenance,
     };
-    let dataset_tmp = temp(&outputs[2]);
+    let dataset_tmp = temp_path(&outputs[2]);
     std::fs::write(&dataset_tmp, serde_json::to_vec_pretty(&info).expect("dataset info serializes"))
         .map_err(|e| Error::io(&dataset_tmp, e))?;
     for path in &outputs {
-        std::fs::rename(temp(path), path).map_err(|e| Error::io(path, e))?;
+        std::fs::rename(temp_path(path), path).map_err(|e| Error::io(path, e))?;
     }
     guard.0.clear();
     Ok(ExtractSummary {
@@ -838,9 +821,4 @@ struct DatasetInfo {
     files: DatasetFiles,
     columns: Vec<ColumnRecord>,
     provenance: Provenance,
-}
-
-/// Writes a small JSON file atomically (re-exported for the CLI's `--json` outputs).
-pub fn write_json(path: &Path, value: &impl Serialize) -> Result<()> {
-    write_atomic(path, &serde_json::to_vec_pretty(value).expect("serializes"))
 }

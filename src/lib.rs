@@ -11,6 +11,7 @@ pub mod formats;
 pub mod inspect;
 pub mod model;
 pub mod output;
+pub mod progress;
 pub mod provenance;
 pub mod rewards;
 pub mod seed;

@@ -50,11 +50,16 @@ pub fn prepare_dir(dir: &Path, force: bool, owned: impl Fn(&str) -> bool) -> Res
     Ok(())
 }
 
+/// The temporary name an output is written under until it is complete: `<path>.tmp`.
+pub fn temp_path(path: &Path) -> std::path::PathBuf {
+    let mut name = path.as_os_str().to_owned();
+    name.push(TEMP_SUFFIX);
+    std::path::PathBuf::from(name)
+}
+
 /// Writes `bytes` to `path` through a temporary file renamed into place when complete.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let mut temp = path.as_os_str().to_owned();
-    temp.push(TEMP_SUFFIX);
-    let temp = std::path::PathBuf::from(temp);
+    let temp = temp_path(path);
     std::fs::write(&temp, bytes).map_err(|e| Error::io(&temp, e))?;
     std::fs::rename(&temp, path).map_err(|e| Error::io(path, e))
 }

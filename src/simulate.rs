@@ -15,6 +15,7 @@ use crate::error::{Error, Result};
 use crate::formats::episode_log::{block_frame, EpisodeLogWriter};
 use crate::formats::proto;
 use crate::output;
+use crate::progress::{progress_bar, worker_pool};
 use crate::provenance;
 use crate::rewards::RewardModel;
 use crate::seed::episode_seed;
@@ -146,20 +147,8 @@ pub fn run(options: &SimulateOptions) -> Result<RunSummary> {
     let config_toml = config.to_toml();
     let config_sha = sha256_hex(config_toml.as_bytes());
 
-    let progress = if options.progress {
-        indicatif::ProgressBar::new(options.episodes as u64)
-    } else {
-        indicatif::ProgressBar::hidden()
-    };
-    progress.set_style(
-        indicatif::ProgressStyle::with_template("{spinner} simulate [{bar:30}] {pos}/{len} episodes {msg} ({eta})")
-            .expect("a valid progress template")
-            .progress_chars("=> "),
-    );
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(options.jobs.unwrap_or(0))
-        .build()
-        .map_err(|e| Error::Invalid(format!("cannot start {:?} worker threads: {e}", options.jobs)))?;
+    let progress = progress_bar("simulate", "episodes", options.episodes as u64, options.progress);
+    let pool = worker_pool(options.jobs)?;
     let pushes_done = std::sync::atomic::AtomicU64::new(0);
     let results: Vec<Result<EpisodeSummary>> = pool.install(|| {
         (0..options.episodes)

@@ -2,17 +2,15 @@
 //! only the scalar columns it needs, so it is cheap on any dataset size.
 
 use std::fmt::Write as _;
-use std::fs::File;
 use std::path::Path;
 
 use arrow::array::{Array, AsArray};
 use arrow::datatypes::{Float32Type, UInt32Type, UInt8Type};
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-use parquet::arrow::ProjectionMask;
 use serde::Serialize;
 
 use crate::error::{Error, Result};
 use crate::extract::TableI;
+use crate::formats::parquet_read::ProjectedTable;
 
 /// Summary of one reward column.
 #[derive(Debug, Clone, Default, Serialize)]
@@ -90,41 +88,27 @@ impl Accumulator {
 
 /// Computes the statistics of an experiences.parquet file.
 pub fn dataset_stats(path: &Path) -> Result<DatasetStats> {
+    let mut wanted: Vec<&str> = vec!["episode_index", "new_in_box", "new_on_floor"];
+    wanted.extend(REWARD_COLUMNS);
+    let mut reader = ProjectedTable::open(path, &wanted)?;
     let input = |problem: String| Error::Input {
         path: path.to_path_buf(),
         problem,
     };
-    let file = File::open(path).map_err(|e| Error::io(path, e))?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(file)
-        .map_err(|e| input(format!("is not a readable Parquet file: {e}")))?;
-    let mut wanted: Vec<&str> = vec!["episode_index", "new_in_box", "new_on_floor"];
-    wanted.extend(REWARD_COLUMNS);
-    let arrow_schema = builder.schema().clone();
-    for name in &wanted {
-        if arrow_schema.field_with_name(name).is_err() {
-            return Err(input(format!("lacks the column `{name}` (not a pushbox experience table?)")));
-        }
-    }
-    let mask = ProjectionMask::columns(builder.parquet_schema(), wanted.iter().copied());
-    let reader = builder
-        .with_projection(mask)
-        .build()
-        .map_err(|e| input(format!("cannot be read: {e}")))?;
     let mut table = TableI::default();
     let mut accumulators: Vec<Accumulator> = REWARD_COLUMNS.iter().map(|_| Accumulator::default()).collect();
     let mut episodes = std::collections::BTreeSet::new();
-    for batch in reader {
-        let batch = batch.map_err(|e| input(format!("cannot be read: {e}")))?;
-        let column = |name: &str| batch.column_by_name(name).expect("projected columns are present");
+    while let Some(batch) = reader.next_batch()? {
+        let column = |name: &str| reader.column(&batch, name);
         let type_error = |name: &str| input(format!("column `{name}` has an unexpected type"));
-        let change = column("reward_change")
+        let change = column("reward_change")?
             .as_primitive_opt::<Float32Type>()
             .ok_or_else(|| type_error("reward_change"))?;
-        let in_box = column("new_in_box").as_primitive_opt::<UInt8Type>().ok_or_else(|| type_error("new_in_box"))?;
-        let on_floor = column("new_on_floor")
+        let in_box = column("new_in_box")?.as_primitive_opt::<UInt8Type>().ok_or_else(|| type_error("new_in_box"))?;
+        let on_floor = column("new_on_floor")?
             .as_primitive_opt::<UInt8Type>()
             .ok_or_else(|| type_error("new_on_floor"))?;
-        let episode = column("episode_index")
+        let episode = column("episode_index")?
             .as_primitive_opt::<UInt32Type>()
             .ok_or_else(|| type_error("episode_index"))?;
         table.pushes += batch.num_rows() as u64;
@@ -133,7 +117,7 @@ pub fn dataset_stats(path: &Path) -> Result<DatasetStats> {
         table.with_object_on_floor += on_floor.values().iter().filter(|&&v| v > 0).count() as u64;
         episodes.extend(episode.values().iter().copied());
         for (acc, name) in accumulators.iter_mut().zip(REWARD_COLUMNS) {
-            let values = column(name).as_primitive_opt::<Float32Type>().ok_or_else(|| type_error(name))?;
+            let values = column(name)?.as_primitive_opt::<Float32Type>().ok_or_else(|| type_error(name))?;
             if values.null_count() > 0 {
                 return Err(input(format!("column `{name}` has nulls")));
             }

@@ -145,7 +145,7 @@ fn cube(center: [f64; 3], size: [f64; 3], rgb: [f32; 3], alpha: f64) -> fg::Cube
 impl EpisodeLogWriter {
     /// Opens `<final_path>.tmp` and registers every channel.
     pub fn create(final_path: &Path, chunk_bytes: u64) -> Result<Self> {
-        let temp_path = temp_name(final_path);
+        let temp_path = crate::output::temp_path(final_path);
         let file = File::create(&temp_path).map_err(|e| Error::io(&temp_path, e))?;
         let mcap_err = |source| Error::Mcap {
             path: temp_path.clone(),
@@ -480,11 +480,4 @@ impl EpisodeLogWriter {
         std::fs::rename(&self.temp_path, &self.final_path).map_err(|e| Error::io(&self.final_path, e))?;
         Ok(self.final_path)
     }
-}
-
-/// The temporary name a file is written under before it is complete.
-pub fn temp_name(final_path: &Path) -> PathBuf {
-    let mut name = final_path.as_os_str().to_owned();
-    name.push(".tmp");
-    PathBuf::from(name)
 }

@@ -3,6 +3,7 @@
 
 pub mod episode_log;
 pub mod episode_read;
+pub mod parquet_read;
 
 /// Our own messages, generated at build time from `schemas/pushbox.proto`.
 pub mod proto {

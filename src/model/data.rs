@@ -3,18 +3,16 @@
 //! correlated, so an episode is never split).
 
 use std::collections::BTreeSet;
-use std::fs::File;
 use std::path::Path;
 
 use arrow::array::{Array, AsArray, FixedSizeListArray};
 use arrow::datatypes::{Float32Type, UInt16Type, UInt32Type, UInt8Type};
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-use parquet::arrow::ProjectionMask;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::error::{Error, Result};
+use crate::formats::parquet_read::ProjectedTable;
 
 /// Columns read for training, in this order.
 pub const TRAINING_COLUMNS: [&str; 13] = [
@@ -92,41 +90,21 @@ fn flat_heightmaps(column: &dyn Array, path: &Path, name: &str, resolution: usiz
 /// Reads the training columns of an experience table whose heightmaps must be
 /// `resolution` x `resolution`.
 pub fn load_experiences(path: &Path, resolution: usize) -> Result<Experiences> {
+    let mut reader = ProjectedTable::open(path, &TRAINING_COLUMNS)?;
     let input = |problem: String| Error::Input {
         path: path.to_path_buf(),
         problem,
     };
-    let file = File::open(path).map_err(|e| Error::io(path, e))?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(file)
-        .map_err(|e| input(format!("is not a readable Parquet file: {e}")))?;
-    let schema = builder.schema().clone();
-    let missing: Vec<&str> = TRAINING_COLUMNS
-        .iter()
-        .copied()
-        .filter(|name| schema.field_with_name(name).is_err())
-        .collect();
-    if !missing.is_empty() {
-        return Err(input(format!(
-            "lacks the required columns {} (not a pushbox experience table?)",
-            missing.join(", ")
-        )));
-    }
-    let mask = ProjectionMask::columns(builder.parquet_schema(), TRAINING_COLUMNS.iter().copied());
-    let reader = builder
-        .with_projection(mask)
-        .build()
-        .map_err(|e| input(format!("cannot be read: {e}")))?;
     let mut out = Experiences {
         resolution,
         ..Default::default()
     };
-    for batch in reader {
-        let batch = batch.map_err(|e| input(format!("cannot be read: {e}")))?;
-        let column = |name: &str| batch.column_by_name(name).expect("projected columns are present").clone();
+    while let Some(batch) = reader.next_batch()? {
+        let column = |name: &str| reader.column(&batch, name).cloned();
         let wrong = |name: &str| input(format!("column `{name}` has an unexpected type"));
         macro_rules! primitive {
             ($name:expr, $ty:ty) => {
-                column($name).as_primitive_opt::<$ty>().ok_or_else(|| wrong($name))?.values().to_vec()
+                column($name)?.as_primitive_opt::<$ty>().ok_or_else(|| wrong($name))?.values().to_vec()
             };
         }
         out.episode.extend(primitive!("episode_index", UInt32Type));
@@ -148,13 +126,13 @@ pub fn load_experiences(path: &Path, resolution: usize) -> Result<Experiences> {
         }
         out.reward_change.extend(primitive!("reward_change", Float32Type));
         out.reward_push.extend(primitive!("reward_push", Float32Type));
-        let terminated = column("terminated");
+        let terminated = column("terminated")?;
         let terminated = terminated.as_boolean_opt().ok_or_else(|| wrong("terminated"))?;
         out.terminated.extend((0..terminated.len()).map(|i| terminated.value(i)));
         out.heightmap
-            .extend(flat_heightmaps(column("heightmap").as_ref(), path, "heightmap", resolution)?);
+            .extend(flat_heightmaps(column("heightmap")?.as_ref(), path, "heightmap", resolution)?);
         out.next_heightmap
-            .extend(flat_heightmaps(column("next_heightmap").as_ref(), path, "next_heightmap", resolution)?);
+            .extend(flat_heightmaps(column("next_heightmap")?.as_ref(), path, "next_heightmap", resolution)?);
     }
     if out.is_empty() {
         return Err(input("holds no experiences".into()));
