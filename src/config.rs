@@ -21,6 +21,273 @@ pub struct Config {
     pub simulation: SimulationConfig,
     #[serde(default)]
     pub rewards: RewardConfig,
+    #[serde(default)]
+    pub train: TrainConfig,
+}
+
+/// Which networks a model has and what it is trained on (the paper's Table II).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Variant {
+    /// One network with the Q head, trained on L_Q; the policy maximizes Q.
+    SHead,
+    /// Two networks, one with the Q head (L_Q), one with the mask head (L_M); policy Q * M.
+    TNets,
+    /// One network with both heads, w1 L_Q + w2 L_Qm + w3 L_M; the policy maximizes Q_m.
+    MHead,
+}
+
+impl Variant {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Variant::SHead => "shead",
+            Variant::TNets => "tnets",
+            Variant::MHead => "mhead",
+        }
+    }
+
+    /// The loss terms a variant trains on when `train.losses` is not set.
+    pub fn default_losses(&self) -> Vec<LossTerm> {
+        match self {
+            Variant::SHead => vec![LossTerm::Q],
+            Variant::TNets => vec![LossTerm::Q, LossTerm::M],
+            Variant::MHead => vec![LossTerm::Q, LossTerm::Qm, LossTerm::M],
+        }
+    }
+}
+
+/// One per-action loss term of Eq. 8.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LossTerm {
+    /// L_Q = MSE(Q(s, a), y)
+    Q,
+    /// L_Qm = MSE(Q_m(s, a), y)
+    Qm,
+    /// L_M = BCE(M(s, a), R^c)
+    M,
+}
+
+impl LossTerm {
+    pub const ALL: [LossTerm; 3] = [LossTerm::Q, LossTerm::Qm, LossTerm::M];
+
+    pub fn name(&self) -> &'static str {
+        match self {
+            LossTerm::Q => "q",
+            LossTerm::Qm => "qm",
+            LossTerm::M => "m",
+        }
+    }
+
+    pub fn parse(text: &str) -> Option<Self> {
+        match text.trim() {
+            "q" => Some(LossTerm::Q),
+            "qm" => Some(LossTerm::Qm),
+            "m" => Some(LossTerm::M),
+            _ => None,
+        }
+    }
+
+    /// Index into `train.loss_weights` (w1, w2, w3).
+    pub fn index(&self) -> usize {
+        match self {
+            LossTerm::Q => 0,
+            LossTerm::Qm => 1,
+            LossTerm::M => 2,
+        }
+    }
+}
+
+/// Offline training of the `train` stage (paper Sec. II-D, III-A).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    pub model: Variant,
+    pub encoding: crate::model::network::Encoding,
+    /// Channels of the front (F).
+    pub front_channels: usize,
+    /// Channels of the hourglass (C; 64 in the paper).
+    pub channels: usize,
+    /// Kernel size of both head convolutions (7 in the reference code; 3 is much cheaper on CPU).
+    pub head_kernel: usize,
+    /// Gaussian kernel loss sigma in 224-scale pixels (2 mm each), or "none" for the plain
+    /// single-action loss.
+    #[serde(with = "kernel_sigma")]
+    pub kernel_sigma_px_224: Option<f64>,
+    /// The terms the kernel applies to; the others use the performed action only.
+    pub kernel_terms: Vec<LossTerm>,
+    /// The terms trained on; unset means the variant's own (shead: q; tnets: q, m; mhead: q, qm, m).
+    pub losses: Option<Vec<LossTerm>>,
+    /// (w1, w2, w3) of Eq. 8 for L_Q, L_Qm, L_M.
+    pub loss_weights: [f64; 3],
+    /// Discount factor; 0 is the paper's offline setting.
+    pub gamma: f64,
+    /// With gamma > 0: optimizer steps between copies of the online network into the target network.
+    pub target_update_steps: u64,
+    pub epochs: u32,
+    /// Stop after this many epochs without a lower validation loss.
+    pub patience: u32,
+    pub batch_size: usize,
+    pub learning_rate: f64,
+    /// Share of episodes held out for validation.
+    pub validation_fraction: f64,
+    /// Cap on optimizer steps per epoch (unset: the whole training split).
+    pub max_batches_per_epoch: Option<u64>,
+    /// Seed of the weight initialization, the split and the batch order.
+    pub seed: u64,
+    /// Heightmap normalization: input = (h - offset) / scale (table top 0, floor -2 with the
+    /// defaults).
+    pub heightmap_offset_m: f64,
+    pub heightmap_scale_m: f64,
+    /// Tables whose heightmaps fit in this many MiB are loaded once; larger ones are streamed by
+    /// row group through a shuffle buffer.
+    pub memory_budget_mib: u64,
+    /// Rows held by the shuffle buffer when streaming.
+    pub shuffle_buffer_rows: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            model: Variant::MHead,
+            encoding: crate::model::network::Encoding::VisEnc,
+            front_channels: 32,
+            channels: 64,
+            head_kernel: 7,
+            kernel_sigma_px_224: Some(5.0),
+            kernel_terms: LossTerm::ALL.to_vec(),
+            losses: None,
+            loss_weights: [1.0, 1.0, 100.0],
+            gamma: 0.0,
+            target_update_steps: 500,
+            epochs: 30,
+            patience: 5,
+            batch_size: 8,
+            learning_rate: 1e-4,
+            validation_fraction: 0.15,
+            max_batches_per_epoch: None,
+            seed: 1,
+            heightmap_offset_m: 0.2,
+            heightmap_scale_m: 0.1,
+            memory_budget_mib: 4096,
+            shuffle_buffer_rows: 2048,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// The loss terms this run trains on.
+    pub fn effective_losses(&self) -> Vec<LossTerm> {
+        let mut terms = self.losses.clone().unwrap_or_else(|| self.model.default_losses());
+        terms.sort();
+        terms.dedup();
+        terms
+    }
+
+    /// Checks the section; on failure returns the dotted field and what was expected.
+    pub fn validate(&self) -> std::result::Result<(), (String, String)> {
+        let field = |name: &str, problem: String| Err((format!("train.{name}"), problem));
+        for (name, value) in [
+            ("front_channels", self.front_channels),
+            ("batch_size", self.batch_size),
+            ("epochs", self.epochs as usize),
+            ("patience", self.patience as usize),
+            ("shuffle_buffer_rows", self.shuffle_buffer_rows),
+        ] {
+            if value == 0 {
+                return field(name, "is 0; expected a positive count".into());
+            }
+        }
+        if self.channels < 2 || self.channels % 2 != 0 {
+            return field("channels", format!("is {}; expected an even count >= 2 (residual blocks halve it)", self.channels));
+        }
+        if self.head_kernel == 0 || self.head_kernel % 2 == 0 {
+            return field("head_kernel", format!("is {}; expected an odd kernel size", self.head_kernel));
+        }
+        if let Some(sigma) = self.kernel_sigma_px_224 {
+            if !(sigma.is_finite() && sigma > 0.0) {
+                return field("kernel_sigma_px_224", format!("is {sigma}; expected a positive number or \"none\""));
+            }
+        }
+        if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
+            return field("learning_rate", format!("is {}; expected a positive number", self.learning_rate));
+        }
+        if !(self.validation_fraction > 0.0 && self.validation_fraction < 1.0) {
+            return field("validation_fraction", format!("is {}; expected a share in (0, 1)", self.validation_fraction));
+        }
+        if !(self.gamma >= 0.0 && self.gamma < 1.0) {
+            return field("gamma", format!("is {}; expected a discount in [0, 1)", self.gamma));
+        }
+        if self.gamma > 0.0 && self.target_update_steps == 0 {
+            return field("target_update_steps", "is 0; expected a positive count when gamma > 0".into());
+        }
+        if self.max_batches_per_epoch == Some(0) {
+            return field("max_batches_per_epoch", "is 0; expected a positive count or no value".into());
+        }
+        if !(self.heightmap_scale_m.is_finite() && self.heightmap_scale_m > 0.0) {
+            return field("heightmap_scale_m", format!("is {}; expected a positive number", self.heightmap_scale_m));
+        }
+        if !self.heightmap_offset_m.is_finite() {
+            return field("heightmap_offset_m", "expected a finite number".into());
+        }
+        for (i, w) in self.loss_weights.iter().enumerate() {
+            if !(w.is_finite() && *w >= 0.0) {
+                return field(&format!("loss_weights[{i}]"), format!("is {w}; expected a number >= 0"));
+            }
+        }
+        let losses = self.effective_losses();
+        let names = |terms: &[LossTerm]| terms.iter().map(LossTerm::name).collect::<Vec<_>>().join(",");
+        let fits = match self.model {
+            Variant::SHead => losses == [LossTerm::Q],
+            Variant::TNets => losses == [LossTerm::Q, LossTerm::M],
+            Variant::MHead => !losses.is_empty(),
+        };
+        if !fits {
+            let expected = match self.model {
+                Variant::SHead => "q (SHead has only the Q head)",
+                Variant::TNets => "q,m (TNets trains its Q net on L_Q and its mask net on L_M)",
+                Variant::MHead => "a non-empty subset of q,qm,m",
+            };
+            return field("losses", format!("is [{}] for {}; expected {expected}", names(&losses), self.model.name()));
+        }
+        if let Some(term) = losses.iter().find(|t| self.loss_weights[t.index()] == 0.0) {
+            return field(
+                &format!("loss_weights[{}]", term.index()),
+                format!("is 0 for the trained term {}; drop the term from train.losses instead", term.name()),
+            );
+        }
+        Ok(())
+    }
+}
+
+/// `kernel_sigma_px_224`: a number, or the string "none".
+mod kernel_sigma {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(value: &Option<f64>, serializer: S) -> Result<S::Ok, S::Error> {
+        match value {
+            Some(sigma) => serializer.serialize_f64(*sigma),
+            None => serializer.serialize_str("none"),
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(deserializer: D) -> Result<Option<f64>, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Raw {
+            Number(f64),
+            Integer(i64),
+            Text(String),
+        }
+        match Raw::deserialize(deserializer)? {
+            Raw::Number(sigma) => Ok(Some(sigma)),
+            Raw::Integer(sigma) => Ok(Some(sigma as f64)),
+            Raw::Text(text) if text == "none" => Ok(None),
+            Raw::Text(text) => Err(serde::de::Error::custom(format!(
+                "is \"{text}\"; expected a sigma in 224-scale pixels or \"none\""
+            ))),
+        }
+    }
 }
 
 /// The paper's rewards (Eqs. 1-3), computed by `extract`. Pixel quantities are at the paper's
@@ -388,6 +655,7 @@ impl Config {
                 ),
             );
         }
+        self.train.validate()?;
         if s.tf_rate_hz > s.physics_rate_hz {
             return field(
                 "simulation.tf_rate_hz",

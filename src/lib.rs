@@ -18,5 +18,6 @@ pub mod seed;
 pub mod sim;
 pub mod simulate;
 pub mod stats;
+pub mod train;
 
 pub use error::{Error, Result};

@@ -34,6 +34,9 @@ enum Command {
     /// Turn MCAP episode logs into Parquet experience tables with the paper's rewards.
     #[command(after_help = "Example:\n  pushbox extract --episodes runs/quick/episodes --out runs/quick")]
     Extract(ExtractArgs),
+    /// Train a SHead / TNets / MHead model offline on an experience table.
+    #[command(after_help = "Examples:\n  pushbox train --config pipelines/quick.toml --data runs/quick/experiences.parquet --out runs/quick/models/mhead-visenc\n  pushbox train --config pipelines/quick.toml --data runs/quick/experiences.parquet --out runs/quick/models/shead-botenc \\\n      --model shead --encoding botenc --kernel-sigma none --epochs 10 --seed 3\n  pushbox train ... --out runs/quick/models/mhead-visenc --resume   (after an interruption)")]
+    Train(TrainArgs),
     /// Print the paper's Table I and reward summaries for an experience table.
     #[command(after_help = "Example:\n  pushbox stats runs/quick/experiences.parquet --json")]
     Stats(StatsArgs),
@@ -87,6 +90,54 @@ struct ExtractArgs {
     /// Worker threads (default: all cores). Outputs do not depend on it.
     #[arg(long)]
     jobs: Option<usize>,
+}
+
+#[derive(Args, Debug)]
+struct TrainArgs {
+    /// Pipeline configuration (TOML; its [train] and [world] sections are used).
+    #[arg(long)]
+    config: PathBuf,
+    /// An experiences.parquet written by `extract` at the config's resolution.
+    #[arg(long)]
+    data: PathBuf,
+    /// Model directory: config.json, weights.safetensors, metrics.parquet.
+    #[arg(long)]
+    out: PathBuf,
+    /// Model variant (default: train.model).
+    #[arg(long, value_parser = ["shead", "tnets", "mhead"])]
+    model: Option<String>,
+    /// Target encoding (default: train.encoding).
+    #[arg(long, value_parser = ["botenc", "visenc", "combined"])]
+    encoding: Option<String>,
+    /// Gaussian kernel sigma in 224-scale pixels, or `none` (default: train.kernel_sigma_px_224).
+    #[arg(long)]
+    kernel_sigma: Option<String>,
+    /// Loss terms, comma-separated from q, qm, m (default: the variant's own).
+    #[arg(long, value_delimiter = ',')]
+    losses: Option<Vec<String>>,
+    /// Maximum epochs (default: train.epochs).
+    #[arg(long)]
+    epochs: Option<u32>,
+    /// Seed of initialization, split and batch order (default: train.seed).
+    #[arg(long)]
+    seed: Option<u64>,
+    #[arg(long)]
+    batch_size: Option<usize>,
+    #[arg(long)]
+    learning_rate: Option<f64>,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    jobs: Option<usize>,
+    /// Replace an earlier model in --out.
+    #[arg(long, conflicts_with = "resume")]
+    force: bool,
+    /// Continue an interrupted run in --out from its last checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// Pause after this many epochs of this invocation, keeping the checkpoint for --resume
+    /// (for time-limited jobs).
+    #[arg(long)]
+    stop_after: Option<u32>,
 }
 
 #[derive(Args, Debug)]
@@ -154,6 +205,83 @@ fn load_config(path: &PathBuf) -> Result<pushbox::config::LoadedConfig> {
     Config::load(path).context("invalid configuration")
 }
 
+/// Applies the command-line overrides to the [train] section and validates the result.
+fn train_config(args: &TrainArgs) -> Result<pushbox::config::LoadedConfig> {
+    use pushbox::config::LossTerm;
+    let mut loaded = load_config(&args.config)?;
+    let train = &mut loaded.config.train;
+    // clap's value_parser has already restricted these to the serde names.
+    let name = |value: &str| serde_json::Value::String(value.to_string());
+    if let Some(model) = &args.model {
+        train.model = serde_json::from_value(name(model)).with_context(|| format!("--model {model}"))?;
+    }
+    if let Some(encoding) = &args.encoding {
+        train.encoding = serde_json::from_value(name(encoding)).with_context(|| format!("--encoding {encoding}"))?;
+    }
+    if let Some(sigma) = &args.kernel_sigma {
+        train.kernel_sigma_px_224 = match sigma.as_str() {
+            "none" => None,
+            text => Some(text.parse::<f64>().ok().filter(|s| s.is_finite() && *s > 0.0).with_context(|| {
+                format!("--kernel-sigma {text}: expected a positive sigma in 224-scale pixels or `none`")
+            })?),
+        };
+    }
+    if let Some(losses) = &args.losses {
+        let terms: Option<Vec<LossTerm>> = losses.iter().map(|t| LossTerm::parse(t)).collect();
+        train.losses = Some(terms.with_context(|| {
+            format!("--losses {}: expected a comma-separated list of q, qm, m", losses.join(","))
+        })?);
+    }
+    if let Some(epochs) = args.epochs {
+        train.epochs = epochs;
+    }
+    if let Some(seed) = args.seed {
+        train.seed = seed;
+    }
+    if let Some(batch_size) = args.batch_size {
+        train.batch_size = batch_size;
+    }
+    if let Some(learning_rate) = args.learning_rate {
+        train.learning_rate = learning_rate;
+    }
+    if let Err((field, problem)) = train.validate() {
+        anyhow::bail!("{} with the command-line flags: {field}: {problem}", args.config.display());
+    }
+    Ok(loaded)
+}
+
+fn train(args: TrainArgs) -> Result<()> {
+    let options = pushbox::train::TrainOptions {
+        config: train_config(&args)?,
+        data: args.data.clone(),
+        out: args.out.clone(),
+        force: args.force,
+        resume: args.resume,
+        stop_after: args.stop_after,
+        jobs: args.jobs,
+        progress: true,
+    };
+    let summary = pushbox::train::run(&options).with_context(|| format!("train into {} failed", args.out.display()))?;
+    println!("epoch  train loss  val loss  samples/s");
+    for m in &summary.metrics {
+        println!(
+            "{:>5}  {:>10.5}  {:>8.5}  {:>9.1}{}",
+            m.epoch,
+            m.train.total,
+            m.validation.total,
+            m.samples_per_s,
+            if m.epoch == summary.best_epoch { "  <- kept" } else { "" }
+        );
+    }
+    if summary.finished {
+        println!("stopped: {}; best epoch {}", summary.stop_reason, summary.best_epoch);
+        println!("model: {}", args.out.display());
+    } else {
+        println!("paused after epoch {}; continue with --resume", summary.metrics.len());
+    }
+    Ok(())
+}
+
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Simulate(args) => {
@@ -202,6 +330,7 @@ fn run(cli: Cli) -> Result<()> {
             }
             println!("dataset: {}", args.out.display());
         }
+        Command::Train(args) => train(args)?,
         Command::Stats(args) => {
             let stats = pushbox::stats::dataset_stats(&args.file)?;
             if args.json {

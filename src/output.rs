@@ -19,7 +19,13 @@ pub fn prepare_dir(dir: &Path, force: bool, owned: impl Fn(&str) -> bool) -> Res
         let entry = entry.map_err(|e| Error::io(dir, e))?;
         let name = entry.file_name().to_string_lossy().into_owned();
         if name.ends_with(TEMP_SUFFIX) && owned(name.trim_end_matches(TEMP_SUFFIX)) {
-            std::fs::remove_file(entry.path()).map_err(|e| Error::io(entry.path(), e))?;
+            let path = entry.path();
+            let removed = if path.is_dir() {
+                std::fs::remove_dir_all(&path)
+            } else {
+                std::fs::remove_file(&path)
+            };
+            removed.map_err(|e| Error::io(&path, e))?;
             tracing::info!("removed {} left by an interrupted run", entry.path().display());
         } else {
             existing.push((name, entry.path()));
@@ -45,7 +51,12 @@ pub fn prepare_dir(dir: &Path, force: bool, owned: impl Fn(&str) -> bool) -> Res
         });
     }
     for (_, path) in existing {
-        std::fs::remove_file(&path).map_err(|e| Error::io(&path, e))?;
+        let removed = if path.is_dir() {
+            std::fs::remove_dir_all(&path)
+        } else {
+            std::fs::remove_file(&path)
+        };
+        removed.map_err(|e| Error::io(&path, e))?;
     }
     Ok(())
 }

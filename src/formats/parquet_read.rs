@@ -20,6 +20,11 @@ pub struct ProjectedTable {
 impl ProjectedTable {
     /// Opens `path` reading only `columns`; every one must exist.
     pub fn open(path: &Path, columns: &[&str]) -> Result<Self> {
+        Self::open_row_groups(path, columns, None)
+    }
+
+    /// Like `open`, reading only the given row groups (in that order) when `row_groups` is set.
+    pub fn open_row_groups(path: &Path, columns: &[&str], row_groups: Option<Vec<usize>>) -> Result<Self> {
         let input = |problem: String| Error::Input {
             path: path.to_path_buf(),
             problem,
@@ -39,14 +44,21 @@ impl ProjectedTable {
             )));
         }
         let mask = ProjectionMask::columns(builder.parquet_schema(), columns.iter().copied());
+        let mut builder = builder.with_projection(mask);
+        if let Some(groups) = row_groups {
+            builder = builder.with_row_groups(groups);
+        }
         let reader = builder
-            .with_projection(mask)
             .build()
             .map_err(|e| input(format!("cannot be read: {e}")))?;
         Ok(Self {
             path: path.to_path_buf(),
             reader,
         })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
     }
 
     /// An error about this table.

@@ -3,7 +3,7 @@
 //! correlated, so an episode is never split).
 
 use std::collections::BTreeSet;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use arrow::array::{Array, AsArray, FixedSizeListArray};
 use arrow::datatypes::{Float32Type, UInt16Type, UInt32Type, UInt8Type};
@@ -13,6 +13,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::error::{Error, Result};
 use crate::formats::parquet_read::ProjectedTable;
+use crate::model::input::BoxInfo;
 
 /// Columns read for training, in this order.
 pub const TRAINING_COLUMNS: [&str; 13] = [
@@ -31,7 +32,7 @@ pub const TRAINING_COLUMNS: [&str; 13] = [
     "box_width_m",
 ];
 
-/// The experiences of a table, column-wise.
+/// The experiences of a table (or of some of its row groups), column-wise.
 #[derive(Debug, Clone, Default)]
 pub struct Experiences {
     pub resolution: usize,
@@ -50,6 +51,13 @@ pub struct Experiences {
 }
 
 impl Experiences {
+    pub fn empty(resolution: usize) -> Self {
+        Self {
+            resolution,
+            ..Default::default()
+        }
+    }
+
     pub fn len(&self) -> usize {
         self.episode.len()
     }
@@ -58,9 +66,99 @@ impl Experiences {
         self.episode.is_empty()
     }
 
+    fn plane(&self) -> usize {
+        self.resolution * self.resolution
+    }
+
     pub fn heightmap(&self, row: usize) -> &[f32] {
-        let n = self.resolution * self.resolution;
+        let n = self.plane();
         &self.heightmap[row * n..(row + 1) * n]
+    }
+
+    pub fn next_heightmap(&self, row: usize) -> &[f32] {
+        let n = self.plane();
+        &self.next_heightmap[row * n..(row + 1) * n]
+    }
+
+    pub fn box_info(&self, row: usize) -> BoxInfo {
+        BoxInfo {
+            uv: self.box_uv[row],
+            side: self.box_side[row],
+            inner_width_m: self.box_width_m[row],
+        }
+    }
+
+    /// Appends row `row` of `other`.
+    pub fn push_row(&mut self, other: &Experiences, row: usize) {
+        self.episode.push(other.episode[row]);
+        self.terminated.push(other.terminated[row]);
+        self.box_uv.push(other.box_uv[row]);
+        self.box_side.push(other.box_side[row]);
+        self.box_width_m.push(other.box_width_m[row]);
+        self.action.push(other.action[row]);
+        self.heightmap.extend_from_slice(other.heightmap(row));
+        self.next_heightmap.extend_from_slice(other.next_heightmap(row));
+        self.reward_change.push(other.reward_change[row]);
+        self.reward_push.push(other.reward_push[row]);
+    }
+
+    /// Removes row `row`, moving the last row into its place (O(1) per column).
+    pub fn swap_remove(&mut self, row: usize) {
+        let n = self.plane();
+        let last = self.len() - 1;
+        self.episode.swap_remove(row);
+        self.terminated.swap_remove(row);
+        self.box_uv.swap_remove(row);
+        self.box_side.swap_remove(row);
+        self.box_width_m.swap_remove(row);
+        self.action.swap_remove(row);
+        self.reward_change.swap_remove(row);
+        self.reward_push.swap_remove(row);
+        for maps in [&mut self.heightmap, &mut self.next_heightmap] {
+            if row != last {
+                maps.copy_within(last * n..(last + 1) * n, row * n);
+            }
+            maps.truncate(last * n);
+        }
+    }
+
+    fn append_batch(&mut self, reader: &ProjectedTable, batch: &arrow::array::RecordBatch) -> Result<()> {
+        let resolution = self.resolution;
+        let path = reader.path().to_path_buf();
+        let column = |name: &str| reader.column(batch, name).cloned();
+        let wrong = |name: &str| reader.error(format!("column `{name}` has an unexpected type"));
+        macro_rules! primitive {
+            ($name:expr, $ty:ty) => {
+                column($name)?.as_primitive_opt::<$ty>().ok_or_else(|| wrong($name))?.values().to_vec()
+            };
+        }
+        self.episode.extend(primitive!("episode_index", UInt32Type));
+        let u: Vec<f32> = primitive!("box_u", Float32Type);
+        let v: Vec<f32> = primitive!("box_v", Float32Type);
+        self.box_uv.extend(u.into_iter().zip(v).map(|(u, v)| [u, v]));
+        self.box_side.extend(primitive!("box_side", UInt8Type));
+        self.box_width_m.extend(primitive!("box_width_m", Float32Type));
+        let k: Vec<u8> = primitive!("action_rot", UInt8Type);
+        let r: Vec<u16> = primitive!("action_row", UInt16Type);
+        let c: Vec<u16> = primitive!("action_col", UInt16Type);
+        for ((k, r), c) in k.into_iter().zip(r).zip(c) {
+            if k as u32 >= crate::sim::ROTATIONS || r as usize >= resolution || c as usize >= resolution {
+                return Err(reader.error(format!(
+                    "has an action ({k}, {r}, {c}) outside the {resolution} x {resolution} x 16 action space"
+                )));
+            }
+            self.action.push((k as u32, r as u32, c as u32));
+        }
+        self.reward_change.extend(primitive!("reward_change", Float32Type));
+        self.reward_push.extend(primitive!("reward_push", Float32Type));
+        let terminated = column("terminated")?;
+        let terminated = terminated.as_boolean_opt().ok_or_else(|| wrong("terminated"))?;
+        self.terminated.extend((0..terminated.len()).map(|i| terminated.value(i)));
+        self.heightmap
+            .extend(flat_heightmaps(column("heightmap")?.as_ref(), &path, "heightmap", resolution)?);
+        self.next_heightmap
+            .extend(flat_heightmaps(column("next_heightmap")?.as_ref(), &path, "next_heightmap", resolution)?);
+        Ok(())
     }
 }
 
@@ -87,57 +185,110 @@ fn flat_heightmaps(column: &dyn Array, path: &Path, name: &str, resolution: usiz
     Ok(values.values()[start..start + list.len() * expected as usize].to_vec())
 }
 
-/// Reads the training columns of an experience table whose heightmaps must be
+/// An experience table opened for training: its shape checked, its episode column read, its
+/// row groups listed so it can be loaded whole or streamed.
+#[derive(Debug, Clone)]
+pub struct ExperienceTable {
+    pub path: PathBuf,
+    pub resolution: usize,
+    /// Episode index of every row.
+    pub episodes: Vec<u32>,
+    /// Rows of each row group.
+    pub row_group_rows: Vec<usize>,
+    /// The `pushbox` key-value metadata (the dataset's provenance), when present.
+    pub provenance: Option<serde_json::Value>,
+}
+
+impl ExperienceTable {
+    /// Opens `path`, refusing a table without the training columns or with heightmaps that are
+    /// not `resolution` x `resolution`.
+    pub fn open(path: &Path, resolution: usize) -> Result<Self> {
+        let input = |problem: String| Error::Input {
+            path: path.to_path_buf(),
+            problem,
+        };
+        let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+        let builder = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+            .map_err(|e| input(format!("is not a readable Parquet file: {e}")))?;
+        let missing: Vec<&str> = TRAINING_COLUMNS
+            .iter()
+            .copied()
+            .filter(|name| builder.schema().field_with_name(name).is_err())
+            .collect();
+        if !missing.is_empty() {
+            return Err(input(format!(
+                "lacks the required columns {} (not a pushbox experience table?)",
+                missing.join(", ")
+            )));
+        }
+        for name in ["heightmap", "next_heightmap"] {
+            let field = builder.schema().field_with_name(name).expect("checked above");
+            match field.data_type() {
+                arrow::datatypes::DataType::FixedSizeList(_, length) if *length as usize == resolution * resolution => {}
+                arrow::datatypes::DataType::FixedSizeList(_, length) => {
+                    let side = (*length as f64).sqrt();
+                    return Err(input(format!(
+                        "column `{name}` holds {length} values per row ({side} x {side}), but the configuration's \
+                         world.heightmap_resolution is {resolution} ({} values); train with the config the data was \
+                         simulated with",
+                        resolution * resolution
+                    )));
+                }
+                other => return Err(input(format!("column `{name}` is {other}; expected a fixed-size list of float32"))),
+            }
+        }
+        let metadata = builder.metadata().file_metadata();
+        let provenance = metadata
+            .key_value_metadata()
+            .and_then(|kv| kv.iter().find(|kv| kv.key == "pushbox"))
+            .and_then(|kv| kv.value.as_deref())
+            .and_then(|json| serde_json::from_str(json).ok());
+        let row_group_rows = builder.metadata().row_groups().iter().map(|g| g.num_rows() as usize).collect();
+        let mut reader = ProjectedTable::open(path, &["episode_index"])?;
+        let mut episodes = Vec::new();
+        while let Some(batch) = reader.next_batch()? {
+            let column = reader.column(&batch, "episode_index")?;
+            let values = column
+                .as_primitive_opt::<UInt32Type>()
+                .ok_or_else(|| reader.error("column `episode_index` is not uint32"))?;
+            episodes.extend_from_slice(values.values());
+        }
+        if episodes.is_empty() {
+            return Err(input("holds no experiences".into()));
+        }
+        Ok(Self {
+            path: path.to_path_buf(),
+            resolution,
+            episodes,
+            row_group_rows,
+            provenance,
+        })
+    }
+
+    pub fn rows(&self) -> usize {
+        self.episodes.len()
+    }
+
+    /// Bytes the two heightmap columns take in memory.
+    pub fn heightmap_bytes(&self) -> u64 {
+        self.rows() as u64 * 2 * (self.resolution * self.resolution * 4) as u64
+    }
+
+    /// Loads the given row groups (all when None), in that order.
+    pub fn load(&self, row_groups: Option<Vec<usize>>) -> Result<Experiences> {
+        let mut reader = ProjectedTable::open_row_groups(&self.path, &TRAINING_COLUMNS, row_groups)?;
+        let mut out = Experiences::empty(self.resolution);
+        while let Some(batch) = reader.next_batch()? {
+            out.append_batch(&reader, &batch)?;
+        }
+        Ok(out)
+    }
+}
+
+/// Reads all training columns of an experience table whose heightmaps must be
 /// `resolution` x `resolution`.
 pub fn load_experiences(path: &Path, resolution: usize) -> Result<Experiences> {
-    let mut reader = ProjectedTable::open(path, &TRAINING_COLUMNS)?;
-    let input = |problem: String| Error::Input {
-        path: path.to_path_buf(),
-        problem,
-    };
-    let mut out = Experiences {
-        resolution,
-        ..Default::default()
-    };
-    while let Some(batch) = reader.next_batch()? {
-        let column = |name: &str| reader.column(&batch, name).cloned();
-        let wrong = |name: &str| input(format!("column `{name}` has an unexpected type"));
-        macro_rules! primitive {
-            ($name:expr, $ty:ty) => {
-                column($name)?.as_primitive_opt::<$ty>().ok_or_else(|| wrong($name))?.values().to_vec()
-            };
-        }
-        out.episode.extend(primitive!("episode_index", UInt32Type));
-        let u: Vec<f32> = primitive!("box_u", Float32Type);
-        let v: Vec<f32> = primitive!("box_v", Float32Type);
-        out.box_uv.extend(u.into_iter().zip(v).map(|(u, v)| [u, v]));
-        out.box_side.extend(primitive!("box_side", UInt8Type));
-        out.box_width_m.extend(primitive!("box_width_m", Float32Type));
-        let k: Vec<u8> = primitive!("action_rot", UInt8Type);
-        let r: Vec<u16> = primitive!("action_row", UInt16Type);
-        let c: Vec<u16> = primitive!("action_col", UInt16Type);
-        for ((k, r), c) in k.into_iter().zip(r).zip(c) {
-            if k as u32 >= crate::sim::ROTATIONS || r as usize >= resolution || c as usize >= resolution {
-                return Err(input(format!(
-                    "has an action ({k}, {r}, {c}) outside the {resolution} x {resolution} x 16 action space"
-                )));
-            }
-            out.action.push((k as u32, r as u32, c as u32));
-        }
-        out.reward_change.extend(primitive!("reward_change", Float32Type));
-        out.reward_push.extend(primitive!("reward_push", Float32Type));
-        let terminated = column("terminated")?;
-        let terminated = terminated.as_boolean_opt().ok_or_else(|| wrong("terminated"))?;
-        out.terminated.extend((0..terminated.len()).map(|i| terminated.value(i)));
-        out.heightmap
-            .extend(flat_heightmaps(column("heightmap")?.as_ref(), path, "heightmap", resolution)?);
-        out.next_heightmap
-            .extend(flat_heightmaps(column("next_heightmap")?.as_ref(), path, "next_heightmap", resolution)?);
-    }
-    if out.is_empty() {
-        return Err(input("holds no experiences".into()));
-    }
-    Ok(out)
+    ExperienceTable::open(path, resolution)?.load(None)
 }
 
 /// Splits row indices by episode: a seeded shuffle of the distinct episodes, the first

@@ -1,9 +1,9 @@
 //! The learning core shared by `train` and `evaluate`: the hourglass push network with its
-//! target encodings, and the paper's losses including the Gaussian kernel loss.
-//!
-//! Status: the network and the losses are built and tested; the training loop and the `train`
-//! subcommand are not written yet (see the `train` issue).
+//! target encodings, the network inputs, the paper's losses including the Gaussian kernel loss,
+//! the training data, and a trained model as saved on disk.
 
 pub mod data;
+pub mod input;
 pub mod loss;
 pub mod network;
+pub mod saved;

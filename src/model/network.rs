@@ -197,6 +197,16 @@ impl Outputs {
             _ => None,
         }
     }
+
+    /// The map the policy maximizes: Q * M when there is a mask, else Q.
+    pub fn score(&self) -> Tensor<4> {
+        match (&self.q, &self.mask) {
+            (Some(q), Some(m)) => q.clone() * m.clone(),
+            (Some(q), None) => q.clone(),
+            (None, Some(m)) => m.clone(),
+            (None, None) => unreachable!("a network has at least one head"),
+        }
+    }
 }
 
 #[derive(Module, Debug)]

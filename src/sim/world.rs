@@ -115,6 +115,13 @@ impl BoxPlacement {
         }
     }
 
+    /// The placement whose p_box is `p_box_m` (the inverse of `p_box_m`): what the experience
+    /// tables' box_u, box_v, box_side and box_width_m describe.
+    pub fn from_p_box(world: &WorldConfig, side: TableSide, p_box_m: (f64, f64), inner_width_m: f64) -> Self {
+        let (ax, ay) = side.along();
+        Self::new(world, side, p_box_m.0 * ax + p_box_m.1 * ay, inner_width_m)
+    }
+
     /// A world point from (outward distance from the table centre, coordinate along the side).
     fn to_world(&self, outward: f64, along: f64) -> (f64, f64) {
         let (nx, ny) = self.side.normal();

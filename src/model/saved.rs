@@ -1,0 +1,244 @@
+//! A model as `train` writes it and `evaluate` reads it: the variant's network(s) as one burn
+//! module, `config.json` (the model card: everything needed to rebuild the networks and to
+//! reproduce the run) and `weights.safetensors`.
+//!
+//! Tensor names in `weights.safetensors` are burn module paths under `net.` (the Q network of
+//! TNets, the only network of SHead and MHead) and `mask_net.` (TNets' mask network), e.g.
+//! `net.front_conv.weight`, `net.encoder.0.blocks.2.spatial_bn.running_var`,
+//! `mask_net.mask_head.second.bias`.
+
+use std::path::{Path, PathBuf};
+
+use burn::module::Module;
+use burn::store::{ModuleSnapshot, SafetensorsStore};
+use burn::tensor::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::config::{TrainConfig, Variant, WorldConfig};
+use crate::error::{Error, Result};
+use crate::model::network::{NetworkConfig, Outputs, PushNetwork};
+
+pub const CARD_FILE: &str = "config.json";
+pub const WEIGHTS_FILE: &str = "weights.safetensors";
+pub const METRICS_FILE: &str = "metrics.parquet";
+pub const CARD_FORMAT: &str = "pushbox-model";
+pub const CARD_FORMAT_VERSION: u32 = 1;
+
+/// The networks of one model variant.
+#[derive(Module, Debug)]
+pub struct PushModel {
+    /// SHead: Q head; MHead: both heads; TNets: the Q network.
+    pub net: PushNetwork,
+    /// TNets only: the separately trained mask network.
+    pub mask_net: Option<PushNetwork>,
+}
+
+/// The network configurations of a variant: (net, mask_net).
+pub fn network_configs(train: &TrainConfig, resolution: usize) -> (NetworkConfig, Option<NetworkConfig>) {
+    let base = NetworkConfig {
+        resolution,
+        front_channels: train.front_channels,
+        channels: train.channels,
+        head_kernel: train.head_kernel,
+        encoding: train.encoding,
+        q_head: true,
+        mask_head: false,
+    };
+    match train.model {
+        Variant::SHead => (base, None),
+        Variant::MHead => (
+            NetworkConfig {
+                mask_head: true,
+                ..base.clone()
+            },
+            None,
+        ),
+        Variant::TNets => (
+            base.clone(),
+            Some(NetworkConfig {
+                q_head: false,
+                mask_head: true,
+                ..base
+            }),
+        ),
+    }
+}
+
+impl PushModel {
+    pub fn new(net: &NetworkConfig, mask_net: Option<&NetworkConfig>, device: &Device) -> Self {
+        Self {
+            net: PushNetwork::new(net, device),
+            mask_net: mask_net.map(|c| PushNetwork::new(c, device)),
+        }
+    }
+
+    /// Q from `net`, the mask from `mask_net` when there is one, else from `net`.
+    pub fn forward(&self, heightmap: Tensor<4>, p_box: Tensor<2>) -> Outputs {
+        match &self.mask_net {
+            None => self.net.forward(heightmap, p_box),
+            Some(mask_net) => {
+                let q = self.net.forward(heightmap.clone(), p_box.clone()).q;
+                let masks = mask_net.forward(heightmap, p_box);
+                Outputs {
+                    q,
+                    mask: masks.mask,
+                    mask_logits: masks.mask_logits,
+                }
+            }
+        }
+    }
+
+    /// Weights as safetensors bytes (save a `valid()` model: see libraries.md on BatchNorm).
+    /// The header's metadata is one `pushbox` entry: burn keeps metadata in a HashMap, so several
+    /// entries would come out in a different order on every run.
+    pub fn safetensors_bytes(&self, metadata: &serde_json::Value) -> Result<Vec<u8>> {
+        let mut store = SafetensorsStore::from_bytes(None)
+            .clear_metadata()
+            .metadata("pushbox", metadata.to_string());
+        self.save_into(&mut store)
+            .map_err(|e| Error::Invalid(format!("cannot serialize the weights: {e}")))?;
+        store
+            .get_bytes()
+            .map_err(|e| Error::Invalid(format!("cannot serialize the weights: {e}")))
+    }
+
+    /// Loads weights written by `safetensors_bytes`; every tensor must be present.
+    pub fn load_safetensors(&mut self, path: &Path) -> Result<()> {
+        let mut store = SafetensorsStore::from_file(path);
+        let result = self.load_from(&mut store).map_err(|e| Error::Input {
+            path: path.to_path_buf(),
+            problem: format!("cannot be read as model weights: {e}"),
+        })?;
+        check_complete(path, &result)
+    }
+}
+
+/// Refuses a partial load: the file must hold every tensor of the module, with no errors.
+pub fn check_complete(path: &Path, result: &burn::store::ApplyResult) -> Result<()> {
+    if !result.errors.is_empty() || !result.missing.is_empty() {
+        let missing: Vec<&str> = result.missing.iter().map(|(name, _)| name.as_str()).take(3).collect();
+        return Err(Error::Input {
+            path: path.to_path_buf(),
+            problem: format!(
+                "does not match the model of its config.json ({} missing tensors, e.g. {}; {} errors{})",
+                result.missing.len(),
+                missing.join(", "),
+                result.errors.len(),
+                result.errors.first().map(|e| format!(", first: {e}")).unwrap_or_default()
+            ),
+        });
+    }
+    Ok(())
+}
+
+/// The training data a model was fitted on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DataInfo {
+    pub path: PathBuf,
+    pub sha256: String,
+    pub rows: usize,
+    pub train_rows: usize,
+    pub validation_rows: usize,
+    pub train_episodes: Vec<u32>,
+    pub validation_episodes: Vec<u32>,
+    /// Loaded whole (`memory`) or streamed by row group (`stream`).
+    pub loading: String,
+    /// The experience table's own provenance (its `pushbox` Parquet metadata).
+    pub provenance: Option<serde_json::Value>,
+}
+
+/// How training went.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainResult {
+    pub epochs_run: u32,
+    /// The epoch whose weights were kept (lowest validation loss).
+    pub best_epoch: u32,
+    pub best_validation_loss: f64,
+    /// `max_epochs` or `early_stopping`.
+    pub stop_reason: String,
+    pub optimizer_steps: u64,
+    pub train_seconds: f64,
+}
+
+/// `config.json`: the model card.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelCard {
+    pub format: String,
+    pub format_version: u32,
+    pub pushbox_version: String,
+    pub git_revision: String,
+    pub variant: Variant,
+    pub network: NetworkConfig,
+    pub mask_network: Option<NetworkConfig>,
+    /// The resolved training section, command-line overrides applied.
+    pub train: TrainConfig,
+    /// The world the inputs describe (HM2 painting, resolution).
+    pub world: WorldConfig,
+    pub config_file: PathBuf,
+    pub config_file_sha256: String,
+    pub data: DataInfo,
+    pub result: TrainResult,
+    /// What the tensor names in weights.safetensors mean.
+    pub tensors: String,
+}
+
+/// A trained model read back from its directory.
+#[derive(Debug)]
+pub struct LoadedModel {
+    pub dir: PathBuf,
+    pub card: ModelCard,
+    pub model: PushModel,
+}
+
+/// Reads `dir/config.json` and `dir/weights.safetensors` onto `device`.
+pub fn load_model(dir: &Path, device: &Device) -> Result<LoadedModel> {
+    let card_path = dir.join(CARD_FILE);
+    let weights_path = dir.join(WEIGHTS_FILE);
+    for path in [&card_path, &weights_path] {
+        if !path.is_file() {
+            return Err(Error::Input {
+                path: dir.to_path_buf(),
+                problem: format!(
+                    "is not a trained model directory: {} is missing (was `pushbox train` interrupted? rerun it with --resume)",
+                    path.file_name().unwrap_or_default().to_string_lossy()
+                ),
+            });
+        }
+    }
+    let text = std::fs::read_to_string(&card_path).map_err(|e| Error::io(&card_path, e))?;
+    let card: ModelCard = serde_json::from_str(&text).map_err(|e| Error::Input {
+        path: card_path.clone(),
+        problem: format!("is not a pushbox model card: {e}"),
+    })?;
+    if card.format != CARD_FORMAT || card.format_version != CARD_FORMAT_VERSION {
+        return Err(Error::Input {
+            path: card_path,
+            problem: format!(
+                "has format {} version {}; expected {CARD_FORMAT} version {CARD_FORMAT_VERSION}",
+                card.format, card.format_version
+            ),
+        });
+    }
+    let mut model = PushModel::new(&card.network, card.mask_network.as_ref(), device);
+    model.load_safetensors(&weights_path)?;
+    Ok(LoadedModel {
+        dir: dir.to_path_buf(),
+        card,
+        model,
+    })
+}
+
+/// The documentation stored in the card's `tensors` field.
+pub fn tensor_naming(variant: Variant) -> String {
+    let nets = match variant {
+        Variant::TNets => "`net.` is the Q network, `mask_net.` the mask network",
+        _ => "`net.` is the network",
+    };
+    format!(
+        "burn module paths, {nets}: front_conv, front_bn, front.blocks.N, encoder.L.blocks.N, skips.L.blocks.N, \
+         bottleneck.blocks.N, decoder.L, target (BotEnc branch: fc, conv), q_head / mask_head (first, first_bn, \
+         second); residual blocks hold reduce, reduce_bn, spatial, spatial_bn, expand, expand_bn, shortcut, out_bn; \
+         convolutions weight [out, in, k, k] and bias, batch norms gamma, beta, running_mean, running_var (float32)"
+    )
+}
