@@ -737,6 +737,37 @@ mod tests {
     }
 
     #[test]
+    fn the_train_section_parses_sigma_none_and_checks_losses_against_the_variant() {
+        let config = parse("[train]\nkernel_sigma_px_224 = \"none\"\nmodel = \"tnets\"\n").unwrap();
+        assert_eq!(config.train.kernel_sigma_px_224, None);
+        assert_eq!(config.train.effective_losses(), [LossTerm::Q, LossTerm::M]);
+        let again: Config = toml::from_str(&config.to_toml()).unwrap();
+        assert_eq!(again, config, "\"none\" round-trips");
+        assert_eq!(parse("[train]\nkernel_sigma_px_224 = 10\n").unwrap().train.kernel_sigma_px_224, Some(10.0));
+        let cases = [
+            ("[train]\nkernel_sigma_px_224 = \"wide\"\n", "train.kernel_sigma_px_224"),
+            ("[train]\nkernel_sigma_px_224 = -1.0\n", "train.kernel_sigma_px_224"),
+            ("[train]\nmodel = \"shead\"\nlosses = [\"q\", \"m\"]\n", "train.losses"),
+            ("[train]\nmodel = \"tnets\"\nlosses = [\"qm\"]\n", "train.losses"),
+            ("[train]\nlosses = []\n", "train.losses"),
+            ("[train]\nchannels = 7\n", "train.channels"),
+            ("[train]\nhead_kernel = 4\n", "train.head_kernel"),
+            ("[train]\nvalidation_fraction = 1.0\n", "train.validation_fraction"),
+            ("[train]\ngamma = 1.0\n", "train.gamma"),
+            ("[train]\nloss_weights = [1.0, 0.0, 100.0]\n", "train.loss_weights[1]"),
+        ];
+        for (text, name) in cases {
+            let err = match toml::from_str::<Config>(text) {
+                Err(e) => describe_span(text, e.span().unwrap()) + " " + e.message(),
+                Ok(config) => config.validate().map(|_| String::new()).unwrap_or_else(|(f, p)| format!("{f} {p}")),
+            };
+            assert!(err.starts_with(name), "{text:?} gave {err}");
+        }
+        let losses = parse("[train]\nlosses = [\"qm\"]\n").unwrap().train.effective_losses();
+        assert_eq!(losses, [LossTerm::Qm], "MHead trains on any subset (Table III)");
+    }
+
+    #[test]
     fn type_errors_name_the_dotted_field() {
         let text = "profile = \"x\"\n[world]\nblocks_per_scenario = 5\n\n[simulation]\nmax_pushes = -3\n";
         let err = toml::from_str::<Config>(text).unwrap_err();

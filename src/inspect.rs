@@ -119,14 +119,72 @@ impl McapReport {
 
 /// Inspects any supported file, choosing by extension.
 pub fn inspect(path: &Path) -> Result<String> {
+    if path.is_dir() {
+        return inspect_model(path);
+    }
     match path.extension().and_then(|e| e.to_str()) {
         Some("mcap") => Ok(read_mcap(path)?.render(path)),
         Some("parquet") => inspect_parquet(path),
         _ => Err(Error::Input {
             path: path.to_path_buf(),
-            problem: "unsupported file type; expected an .mcap episode log or a .parquet table".into(),
+            problem: "unsupported file type; expected an .mcap episode log, a .parquet table or a model directory".into(),
         }),
     }
+}
+
+/// A trained model directory: its card, parameter count and training result. The weights are
+/// loaded, so a damaged or mismatched weights file shows.
+pub fn inspect_model(dir: &Path) -> Result<String> {
+    use burn::module::Module;
+    let loaded = crate::model::saved::load_model(dir, &burn::tensor::Device::flex())?;
+    let card = &loaded.card;
+    let t = &card.train;
+    let mut out = String::new();
+    let _ = writeln!(out, "{}: pushbox {} model (card format {})", dir.display(), card.variant.name(), card.format_version);
+    let _ = writeln!(
+        out,
+        "network: {:?}, {} x {} px, F {}, C {}, head kernel {}, {} parameters{}",
+        card.network.encoding,
+        card.network.resolution,
+        card.network.resolution,
+        card.network.front_channels,
+        card.network.channels,
+        card.network.head_kernel,
+        loaded.model.num_params(),
+        if card.mask_network.is_some() { " (two networks)" } else { "" }
+    );
+    let sigma = t.kernel_sigma_px_224.map_or("none".to_string(), |s| format!("{s} px at 224"));
+    let losses: Vec<&str> = t.effective_losses().iter().map(|l| l.name()).collect();
+    let _ = writeln!(
+        out,
+        "training: losses {}, kernel sigma {sigma}, gamma {}, batch {}, learning rate {}, seed {}",
+        losses.join(","),
+        t.gamma,
+        t.batch_size,
+        t.learning_rate,
+        t.seed
+    );
+    let r = &card.result;
+    let _ = writeln!(
+        out,
+        "result: {} epochs ({}), best epoch {} with validation loss {:.5}, {} steps, {:.1} s",
+        r.epochs_run, r.stop_reason, r.best_epoch, r.best_validation_loss, r.optimizer_steps, r.train_seconds
+    );
+    let d = &card.data;
+    let _ = writeln!(
+        out,
+        "data: {} ({} rows: {} train / {} validation, {} / {} episodes, loaded by {}), sha256 {}",
+        d.path.display(),
+        d.rows,
+        d.train_rows,
+        d.validation_rows,
+        d.train_episodes.len(),
+        d.validation_episodes.len(),
+        d.loading,
+        d.sha256
+    );
+    let _ = writeln!(out, "built by pushbox {} ({})", card.pushbox_version, card.git_revision);
+    Ok(out)
 }
 
 /// Schema, size, row groups and pushbox provenance of a Parquet file.

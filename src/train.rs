@@ -823,6 +823,7 @@ impl<'o> Trainer<'o> {
             network,
             mask_network,
             train: self.train_config.clone(),
+            kernel_sigma_px: self.sigma_px,
             world: config.config.world.clone(),
             config_file: config.path.clone(),
             config_file_sha256: config.file_sha256.clone(),

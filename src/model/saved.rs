@@ -173,6 +173,8 @@ pub struct ModelCard {
     pub mask_network: Option<NetworkConfig>,
     /// The resolved training section, command-line overrides applied.
     pub train: TrainConfig,
+    /// The kernel sigma in pixels of this resolution (train.kernel_sigma_px_224 converted).
+    pub kernel_sigma_px: Option<f64>,
     /// The world the inputs describe (HM2 painting, resolution).
     pub world: WorldConfig,
     pub config_file: PathBuf,
@@ -241,4 +243,40 @@ pub fn tensor_naming(variant: Variant) -> String {
          second); residual blocks hold reduce, reduce_bn, spatial, spatial_bn, expand, expand_bn, shortcut, out_bn; \
          convolutions weight [out, in, k, k] and bias, batch norms gamma, beta, running_mean, running_var (float32)"
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::network::Encoding;
+
+    #[test]
+    fn every_variant_and_encoding_gives_its_maps_at_32_and_64_px() {
+        let device = Device::flex();
+        for resolution in [32, 64] {
+            for variant in [Variant::SHead, Variant::TNets, Variant::MHead] {
+                for encoding in [Encoding::BotEnc, Encoding::VisEnc, Encoding::Combined] {
+                    let train = TrainConfig {
+                        model: variant,
+                        encoding,
+                        front_channels: 4,
+                        channels: 8,
+                        head_kernel: 3,
+                        ..TrainConfig::default()
+                    };
+                    let (net, mask_net) = network_configs(&train, resolution);
+                    let model = PushModel::new(&net, mask_net.as_ref(), &device);
+                    let hm = Tensor::<4>::zeros([3, 1, resolution, resolution], &device);
+                    let p_box = Tensor::<2>::from_floats([[0.5, 0.9], [0.1, 0.5], [0.9, 0.2]], &device);
+                    let out = model.forward(hm, p_box);
+                    let want = [3, 16, resolution, resolution];
+                    assert_eq!(out.q.as_ref().map(|t| t.dims()), Some(want), "{variant:?} {encoding:?}");
+                    let has_mask = variant != Variant::SHead;
+                    assert_eq!(out.mask.as_ref().map(|t| t.dims()), has_mask.then_some(want), "{variant:?}");
+                    assert_eq!(out.score().dims(), want);
+                    assert_eq!(model.mask_net.is_some(), variant == Variant::TNets);
+                }
+            }
+        }
+    }
 }

@@ -1,0 +1,381 @@
+//! `pushbox train` on a tiny extracted dataset: complete model directories that PyPI's
+//! safetensors and pyarrow read, every variant, determinism, --resume, and bad input.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Output;
+use std::sync::OnceLock;
+
+use common::*;
+
+/// A tiny dataset simulated and extracted once for all tests of this file (under cargo's
+/// target tmp directory: a static is never dropped, so it is not cleaned up).
+fn dataset() -> &'static Path {
+    static DATA: OnceLock<tempfile::TempDir> = OnceLock::new();
+    DATA.get_or_init(|| {
+        let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap();
+        let episodes = dir.path().join("episodes");
+        run_ok(
+            pushbox()
+                .args(["simulate", "--config"])
+                .arg(tiny_config())
+                .arg("--out")
+                .arg(&episodes)
+                .args(["--episodes", "4", "--seed", "5"]),
+        );
+        run_ok(pushbox().args(["extract", "--episodes"]).arg(&episodes).arg("--out").arg(dir.path()));
+        dir
+    })
+    .path()
+}
+
+fn experiences() -> PathBuf {
+    dataset().join("experiences.parquet")
+}
+
+fn train(out: &Path, extra: &[&str]) -> Output {
+    pushbox()
+        .args(["train", "--config"])
+        .arg(tiny_config())
+        .arg("--data")
+        .arg(experiences())
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .output()
+        .expect("the binary runs")
+}
+
+fn train_ok(out: &Path, extra: &[&str]) -> Output {
+    let output = train(out, extra);
+    assert!(
+        output.status.success(),
+        "train {extra:?} failed:\n{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    output
+}
+
+/// What the Python checker (safetensors + pyarrow from PyPI) sees in a model directory.
+fn python_view(model: &Path) -> serde_json::Value {
+    let output = run_ok(
+        std::process::Command::new(python())
+            .arg(repo_root().join("tests/checkers/check_model.py"))
+            .arg(model),
+    );
+    serde_json::from_slice(&output.stdout).unwrap()
+}
+
+fn card(model: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(model.join("config.json")).unwrap()).unwrap()
+}
+
+/// The loss columns of metrics.parquet (timing columns differ between runs by nature).
+fn losses(view: &serde_json::Value) -> Vec<serde_json::Value> {
+    view["metrics"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|row| {
+            let mut row = row.clone();
+            let row = row.as_object_mut().unwrap();
+            row.remove("seconds");
+            row.remove("samples_per_s");
+            serde_json::Value::Object(row.clone())
+        })
+        .collect()
+}
+
+fn assert_refused(output: &Output, wanted: &[&str]) {
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success(), "expected a failure, got success:\n{stderr}");
+    for text in wanted {
+        assert!(stderr.contains(text), "the error lacks `{text}`:\n{stderr}");
+    }
+}
+
+#[test]
+fn mhead_training_writes_a_model_that_python_reads_and_lowers_the_loss() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("mhead");
+    // One batch holds the whole training split, so each epoch is one Adam step on the same
+    // objective and the training loss must fall.
+    let config = dir.path().join("tiny-patient.toml");
+    let text = std::fs::read_to_string(tiny_config()).unwrap().replace("patience = 2", "patience = 10");
+    std::fs::write(&config, text).unwrap();
+    run_ok(
+        pushbox()
+            .args(["train", "--config"])
+            .arg(&config)
+            .arg("--data")
+            .arg(experiences())
+            .arg("--out")
+            .arg(&model)
+            .args(["--epochs", "6", "--batch-size", "256"]),
+    );
+    let mut names: Vec<String> = std::fs::read_dir(&model)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    assert_eq!(names, ["config.json", "metrics.parquet", "weights.safetensors"], "the checkpoint is gone");
+
+    let view = python_view(&model);
+    assert_eq!(view["dtypes"], serde_json::json!(["float32"]));
+    assert_eq!(view["all_finite"], true);
+    let tensors = view["tensors"].as_object().unwrap();
+    assert_eq!(tensors["net.front_conv.weight"], serde_json::json!([4, 1, 7, 7]));
+    assert_eq!(tensors["net.q_head.second.weight"], serde_json::json!([16, 16, 3, 3]));
+    assert_eq!(tensors["net.mask_head.second.weight"], serde_json::json!([16, 16, 3, 3]));
+    assert!(tensors.contains_key("net.bottleneck.blocks.0.out_bn.running_var"));
+    assert!(!tensors.keys().any(|k| k.starts_with("net.target.")), "VisEnc has no BotEnc branch");
+    let meta: serde_json::Value = serde_json::from_str(view["metadata"]["pushbox"].as_str().unwrap()).unwrap();
+    assert_eq!(meta["variant"], "mhead");
+
+    let columns: Vec<&str> = view["metrics_columns"].as_array().unwrap().iter().map(|c| c.as_str().unwrap()).collect();
+    for column in [
+        "epoch", "train_loss", "train_loss_q", "train_loss_qm", "train_loss_m", "val_loss", "val_loss_q",
+        "val_loss_qm", "val_loss_m", "learning_rate", "seconds", "samples_per_s", "train_samples", "improved",
+    ] {
+        assert!(columns.contains(&column), "metrics.parquet lacks {column}: {columns:?}");
+    }
+    let rows = view["metrics"].as_array().unwrap();
+    let card = card(&model);
+    let epochs_run = card["result"]["epochs_run"].as_u64().unwrap() as usize;
+    assert_eq!(rows.len(), epochs_run);
+    let train_loss: Vec<f64> = rows.iter().map(|r| r["train_loss"].as_f64().unwrap()).collect();
+    assert_eq!(train_loss.len(), 6, "{train_loss:?}");
+    assert!(train_loss.last().unwrap() < &train_loss[0], "the training loss did not fall: {train_loss:?}");
+    for row in rows {
+        let parts = row["val_loss_q"].as_f64().unwrap()
+            + row["val_loss_qm"].as_f64().unwrap()
+            + 100.0 * row["val_loss_m"].as_f64().unwrap();
+        assert!((parts - row["val_loss"].as_f64().unwrap()).abs() < 1e-6 * parts.abs().max(1.0));
+    }
+    let best = card["result"]["best_epoch"].as_u64().unwrap() as usize;
+    let lowest = rows
+        .iter()
+        .map(|r| r["val_loss"].as_f64().unwrap())
+        .fold(f64::INFINITY, f64::min);
+    assert_eq!(rows[best - 1]["val_loss"].as_f64().unwrap(), lowest, "the kept epoch has the lowest validation loss");
+
+    // The card says how to rebuild and where the data came from.
+    assert_eq!(card["variant"], "mhead");
+    assert_eq!(card["network"]["encoding"], "visenc");
+    assert_eq!(card["train"]["kernel_sigma_px_224"], 5.0);
+    assert_eq!(card["world"]["heightmap_resolution"], 32);
+    assert_eq!(card["data"]["provenance"]["format"], "pushbox.dataset/1");
+    assert_eq!(card["data"]["provenance"]["inputs"].as_array().unwrap().len(), 4, "the four episode logs");
+    assert_eq!(card["data"]["sha256"].as_str().unwrap().len(), 64);
+    let train_eps = card["data"]["train_episodes"].as_array().unwrap();
+    let val_eps = card["data"]["validation_episodes"].as_array().unwrap();
+    assert_eq!(train_eps.len() + val_eps.len(), 4);
+    assert!(val_eps.iter().all(|e| !train_eps.contains(e)));
+
+    // The library reads the model back and it gives finite Q_m maps.
+    let loaded = pushbox::model::saved::load_model(&model, &burn::tensor::Device::flex()).unwrap();
+    let hm = burn::tensor::Tensor::<4>::zeros([1, 1, 32, 32], &burn::tensor::Device::flex());
+    let p = burn::tensor::Tensor::<2>::from_floats([[0.9, 0.5]], &burn::tensor::Device::flex());
+    let score: Vec<f32> = loaded.model.forward(hm, p).score().into_data().try_to_vec().unwrap();
+    assert_eq!(score.len(), 16 * 32 * 32);
+    assert!(score.iter().all(|v| v.is_finite()));
+}
+
+#[test]
+fn every_variant_and_encoding_trains_and_tnets_writes_two_networks() {
+    let dir = tempfile::tempdir().unwrap();
+    for (model, encoding, extra) in [
+        ("shead", "botenc", vec!["--kernel-sigma", "none"]),
+        ("tnets", "combined", vec![]),
+        ("mhead", "botenc", vec!["--losses", "qm"]),
+    ] {
+        let out = dir.path().join(format!("{model}-{encoding}"));
+        let mut args = vec!["--model", model, "--encoding", encoding, "--epochs", "1"];
+        args.extend(extra.iter().copied());
+        train_ok(&out, &args);
+        let view = python_view(&out);
+        let tensors = view["tensors"].as_object().unwrap();
+        let has = |prefix: &str| tensors.keys().any(|k| k.starts_with(prefix));
+        assert_eq!(has("net.q_head."), true, "{model}");
+        assert_eq!(has("net.mask_head."), model == "mhead", "{model}");
+        assert_eq!(has("mask_net."), model == "tnets", "{model}");
+        assert_eq!(has("mask_net.mask_head."), model == "tnets", "{model}");
+        assert_eq!(has("mask_net.q_head."), false, "{model}");
+        assert_eq!(has("net.target."), encoding != "visenc", "{model} {encoding}: BotEnc branch");
+        let row = &view["metrics"][0];
+        let trained = |term: &str| !row[format!("val_loss_{term}")].is_null();
+        let expected = match model {
+            "shead" => [true, false, false],
+            "tnets" => [true, false, true],
+            _ => [false, true, false],
+        };
+        assert_eq!([trained("q"), trained("qm"), trained("m")], expected, "{model}");
+    }
+}
+
+#[test]
+fn one_seed_gives_identical_weights_and_metrics_and_another_seed_does_not() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b, c) = (dir.path().join("a"), dir.path().join("b"), dir.path().join("c"));
+    // `--jobs` differs on purpose: results must not depend on the thread count.
+    train_ok(&a, &["--epochs", "2", "--jobs", "1"]);
+    train_ok(&b, &["--epochs", "2", "--jobs", "2"]);
+    train_ok(&c, &["--epochs", "2", "--seed", "9"]);
+    let weights = |m: &Path| std::fs::read(m.join("weights.safetensors")).unwrap();
+    assert_eq!(weights(&a), weights(&b), "same seed, different weights");
+    assert_eq!(losses(&python_view(&a)), losses(&python_view(&b)));
+    assert_ne!(weights(&a), weights(&c), "another seed gave the same weights");
+}
+
+#[test]
+fn resume_after_an_interruption_reaches_the_same_result() {
+    let dir = tempfile::tempdir().unwrap();
+    let (whole, paused) = (dir.path().join("whole"), dir.path().join("paused"));
+    // Patience above the epoch count, so every epoch runs and later ones depend on the restored
+    // optimizer state.
+    let sed = std::fs::read_to_string(tiny_config()).unwrap().replace("patience = 2", "patience = 10");
+    let config = dir.path().join("tiny-patient.toml");
+    std::fs::write(&config, sed).unwrap();
+    let run = |out: &Path, extra: &[&str]| {
+        run_ok(
+            pushbox()
+                .args(["train", "--config"])
+                .arg(&config)
+                .arg("--data")
+                .arg(experiences())
+                .arg("--out")
+                .arg(out)
+                .args(["--epochs", "3"])
+                .args(extra),
+        )
+    };
+    run(&whole, &[]);
+    let first = run(&paused, &["--stop-after", "1"]);
+    assert!(String::from_utf8_lossy(&first.stdout).contains("--resume"));
+    assert!(paused.join("checkpoint/state.json").is_file());
+    assert!(!paused.join("config.json").exists(), "a paused run is not a finished model");
+    // A paused run is not overwritten by accident, and not resumed with other settings.
+    let again = train(&paused, &["--epochs", "3"]);
+    assert_refused(&again, &["is not empty", "--force"]);
+    let other = train(&paused, &["--epochs", "3", "--seed", "4", "--resume"]);
+    assert_refused(&other, &["other data or [train]/[world] settings"]);
+    run(&paused, &["--resume"]);
+    assert_eq!(
+        std::fs::read(whole.join("weights.safetensors")).unwrap(),
+        std::fs::read(paused.join("weights.safetensors")).unwrap()
+    );
+    let (whole_view, paused_view) = (python_view(&whole), python_view(&paused));
+    assert_eq!(losses(&whole_view).len(), 3);
+    assert_eq!(losses(&whole_view), losses(&paused_view));
+}
+
+#[test]
+fn gamma_above_zero_and_streaming_by_row_group_train() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(tiny_config())
+        .unwrap()
+        .replace("gamma = 0.0 ", "gamma = 0.9 ")
+        .replace("target_update_steps = 500", "target_update_steps = 2")
+        .replace("memory_budget_mib = 4096", "memory_budget_mib = 0");
+    assert!(text.contains("gamma = 0.9") && text.contains("memory_budget_mib = 0"));
+    let config = dir.path().join("tiny-gamma.toml");
+    std::fs::write(&config, text).unwrap();
+    let out = dir.path().join("model");
+    run_ok(
+        pushbox()
+            .args(["train", "--config"])
+            .arg(&config)
+            .arg("--data")
+            .arg(experiences())
+            .arg("--out")
+            .arg(&out),
+    );
+    let card = card(&out);
+    assert_eq!(card["data"]["loading"], "stream");
+    assert_eq!(card["train"]["gamma"], 0.9);
+    assert_eq!(python_view(&out)["all_finite"], true);
+}
+
+#[test]
+fn bad_input_is_refused_with_a_clear_error_and_no_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("model");
+
+    // A table without the training columns.
+    let output = pushbox()
+        .args(["train", "--config"])
+        .arg(tiny_config())
+        .arg("--data")
+        .arg(dataset().join("episodes.parquet"))
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_refused(&output, &["episodes.parquet", "lacks the required columns", "heightmap"]);
+    assert!(!out.exists(), "a refused run created {}", out.display());
+
+    // Heightmaps of another resolution than the config's.
+    let text = std::fs::read_to_string(tiny_config())
+        .unwrap()
+        .replace("heightmap_resolution = 32", "heightmap_resolution = 64");
+    let config64 = dir.path().join("tiny64.toml");
+    std::fs::write(&config64, text).unwrap();
+    let output = pushbox()
+        .args(["train", "--config"])
+        .arg(&config64)
+        .arg("--data")
+        .arg(experiences())
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_refused(&output, &["experiences.parquet", "heightmap", "1024 values per row", "64"]);
+    assert!(!out.exists());
+
+    // One episode cannot be split into training and validation sets.
+    let single = dir.path().join("single");
+    run_ok(
+        pushbox()
+            .args(["simulate", "--config"])
+            .arg(tiny_config())
+            .arg("--out")
+            .arg(single.join("episodes"))
+            .args(["--episodes", "1"]),
+    );
+    run_ok(pushbox().args(["extract", "--episodes"]).arg(single.join("episodes")).arg("--out").arg(&single));
+    let output = pushbox()
+        .args(["train", "--config"])
+        .arg(tiny_config())
+        .arg("--data")
+        .arg(single.join("experiences.parquet"))
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_refused(&output, &["experiences.parquet", "cannot be split", "1 episode"]);
+    assert!(!out.exists());
+
+    // Flags that do not fit the variant, and unknown values.
+    assert_refused(&train(&out, &["--model", "shead", "--losses", "q,m"]), &["train.losses", "shead"]);
+    assert_refused(&train(&out, &["--losses", "q,x"]), &["--losses", "q, qm, m"]);
+    assert_refused(&train(&out, &["--kernel-sigma=-3"]), &["--kernel-sigma"]);
+    assert_refused(&train(&out, &["--model", "dqn"]), &["dqn"]);
+    assert!(!out.exists());
+
+    // A diverging run stops with a clear error and leaves no model.
+    assert_refused(&train(&out, &["--learning-rate", "1e30"]), &["loss became", "learning_rate"]);
+    assert!(!out.join("config.json").exists() && !out.join("weights.safetensors").exists());
+
+    // An existing --out is refused without --force, and kept as it was.
+    let existing = dir.path().join("existing");
+    train_ok(&existing, &["--epochs", "1"]);
+    let before = dir_contents(&existing);
+    assert_refused(&train(&existing, &["--epochs", "1"]), &["is not empty", "--force"]);
+    assert_eq!(dir_contents(&existing), before);
+    train_ok(&existing, &["--epochs", "1", "--force"]);
+    std::fs::write(existing.join("notes.txt"), "mine").unwrap();
+    assert_refused(&train(&existing, &["--epochs", "1", "--force"]), &["notes.txt", "did not write"]);
+    // --resume without a checkpoint.
+    assert_refused(&train(&dir.path().join("fresh"), &["--resume"]), &["no checkpoint"]);
+}
