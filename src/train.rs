@@ -94,7 +94,11 @@ pub struct EpochMetrics {
     pub validation: TermLosses,
     pub learning_rate: f64,
     pub train_samples: u64,
+    /// Wall time of the epoch, validation included.
     pub seconds: f64,
+    /// Wall time of the optimizer steps alone.
+    pub train_seconds: f64,
+    /// Training throughput: train_samples / train_seconds.
     pub samples_per_s: f64,
     /// This epoch's validation loss is the lowest so far (its weights are the model's).
     pub improved: bool,
@@ -517,6 +521,7 @@ impl<'o> Trainer<'o> {
             let epoch = self.state.epochs_done + 1;
             let started = Instant::now();
             let (train, samples) = self.train_epoch(epoch)?;
+            let train_seconds = started.elapsed().as_secs_f64();
             let validation = self.validate()?;
             let seconds = started.elapsed().as_secs_f64();
             let improved = validation.total < self.state.best_validation_loss;
@@ -529,12 +534,13 @@ impl<'o> Trainer<'o> {
                 self.state.epochs_without_improvement += 1;
             }
             tracing::info!(
-                "epoch {epoch}/{epochs}: train loss {:.5}, validation loss {:.5}{}, {:.1} s ({:.1} samples/s)",
+                "epoch {epoch}/{epochs}: train loss {:.5}, validation loss {:.5}{}, {:.1} s training ({:.2} samples/s) + {:.1} s validation",
                 train.total,
                 validation.total,
                 if improved { " (best)" } else { "" },
-                seconds,
-                samples as f64 / seconds
+                train_seconds,
+                samples as f64 / train_seconds,
+                seconds - train_seconds
             );
             self.state.metrics.push(EpochMetrics {
                 epoch,
@@ -543,7 +549,8 @@ impl<'o> Trainer<'o> {
                 learning_rate: self.train_config.learning_rate,
                 train_samples: samples,
                 seconds,
-                samples_per_s: samples as f64 / seconds,
+                train_seconds,
+                samples_per_s: samples as f64 / train_seconds,
                 improved,
             });
             self.state.epochs_done = epoch;
@@ -898,6 +905,8 @@ pub fn metrics_parquet(metrics: &[EpochMetrics], card_json: &str) -> Result<Vec<
     columns.push(Arc::new(UInt64Array::from_iter_values(metrics.iter().map(|m| m.train_samples))));
     fields.push(Field::new("seconds", DataType::Float64, false));
     columns.push(Arc::new(Float64Array::from_iter_values(metrics.iter().map(|m| m.seconds))));
+    fields.push(Field::new("train_seconds", DataType::Float64, false));
+    columns.push(Arc::new(Float64Array::from_iter_values(metrics.iter().map(|m| m.train_seconds))));
     fields.push(Field::new("samples_per_s", DataType::Float64, false));
     columns.push(Arc::new(Float64Array::from_iter_values(metrics.iter().map(|m| m.samples_per_s))));
     fields.push(Field::new("improved", DataType::Boolean, false));

@@ -81,6 +81,7 @@ fn losses(view: &serde_json::Value) -> Vec<serde_json::Value> {
             let mut row = row.clone();
             let row = row.as_object_mut().unwrap();
             row.remove("seconds");
+            row.remove("train_seconds");
             row.remove("samples_per_s");
             serde_json::Value::Object(row.clone())
         })
@@ -136,7 +137,7 @@ fn mhead_training_writes_a_model_that_python_reads_and_lowers_the_loss() {
     let columns: Vec<&str> = view["metrics_columns"].as_array().unwrap().iter().map(|c| c.as_str().unwrap()).collect();
     for column in [
         "epoch", "train_loss", "train_loss_q", "train_loss_qm", "train_loss_m", "val_loss", "val_loss_q",
-        "val_loss_qm", "val_loss_m", "learning_rate", "seconds", "samples_per_s", "train_samples", "improved",
+        "val_loss_qm", "val_loss_m", "learning_rate", "seconds", "train_seconds", "samples_per_s", "train_samples", "improved",
     ] {
         assert!(columns.contains(&column), "metrics.parquet lacks {column}: {columns:?}");
     }
