@@ -19,10 +19,10 @@ use crate::progress::{progress_bar, worker_pool};
 use crate::provenance;
 use crate::rewards::RewardModel;
 use crate::seed::episode_seed;
-use crate::sim::explore::Explorer;
+use crate::sim::policy::{ExplorationPolicy, PolicyContext, PushPolicy};
 use crate::sim::shapes::{SHAPE_COUNT, SHAPE_NAMES};
 use crate::sim::world::{BlockPlace, BoxPlacement, World};
-use crate::sim::PushSource;
+use crate::sim::{Action, PushSource};
 
 /// Name of the run manifest written beside the logs once every episode is finished.
 pub const MANIFEST: &str = "simulate.json";
@@ -55,6 +55,8 @@ pub enum EndReason {
     TableEmpty,
     /// The push budget ran out (truncated, not terminal).
     MaxPushes,
+    /// Evaluation's stop rule: too many pushes in a row changed nothing.
+    NoChange,
 }
 
 impl EndReason {
@@ -62,6 +64,7 @@ impl EndReason {
         match self {
             EndReason::TableEmpty => "table_empty",
             EndReason::MaxPushes => "max_pushes",
+            EndReason::NoChange => "no_change",
         }
     }
 }
@@ -197,7 +200,50 @@ pub fn simulate_episode(
     index: u32,
     path: &Path,
 ) -> Result<EpisodeSummary> {
-    let seed = episode_seed(config.simulation.seed, index as u64);
+    let spec = EpisodeSpec {
+        config,
+        config_sha,
+        config_toml,
+        index,
+        seed: episode_seed(config.simulation.seed, index as u64),
+        rules: EpisodeRules {
+            max_pushes: config.simulation.max_pushes,
+            no_change_limit: None,
+            avoid_failed_repeats: false,
+        },
+        extra_metadata: Vec::new(),
+    };
+    run_episode(&spec, &mut ExplorationPolicy::new(None), Some(path))
+}
+
+/// When an episode stops and what policies may repeat.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EpisodeRules {
+    /// Push budget (collection: `simulation.max_pushes`; evaluation: the safety cap).
+    pub max_pushes: u32,
+    /// Stop after this many pushes in a row that change nothing (evaluation's stop rule).
+    pub no_change_limit: Option<u32>,
+    /// Ask the policy not to repeat a push that changed nothing since the scene last changed.
+    pub avoid_failed_repeats: bool,
+}
+
+/// One episode to run: its scenario (seed), rules and what its log records.
+pub struct EpisodeSpec<'a> {
+    pub config: &'a Config,
+    pub config_sha: &'a str,
+    pub config_toml: &'a str,
+    pub index: u32,
+    /// Scenario seed: box placement, block shapes and drops come first from it, so every policy
+    /// meets the same scenario for the same seed.
+    pub seed: u64,
+    pub rules: EpisodeRules,
+    /// Extra entries of the log's `episode` metadata (e.g. the evaluated policy).
+    pub extra_metadata: Vec<(String, String)>,
+}
+
+/// Runs one episode with `policy`; writes its MCAP log to `log_path` when given.
+pub fn run_episode(spec: &EpisodeSpec, policy: &mut dyn PushPolicy, log_path: Option<&Path>) -> Result<EpisodeSummary> {
+    let EpisodeSpec { config, config_sha, config_toml, index, seed, rules, .. } = *spec;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let world_cfg = &config.world;
     let sim_cfg = &config.simulation;
@@ -206,10 +252,21 @@ pub fn simulate_episode(
         .map(|_| rng.random_range(0..SHAPE_COUNT))
         .collect();
     let mut world = World::new(world_cfg, sim_cfg, box_placement);
-    let mut log = EpisodeLogWriter::create(path, sim_cfg.mcap_chunk_bytes)?;
+    let mut log = match log_path {
+        Some(path) => Some(EpisodeLogWriter::create(path, sim_cfg.mcap_chunk_bytes)?),
+        None => None,
+    };
+    // Logging is optional (evaluation records only some scenarios).
+    macro_rules! record {
+        ($method:ident ( $($arg:expr),* $(,)? )) => {
+            if let Some(log) = log.as_mut() {
+                log.$method($($arg),*)?;
+            }
+        };
+    }
     let (p_box_x, p_box_y) = box_placement.p_box_m();
     let (box_u, box_v) = world.frame.world_to_uv(p_box_x, p_box_y);
-    log.log(
+    record!(log(
         0,
         Level::Info,
         format!(
@@ -218,19 +275,21 @@ pub fn simulate_episode(
             box_placement.offset_m,
             box_placement.inner_width_m
         ),
-    )?;
+    ));
     let redrops = world.drop_blocks(&shapes, &mut rng)?;
     let resolution = world.frame.resolution;
     let table_h = world_cfg.table_height_m;
-    let setup_blocks: Vec<(usize, &crate::sim::shapes::BlockShape)> = world
-        .blocks
-        .iter()
-        .map(|b| (b.slot, &world.shapes()[b.shape]))
-        .collect();
     let t0 = world.time_ns();
-    log.scene_setup(t0, world_cfg.table_side_m, table_h, &box_placement, &setup_blocks)?;
-    log.transforms(&world.sample_poses(), table_h)?;
-    log.log(
+    if let Some(log) = log.as_mut() {
+        let setup_blocks: Vec<(usize, &crate::sim::shapes::BlockShape)> = world
+            .blocks
+            .iter()
+            .map(|b| (b.slot, &world.shapes()[b.shape]))
+            .collect();
+        log.scene_setup(t0, world_cfg.table_side_m, table_h, &box_placement, &setup_blocks)?;
+        log.transforms(&world.sample_poses(), table_h)?;
+    }
+    record!(log(
         t0,
         Level::Info,
         format!(
@@ -238,17 +297,19 @@ pub fn simulate_episode(
             shapes.iter().map(|&s| SHAPE_NAMES[s]).collect::<Vec<_>>().join(", "),
             redrops
         ),
-    )?;
+    ));
 
     let rewards = RewardModel::new(&config.rewards, world_cfg);
     let mut hm = Vec::with_capacity(resolution * resolution);
     world.render_hm1(&mut hm);
     let mut next = Vec::with_capacity(hm.len());
-    let mut explorer = Explorer::new();
     let mut summary = EpisodeSummary {
         index,
         seed,
-        file: path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+        file: log_path
+            .and_then(|p| p.file_name())
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default(),
         sha256: String::new(),
         pushes: 0,
         pushes_with_change: 0,
@@ -262,43 +323,64 @@ pub fn simulate_episode(
         settle_cap_hits: 0,
         edge_pushes: 0,
     };
-    for step in 0..sim_cfg.max_pushes {
+    let mut failed: Vec<Action> = Vec::new();
+    let mut no_change_streak = 0u32;
+    let mut end_reason = EndReason::MaxPushes;
+    for step in 0..rules.max_pushes {
         if world.blocks_on_table() == 0 {
             break;
         }
+        if rules.no_change_limit.is_some_and(|limit| no_change_streak >= limit) {
+            end_reason = EndReason::NoChange;
+            break;
+        }
         let t = world.time_ns();
-        log.heightmap(t, resolution, &hm)?;
-        let (action, source) = explorer.choose(&hm, &world.frame, world_cfg, sim_cfg, &mut rng);
+        record!(heightmap(t, resolution, &hm));
+        let banned: &[Action] = if rules.avoid_failed_repeats { &failed } else { &[] };
+        let context = PolicyContext {
+            hm1: &hm,
+            world: &world,
+            world_config: world_cfg,
+            sim_config: sim_cfg,
+            banned,
+        };
+        let choice = policy.choose(&context, &mut rng)?;
+        let (action, source) = (choice.action, choice.source);
         let plan = world.plan_push(action, &hm);
-        log.scene_push_arrow(t, [plan.start[0], plan.start[1], plan.fingertip_bottom_z], plan.theta, world_cfg.push_length_m, step)?;
-        log.push(
-            t,
-            proto::Push {
-                timestamp: None,
-                step,
-                rotation: action.rotation,
-                row: action.row,
-                col: action.col,
-                theta: plan.theta,
-                start_x: plan.start[0],
-                start_y: plan.start[1],
-                start_z: plan.start[2],
-                end_x: plan.end[0],
-                end_y: plan.end[1],
-                end_z: plan.end[2],
-                fingertip_bottom_z: plan.fingertip_bottom_z,
-                source: match source {
-                    PushSource::Random => proto::PushSource::Random,
-                    PushSource::Edge => proto::PushSource::Edge,
-                    PushSource::Policy => proto::PushSource::Policy,
-                } as i32,
-                q_value: f64::NAN,
-                mask_value: f64::NAN,
-            },
-        )?;
+        if let Some(log) = log.as_mut() {
+            if let Some(map) = &choice.score_map {
+                log.score_map(t, resolution, map)?;
+            }
+            log.scene_push_arrow(t, [plan.start[0], plan.start[1], plan.fingertip_bottom_z], plan.theta, world_cfg.push_length_m, step)?;
+            log.push(
+                t,
+                proto::Push {
+                    timestamp: None,
+                    step,
+                    rotation: action.rotation,
+                    row: action.row,
+                    col: action.col,
+                    theta: plan.theta,
+                    start_x: plan.start[0],
+                    start_y: plan.start[1],
+                    start_z: plan.start[2],
+                    end_x: plan.end[0],
+                    end_y: plan.end[1],
+                    end_z: plan.end[2],
+                    fingertip_bottom_z: plan.fingertip_bottom_z,
+                    source: match source {
+                        PushSource::Random => proto::PushSource::Random,
+                        PushSource::Edge => proto::PushSource::Edge,
+                        PushSource::Policy => proto::PushSource::Policy,
+                    } as i32,
+                    q_value: choice.q_value,
+                    mask_value: choice.mask_value,
+                },
+            )?;
+        }
         let mut tf_error = None;
         let report = world.push(&plan, |sample| {
-            if tf_error.is_none() {
+            if let (Some(log), None) = (log.as_mut(), tf_error.as_ref()) {
                 if let Err(e) = log.transforms(&sample, table_h) {
                     tf_error = Some(e);
                 }
@@ -308,57 +390,64 @@ pub fn simulate_episode(
             return Err(e);
         }
         let t_end = world.time_ns();
-        let removed: Vec<usize> = report.removed.iter().map(|(slot, _)| *slot).collect();
-        log.outcome(
-            t_end,
-            proto::PushOutcome {
-                timestamp: None,
-                step,
-                blocks: world
-                    .blocks
-                    .iter()
-                    .map(|b| proto::BlockState {
-                        id: b.slot as u32,
-                        shape: b.shape as u32,
-                        status: match b.place {
-                            BlockPlace::Table => proto::BlockStatus::Table,
-                            BlockPlace::Box => proto::BlockStatus::Box,
-                            BlockPlace::Floor => proto::BlockStatus::Floor,
-                        } as i32,
-                        x: b.last_com[0],
-                        y: b.last_com[1],
-                        z: b.last_com[2],
-                    })
-                    .collect(),
-                new_in_box: report.new_in_box,
-                new_on_floor: report.new_on_floor,
-                on_table: world.blocks_on_table() as u32,
-                settle_seconds: report.settle_seconds,
-                settled: report.settled,
-            },
-        )?;
-        log.scene_remove_blocks(t_end, &removed)?;
-        for (slot, place) in &report.removed {
-            let shape = world.blocks[*slot].shape;
-            let place = if *place == BlockPlace::Box { "into the box" } else { "onto the floor" };
-            log.log(
+        if let Some(log) = log.as_mut() {
+            let removed: Vec<usize> = report.removed.iter().map(|(slot, _)| *slot).collect();
+            log.outcome(
                 t_end,
-                Level::Info,
-                format!("push {step}: {} ({}) fell {place}", block_frame(*slot), SHAPE_NAMES[shape]),
+                proto::PushOutcome {
+                    timestamp: None,
+                    step,
+                    blocks: world
+                        .blocks
+                        .iter()
+                        .map(|b| proto::BlockState {
+                            id: b.slot as u32,
+                            shape: b.shape as u32,
+                            status: match b.place {
+                                BlockPlace::Table => proto::BlockStatus::Table,
+                                BlockPlace::Box => proto::BlockStatus::Box,
+                                BlockPlace::Floor => proto::BlockStatus::Floor,
+                            } as i32,
+                            x: b.last_com[0],
+                            y: b.last_com[1],
+                            z: b.last_com[2],
+                        })
+                        .collect(),
+                    new_in_box: report.new_in_box,
+                    new_on_floor: report.new_on_floor,
+                    on_table: world.blocks_on_table() as u32,
+                    settle_seconds: report.settle_seconds,
+                    settled: report.settled,
+                },
             )?;
+            log.scene_remove_blocks(t_end, &removed)?;
+            for (slot, place) in &report.removed {
+                let shape = world.blocks[*slot].shape;
+                let place = if *place == BlockPlace::Box { "into the box" } else { "onto the floor" };
+                log.log(
+                    t_end,
+                    Level::Info,
+                    format!("push {step}: {} ({}) fell {place}", block_frame(*slot), SHAPE_NAMES[shape]),
+                )?;
+            }
         }
         if !report.settled {
-            log.log(
+            record!(log(
                 t_end,
                 Level::Warning,
                 format!("push {step}: the scene had not settled after {:.2} s", report.settle_seconds),
-            )?;
+            ));
             summary.settle_cap_hits += 1;
         }
         world.render_hm1(&mut next);
         summary.pushes += 1;
         if rewards.change_reward(rewards.change_pixels(&hm, &next)) > 0.0 {
             summary.pushes_with_change += 1;
+            no_change_streak = 0;
+            failed.clear();
+        } else {
+            no_change_streak += 1;
+            failed.push(action);
         }
         summary.pushes_into_box += (report.new_in_box > 0) as u32;
         summary.pushes_onto_floor += (report.new_on_floor > 0) as u32;
@@ -368,13 +457,20 @@ pub fn simulate_episode(
         std::mem::swap(&mut hm, &mut next);
     }
     let t_end = world.time_ns();
-    log.heightmap(t_end, resolution, &hm)?;
     summary.n_left_on_table = world.blocks_on_table() as u32;
     summary.end_reason = if summary.n_left_on_table == 0 {
         EndReason::TableEmpty
+    } else if end_reason == EndReason::MaxPushes
+        && rules.no_change_limit.is_some_and(|limit| no_change_streak >= limit)
+    {
+        EndReason::NoChange
     } else {
-        EndReason::MaxPushes
+        end_reason
     };
+    let Some(mut log) = log else {
+        return Ok(summary);
+    };
+    log.heightmap(t_end, resolution, &hm)?;
     log.log(
         t_end,
         Level::Info,
@@ -387,8 +483,10 @@ pub fn simulate_episode(
             summary.n_left_on_table
         ),
     )?;
-    let metadata = episode_metadata(config, config_sha, &world, &summary, (box_u, box_v), (p_box_x, p_box_y));
+    let mut metadata = episode_metadata(config, config_sha, &world, &summary, (box_u, box_v), (p_box_x, p_box_y));
+    metadata.extend(spec.extra_metadata.iter().cloned());
     log.finish(metadata, config_toml, t_end)?;
+    let path = log_path.expect("a log has a path");
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     summary.sha256 = sha256_hex(&bytes);
     Ok(summary)

@@ -30,6 +30,9 @@ pub const TOPIC_SCENE: &str = "/scene";
 pub const TOPIC_PUSH: &str = "/push";
 pub const TOPIC_OUTCOME: &str = "/outcome";
 pub const TOPIC_LOG: &str = "/log";
+/// Evaluation rollouts: the policy's score map of the chosen orientation before each push.
+pub const TOPIC_SCORE: &str = "/policy/score";
+pub const TOPIC_SCORE_PREVIEW: &str = "/policy/score/preview";
 /// Name of the metadata record that describes the episode.
 pub const EPISODE_METADATA: &str = "episode";
 pub const CONFIG_ATTACHMENT: &str = "config.toml";
@@ -262,6 +265,64 @@ impl EpisodeLogWriter {
             data: rgb.into(),
         };
         self.write_foxglove(TOPIC_PREVIEW, time_ns, &preview)
+    }
+
+    /// The chosen orientation's score map as `32FC1` on `/policy/score` and min-max colour-mapped
+    /// `rgb8` on `/policy/score/preview`. The channels are added on first use, so collection logs
+    /// do not carry them.
+    pub fn score_map(&mut self, time_ns: u64, resolution: usize, map: &[f32]) -> Result<()> {
+        if !self.channels.contains_key(TOPIC_SCORE) {
+            let raw_image = fg::RawImage::get_schema().expect("foxglove schemas are known");
+            let mcap_err = |source| Error::Mcap {
+                path: self.temp_path.clone(),
+                error: source,
+            };
+            let schema = self
+                .writer
+                .add_schema(&raw_image.name, "protobuf", &raw_image.data)
+                .map_err(mcap_err)?;
+            for topic in [TOPIC_SCORE, TOPIC_SCORE_PREVIEW] {
+                let id = self
+                    .writer
+                    .add_channel(schema, topic, "protobuf", &BTreeMap::new())
+                    .map_err(mcap_err)?;
+                self.channels.insert(topic, Channel { id, sequence: 0 });
+            }
+        }
+        let mut data = vec![0u8; map.len() * 4];
+        for (bytes, v) in data.chunks_exact_mut(4).zip(map) {
+            bytes.copy_from_slice(&v.to_le_bytes());
+        }
+        let image = fg::RawImage {
+            timestamp: Some(timestamp(time_ns)),
+            frame_id: "heightmap".into(),
+            width: resolution as u32,
+            height: resolution as u32,
+            encoding: "32FC1".into(),
+            step: resolution as u32 * 4,
+            data: data.into(),
+        };
+        self.write_foxglove(TOPIC_SCORE, time_ns, &image)?;
+        let finite = map.iter().copied().filter(|v| v.is_finite());
+        let (lo, hi) = finite.fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+        let lut = preview_lut();
+        let top = (PREVIEW_LEVELS - 1) as f32;
+        let scale = if hi > lo { top / (hi - lo) } else { 0.0 };
+        let mut rgb = vec![0u8; map.len() * 3];
+        for (pixel, &v) in rgb.chunks_exact_mut(3).zip(map) {
+            let level = if v.is_finite() { ((v - lo) * scale + 0.5).clamp(0.0, top) as usize } else { 0 };
+            pixel.copy_from_slice(&lut[level]);
+        }
+        let preview = fg::RawImage {
+            timestamp: Some(timestamp(time_ns)),
+            frame_id: "heightmap".into(),
+            width: resolution as u32,
+            height: resolution as u32,
+            encoding: "rgb8".into(),
+            step: resolution as u32 * 3,
+            data: rgb.into(),
+        };
+        self.write_foxglove(TOPIC_SCORE_PREVIEW, time_ns, &preview)
     }
 
     /// `/tf`: world -> table, world -> pusher and world -> obj_i for every block in play.

@@ -3,6 +3,7 @@
 
 pub mod explore;
 pub mod frame;
+pub mod policy;
 pub mod render;
 pub mod shapes;
 pub mod world;

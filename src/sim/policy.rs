@@ -1,0 +1,236 @@
+//! Who picks the pushes in an episode: the exploration mix of data collection, and the
+//! training-free baselines of `evaluate` (uniform random, the edge heuristic alone, and a scripted
+//! push of the block nearest the box straight into it).
+
+use image::{GrayImage, Luma};
+use imageproc::region_labelling::{connected_components, Connectivity};
+use rand_chacha::ChaCha8Rng;
+
+use crate::config::{SimulationConfig, WorldConfig};
+use crate::error::Result;
+use crate::sim::explore::Explorer;
+use crate::sim::frame::push_theta;
+use crate::sim::world::World;
+use crate::sim::{Action, PushSource, ROTATIONS};
+
+/// What a policy sees before a push.
+pub struct PolicyContext<'a> {
+    pub hm1: &'a [f32],
+    pub world: &'a World,
+    pub world_config: &'a WorldConfig,
+    pub sim_config: &'a SimulationConfig,
+    /// Pushes that changed nothing since the scene last changed, when the episode asks policies
+    /// not to repeat them.
+    pub banned: &'a [Action],
+}
+
+/// A chosen push, with what a learned policy knew about it.
+#[derive(Debug, Clone)]
+pub struct Choice {
+    pub action: Action,
+    pub source: PushSource,
+    /// Q and mask at the chosen action (NaN when the policy has none).
+    pub q_value: f64,
+    pub mask_value: f64,
+    /// The score map of the chosen orientation, res x res row-major, when the policy has one.
+    pub score_map: Option<Vec<f32>>,
+}
+
+impl Choice {
+    pub fn plain(action: Action, source: PushSource) -> Self {
+        Self {
+            action,
+            source,
+            q_value: f64::NAN,
+            mask_value: f64::NAN,
+            score_map: None,
+        }
+    }
+}
+
+pub trait PushPolicy: Send {
+    fn choose(&mut self, context: &PolicyContext, rng: &mut ChaCha8Rng) -> Result<Choice>;
+}
+
+/// The collection mix: random with probability `simulation.random_push_fraction`, else the edge
+/// heuristic. With fraction 1 it is the `random` baseline, with 0 the `edge` baseline.
+pub struct ExplorationPolicy {
+    explorer: Explorer,
+    random_push_fraction: Option<f64>,
+}
+
+impl ExplorationPolicy {
+    /// `random_push_fraction`: None uses the config's.
+    pub fn new(random_push_fraction: Option<f64>) -> Self {
+        Self {
+            explorer: Explorer::new(),
+            random_push_fraction,
+        }
+    }
+}
+
+impl PushPolicy for ExplorationPolicy {
+    fn choose(&mut self, context: &PolicyContext, rng: &mut ChaCha8Rng) -> Result<Choice> {
+        let mut sim = context.sim_config.clone();
+        if let Some(fraction) = self.random_push_fraction {
+            sim.random_push_fraction = fraction;
+        }
+        // A banned push is redrawn a bounded number of times: random pushes almost never repeat,
+        // and edge proposals are many.
+        let mut pick = self.explorer.choose(context.hm1, &context.world.frame, context.world_config, &sim, rng);
+        for _ in 0..32 {
+            if !context.banned.contains(&pick.0) {
+                break;
+            }
+            pick = self.explorer.choose(context.hm1, &context.world.frame, context.world_config, &sim, rng);
+        }
+        Ok(Choice::plain(pick.0, pick.1))
+    }
+}
+
+/// The scripted baseline: take the blocks (connected object regions of HM1) nearest the box
+/// first; push each straight at the box's inner centre from just behind its far side, using the
+/// orientation closest to that bearing whose start lies on the table with the fingertip's
+/// height window clear of the block (so the fingertip meets the block instead of riding over
+/// it). Orientations more than 45 degrees off the bearing are not used; when no block allows a
+/// push, it falls back to the edge heuristic.
+pub struct TowardBoxPolicy {
+    fallback: ExplorationPolicy,
+}
+
+impl TowardBoxPolicy {
+    pub fn new() -> Self {
+        Self {
+            fallback: ExplorationPolicy::new(Some(0.0)),
+        }
+    }
+}
+
+impl Default for TowardBoxPolicy {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+/// One block as HM1 shows it.
+struct Region {
+    /// World (x, y) of its pixel centres.
+    points: Vec<(f64, f64)>,
+    centroid: (f64, f64),
+}
+
+fn object_regions(context: &PolicyContext) -> Vec<Region> {
+    let frame = &context.world.frame;
+    let n = frame.resolution;
+    let w = context.world_config;
+    let half = w.table_side_m / 2.0;
+    let top = (w.table_height_m + 0.001) as f32;
+    let mut mask = GrayImage::new(n as u32, n as u32);
+    for row in 0..n {
+        for col in 0..n {
+            let (x, y) = frame.pixel_center(row, col);
+            if x.abs() <= half && y.abs() <= half && context.hm1[row * n + col] > top {
+                mask.put_pixel(col as u32, row as u32, Luma([255]));
+            }
+        }
+    }
+    let labels = connected_components(&mask, Connectivity::Eight, Luma([0u8]));
+    let mut regions: Vec<Vec<(f64, f64)>> = Vec::new();
+    for (col, row, label) in labels.enumerate_pixels() {
+        let label = label.0[0] as usize;
+        if label == 0 {
+            continue;
+        }
+        if regions.len() < label {
+            regions.resize(label, Vec::new());
+        }
+        regions[label - 1].push(frame.pixel_center(row as usize, col as usize));
+    }
+    regions
+        .into_iter()
+        .filter(|points| !points.is_empty())
+        .map(|points| {
+            let count = points.len() as f64;
+            let centroid = (
+                points.iter().map(|p| p.0).sum::<f64>() / count,
+                points.iter().map(|p| p.1).sum::<f64>() / count,
+            );
+            Region { points, centroid }
+        })
+        .collect()
+}
+
+impl TowardBoxPolicy {
+    /// The push for one block, if one of the admissible orientations works.
+    fn push_for(&self, region: &Region, target: (f64, f64), context: &PolicyContext) -> Option<Action> {
+        let frame = &context.world.frame;
+        let w = context.world_config;
+        let n = frame.resolution;
+        let bearing = (target.1 - region.centroid.1).atan2(target.0 - region.centroid.0);
+        let mut orientations: Vec<(f64, u32)> = (0..ROTATIONS)
+            .map(|k| {
+                let delta = (push_theta(k) - bearing + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+                    - std::f64::consts::PI;
+                (delta.abs(), k)
+            })
+            .filter(|(delta, _)| *delta <= std::f64::consts::FRAC_PI_4 + 1e-9)
+            .collect();
+        orientations.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        let half_table = w.table_side_m / 2.0;
+        let window = w.push_height_window_m;
+        let top = (w.table_height_m + 0.001) as f32;
+        for (_, k) in orientations {
+            let theta = push_theta(k);
+            let (dx, dy) = (theta.cos(), theta.sin());
+            let (cx, cy) = region.centroid;
+            let back = region
+                .points
+                .iter()
+                .map(|&(x, y)| (x - cx) * dx + (y - cy) * dy)
+                .fold(f64::INFINITY, f64::min);
+            // Stand off from the far side by the fingertip's half-diagonal, then step back a
+            // pixel at a time until the height window sees no object.
+            let mut standoff = w.pusher_size_m[0].hypot(w.pusher_size_m[1]) / 2.0 + 0.002;
+            while standoff <= 0.05 {
+                let (sx, sy) = (cx + (back - standoff) * dx, cy + (back - standoff) * dy);
+                if sx.abs() > half_table - 0.005 || sy.abs() > half_table - 0.005 {
+                    break;
+                }
+                let Some((row, col)) = frame.world_to_pixel(sx, sy) else { break };
+                let (px, py) = frame.pixel_center(row, col);
+                let clear = match (frame.centers_within(px - window, px + window), frame.centers_within(py - window, py + window)) {
+                    (Some((c0, c1)), Some((r0, r1))) => {
+                        (r0..=r1).all(|r| (c0..=c1).all(|c| context.hm1[r * n + c] <= top))
+                    }
+                    _ => true,
+                };
+                let action = Action {
+                    rotation: k,
+                    row: row as u32,
+                    col: col as u32,
+                };
+                if clear && !context.banned.contains(&action) {
+                    return Some(action);
+                }
+                standoff += frame.pixel_m();
+            }
+        }
+        None
+    }
+}
+
+impl PushPolicy for TowardBoxPolicy {
+    fn choose(&mut self, context: &PolicyContext, rng: &mut ChaCha8Rng) -> Result<Choice> {
+        let [x0, x1, y0, y1] = context.world.box_placement.inner_rect();
+        let target = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+        let mut regions = object_regions(context);
+        let distance = |r: &Region| (r.centroid.0 - target.0).hypot(r.centroid.1 - target.1);
+        regions.sort_by(|a, b| distance(a).total_cmp(&distance(b)));
+        for region in &regions {
+            if let Some(action) = self.push_for(region, target, context) {
+                return Ok(Choice::plain(action, PushSource::Policy));
+            }
+        }
+        self.fallback.choose(context, rng)
+    }
+}
