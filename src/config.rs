@@ -23,6 +23,43 @@ pub struct Config {
     pub rewards: RewardConfig,
     #[serde(default)]
     pub train: TrainConfig,
+    #[serde(default)]
+    pub evaluate: EvaluateConfig,
+}
+
+/// Policy rollouts of the `evaluate` stage (paper Sec. III-B).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvaluateConfig {
+    /// Scenarios when `--scenarios` is not given (the paper: 300).
+    pub scenarios: u32,
+    /// Run seed of the scenarios (scenario i has the seed derived from it and i, as in
+    /// `simulate`); must differ from every training scenario's.
+    pub seed: u64,
+    /// Safety cap on pushes per scenario; reported whenever it is hit.
+    pub max_pushes: u32,
+    /// Stop after this many pushes in a row that change nothing.
+    pub no_change_limit: u32,
+    /// Do not repeat a push that changed nothing since the scene last changed (off in the paper).
+    pub avoid_failed_repeats: bool,
+    /// Scenarios recorded as MCAP rollouts (the first K).
+    pub record: u32,
+    /// Bootstrap resamples for the 95% confidence intervals.
+    pub bootstrap_samples: u32,
+}
+
+impl Default for EvaluateConfig {
+    fn default() -> Self {
+        Self {
+            scenarios: 300,
+            seed: 1_000_003,
+            max_pushes: 60,
+            no_change_limit: 5,
+            avoid_failed_repeats: false,
+            record: 5,
+            bootstrap_samples: 2000,
+        }
+    }
 }
 
 /// Which networks a model has and what it is trained on (the paper's Table II).
@@ -656,6 +693,17 @@ impl Config {
             );
         }
         self.train.validate()?;
+        let e = &self.evaluate;
+        for (name, value) in [
+            ("evaluate.scenarios", e.scenarios),
+            ("evaluate.max_pushes", e.max_pushes),
+            ("evaluate.no_change_limit", e.no_change_limit),
+            ("evaluate.bootstrap_samples", e.bootstrap_samples),
+        ] {
+            if value == 0 {
+                return field(name, "is 0; expected a positive count".into());
+            }
+        }
         if s.tf_rate_hz > s.physics_rate_hz {
             return field(
                 "simulation.tf_rate_hz",

@@ -549,7 +549,7 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
     let mut writer = ParallelWriter::new(file, &schema, writer_properties(row_group_rows, None), row_group_rows)
         .map_err(|e| parquet_error(&experiences_tmp, e))?;
     let mut episode_rows: Vec<EpisodeRow> = Vec::new();
-    let mut used_inputs: Vec<(String, String)> = Vec::new();
+    let mut used_inputs: Vec<(String, String, u32, u64)> = Vec::new();
     let mut table_i = TableI::default();
     let (mut next_index, mut input_bytes, mut last_episode) = (0u64, 0u64, None::<(u32, String)>);
 
@@ -631,7 +631,7 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
                 source_file: name.clone(),
                 source_sha256: rows.log.sha256.clone(),
             });
-            used_inputs.push((name.clone(), rows.log.sha256.clone()));
+            used_inputs.push((name.clone(), rows.log.sha256.clone(), ep, rows.log.meta("seed")?));
         }
         // One record batch per episode, built in parallel; their global indices follow in order.
         let mut firsts = Vec::with_capacity(good.len());
@@ -670,9 +670,11 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
         rewards: RewardsRecord::new(&model),
         inputs: used_inputs
             .iter()
-            .map(|(file, sha256)| InputRecord {
+            .map(|(file, sha256, episode_index, seed)| InputRecord {
                 file: file.clone(),
                 sha256: sha256.clone(),
+                episode_index: *episode_index,
+                seed: *seed,
             })
             .collect(),
         skipped: skipped.clone(),
@@ -751,6 +753,9 @@ fn attached_config(log: &EpisodeLog) -> Result<Config> {
 struct InputRecord {
     file: String,
     sha256: String,
+    episode_index: u32,
+    /// The scenario seed: `evaluate` refuses scenarios a model was trained on.
+    seed: u64,
 }
 
 #[derive(Debug, Clone, Serialize)]

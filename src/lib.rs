@@ -7,6 +7,7 @@ pub mod bench;
 pub mod config;
 pub mod extract;
 pub mod error;
+pub mod evaluate;
 pub mod formats;
 pub mod inspect;
 pub mod model;

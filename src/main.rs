@@ -37,6 +37,9 @@ enum Command {
     /// Train a SHead / TNets / MHead model offline on an experience table.
     #[command(after_help = "Examples:\n  pushbox train --config pipelines/quick.toml --data runs/quick/experiences.parquet --out runs/quick/models/mhead-visenc\n  pushbox train --config pipelines/quick.toml --data runs/quick/experiences.parquet --out runs/quick/models/shead-botenc \\\n      --model shead --encoding botenc --kernel-sigma none --epochs 10 --seed 3\n  pushbox train ... --out runs/quick/models/mhead-visenc --resume   (after an interruption)")]
     Train(TrainArgs),
+    /// Roll a trained model or a baseline policy out on held-out scenarios (Table II metrics).
+    #[command(after_help = "Examples:\n  pushbox evaluate --config pipelines/quick.toml --model runs/quick/models/mhead-visenc --out runs/quick/eval/mhead-visenc\n  pushbox evaluate --config pipelines/quick.toml --policy toward-box --out runs/quick/eval/toward-box --scenarios 100 --record 3")]
+    Evaluate(EvaluateArgs),
     /// Print the paper's Table I and reward summaries for an experience table.
     #[command(after_help = "Example:\n  pushbox stats runs/quick/experiences.parquet --json")]
     Stats(StatsArgs),
@@ -138,6 +141,40 @@ struct TrainArgs {
     /// (for time-limited jobs).
     #[arg(long)]
     stop_after: Option<u32>,
+}
+
+#[derive(Args, Debug)]
+struct EvaluateArgs {
+    /// Pipeline configuration (TOML; its [world], [simulation], [rewards] and [evaluate] sections are used).
+    #[arg(long)]
+    config: PathBuf,
+    /// A model directory written by `pushbox train`.
+    #[arg(long, required_unless_present = "policy", conflicts_with = "policy")]
+    model: Option<PathBuf>,
+    /// A baseline instead of a model: random, edge (the exploration heuristic) or toward-box.
+    #[arg(long)]
+    policy: Option<String>,
+    /// Output directory: scenarios.parquet, summary.json, rollouts/.
+    #[arg(long)]
+    out: PathBuf,
+    /// Number of scenarios (default: evaluate.scenarios).
+    #[arg(long)]
+    scenarios: Option<u32>,
+    /// Scenario run seed (default: evaluate.seed); the same seed gives every policy the same scenarios.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Record the first K scenarios as MCAP rollouts (default: evaluate.record).
+    #[arg(long)]
+    record: Option<u32>,
+    /// Never repeat a push that changed nothing since the scene last changed.
+    #[arg(long)]
+    avoid_failed_repeats: bool,
+    /// Worker threads (default: all cores). Outputs do not depend on it.
+    #[arg(long)]
+    jobs: Option<usize>,
+    /// Replace an earlier evaluation in --out.
+    #[arg(long)]
+    force: bool,
 }
 
 #[derive(Args, Debug)]
@@ -282,6 +319,56 @@ fn train(args: TrainArgs) -> Result<()> {
     Ok(())
 }
 
+fn evaluate(args: EvaluateArgs) -> Result<()> {
+    use pushbox::evaluate::PolicyChoice;
+    let mut config = load_config(&args.config)?;
+    let e = &mut config.config.evaluate;
+    if let Some(n) = args.scenarios {
+        anyhow::ensure!(n > 0, "--scenarios must be at least 1");
+        e.scenarios = n;
+    }
+    if let Some(seed) = args.seed {
+        e.seed = seed;
+    }
+    if let Some(k) = args.record {
+        e.record = k;
+    }
+    if args.avoid_failed_repeats {
+        e.avoid_failed_repeats = true;
+    }
+    let policy = match (&args.model, &args.policy) {
+        (Some(dir), _) => PolicyChoice::Model(dir.clone()),
+        (None, Some(name)) => PolicyChoice::parse(name).with_context(|| {
+            format!("--policy {name}: unknown policy; expected random, edge or toward-box (or --model DIR)")
+        })?,
+        (None, None) => anyhow::bail!("give --model DIR or --policy random|edge|toward-box"),
+    };
+    let options = pushbox::evaluate::EvaluateOptions {
+        config,
+        policy,
+        out: args.out.clone(),
+        jobs: args.jobs,
+        force: args.force,
+        progress: true,
+    };
+    let summary =
+        pushbox::evaluate::run(&options).with_context(|| format!("evaluate into {} failed", args.out.display()))?;
+    println!("{} scenarios, seed {}", summary.scenarios, summary.seed);
+    println!("{}", summary.table_row());
+    let reasons: Vec<String> = summary.end_reasons.iter().map(|(k, v)| format!("{k} {v}")).collect();
+    println!("ends: {}", reasons.join(", "));
+    if summary.push_cap_hits > 0 {
+        println!("safety cap of {} pushes hit in {} scenarios", summary.rules["max_pushes"], summary.push_cap_hits);
+    }
+    let t = &summary.timing;
+    println!(
+        "{:.1} pushes/s ({:.1} ms policy + {:.1} ms simulation per push, summed over workers)",
+        t.pushes_per_s, t.policy_ms_per_push, t.simulation_ms_per_push
+    );
+    println!("evaluation: {}", args.out.display());
+    Ok(())
+}
+
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Simulate(args) => {
@@ -331,6 +418,7 @@ fn run(cli: Cli) -> Result<()> {
             println!("dataset: {}", args.out.display());
         }
         Command::Train(args) => train(args)?,
+        Command::Evaluate(args) => evaluate(args)?,
         Command::Stats(args) => {
             let stats = pushbox::stats::dataset_stats(&args.file)?;
             if args.json {

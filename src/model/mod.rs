@@ -6,4 +6,5 @@ pub mod data;
 pub mod input;
 pub mod loss;
 pub mod network;
+pub mod policy;
 pub mod saved;

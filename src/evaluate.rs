@@ -1,0 +1,518 @@
+//! The `evaluate` stage: roll a policy out on held-out scenarios (paper Sec. III-B) and report
+//! N_ObjB, N_ObjG, N_ObjT and N_Act per scenario (`scenarios.parquet`), their means with
+//! bootstrap 95% confidence intervals (`summary.json`), and MCAP rollouts of the first K.
+//! Policies: a trained model, or the baselines random, edge and toward-box.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use arrow::array::{ArrayRef, Float32Array, RecordBatch, StringArray, UInt32Array, UInt64Array, UInt8Array};
+use arrow::datatypes::{Field, Schema};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::config::{sha256_hex, LoadedConfig};
+use crate::error::{Error, Result};
+use crate::model::input::InputEncoder;
+use crate::model::policy::LearnedPolicy;
+use crate::model::saved::{load_model, LoadedModel, CARD_FILE, WEIGHTS_FILE};
+use crate::output::{self, write_atomic};
+use crate::progress::{progress_bar, worker_pool};
+use crate::provenance;
+use crate::seed::episode_seed;
+use crate::simulate::{run_episode, EndReason, EpisodeRules, EpisodeSpec, EpisodeSummary};
+use crate::sim::policy::{Choice, ExplorationPolicy, PolicyContext, PushPolicy, TowardBoxPolicy};
+
+pub const SCENARIOS_FILE: &str = "scenarios.parquet";
+pub const SUMMARY_FILE: &str = "summary.json";
+pub const ROLLOUTS_DIR: &str = "rollouts";
+
+/// Who pushes.
+#[derive(Debug, Clone, PartialEq)]
+pub enum PolicyChoice {
+    /// A trained model directory.
+    Model(PathBuf),
+    /// Uniform over all 16 x res x res actions.
+    Random,
+    /// The exploration heuristic alone (edge proposals; uniform random when there are none).
+    Edge,
+    /// The scripted push of the block nearest the box straight into it.
+    TowardBox,
+}
+
+impl PolicyChoice {
+    pub fn parse(name: &str) -> Option<Self> {
+        match name {
+            "random" => Some(Self::Random),
+            "edge" => Some(Self::Edge),
+            "toward-box" => Some(Self::TowardBox),
+            _ => None,
+        }
+    }
+
+    pub fn name(&self) -> String {
+        match self {
+            Self::Model(_) => "model".into(),
+            Self::Random => "random".into(),
+            Self::Edge => "edge".into(),
+            Self::TowardBox => "toward-box".into(),
+        }
+    }
+}
+
+/// What `pushbox evaluate` was asked to do; scenario counts and rules come from the config's
+/// `[evaluate]` section, command-line overrides already applied.
+#[derive(Debug, Clone)]
+pub struct EvaluateOptions {
+    pub config: LoadedConfig,
+    pub policy: PolicyChoice,
+    pub out: PathBuf,
+    pub jobs: Option<usize>,
+    pub force: bool,
+    pub progress: bool,
+}
+
+/// Mean, share of the five blocks, and their bootstrap 95% intervals.
+#[derive(Debug, Clone, Serialize)]
+pub struct Metric {
+    pub mean: f64,
+    pub ci95: [f64; 2],
+    /// mean / blocks per scenario, in percent (not for N_Act).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub percent: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub percent_ci95: Option<[f64; 2]>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Metrics {
+    pub n_obj_b: Metric,
+    pub n_obj_g: Metric,
+    pub n_obj_t: Metric,
+    pub n_act: Metric,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Timing {
+    pub wall_seconds: f64,
+    pub pushes: u64,
+    /// Summed over scenarios (they run in parallel): time choosing pushes (network inference for
+    /// a model) and time simulating them.
+    pub policy_seconds: f64,
+    pub simulation_seconds: f64,
+    pub pushes_per_s: f64,
+    pub policy_ms_per_push: f64,
+    pub simulation_ms_per_push: f64,
+}
+
+/// `summary.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct EvaluationSummary {
+    pub format: &'static str,
+    pub pushbox_version: &'static str,
+    pub git_revision: &'static str,
+    pub policy: String,
+    /// The model's identity and provenance (None for baselines).
+    pub model: Option<serde_json::Value>,
+    pub config_file: PathBuf,
+    pub config_file_sha256: String,
+    pub seed: u64,
+    pub scenarios: u32,
+    pub blocks_per_scenario: u32,
+    pub rules: serde_json::Value,
+    pub metrics: Metrics,
+    pub end_reasons: BTreeMap<String, u32>,
+    /// Scenarios stopped by the safety cap (`evaluate.max_pushes`).
+    pub push_cap_hits: u32,
+    pub settle_cap_hits: u32,
+    pub recorded: Vec<String>,
+    pub timing: Timing,
+}
+
+impl EvaluationSummary {
+    /// One line in the layout of the paper's Table II.
+    pub fn table_row(&self) -> String {
+        let m = &self.metrics;
+        let cell = |x: &Metric| format!("{:.2} ({:.0}%) [{:.2}, {:.2}]", x.mean, x.percent.unwrap_or(0.0), x.ci95[0], x.ci95[1]);
+        format!(
+            "{:<12} N_ObjB {}  N_ObjG {}  N_ObjT {}  N_Act {:.1} [{:.1}, {:.1}]",
+            self.policy,
+            cell(&m.n_obj_b),
+            cell(&m.n_obj_g),
+            cell(&m.n_obj_t),
+            m.n_act.mean,
+            m.n_act.ci95[0],
+            m.n_act.ci95[1]
+        )
+    }
+}
+
+fn is_owned_output(name: &str) -> bool {
+    matches!(name, SCENARIOS_FILE | SUMMARY_FILE | ROLLOUTS_DIR)
+}
+
+/// Times every choice of the wrapped policy.
+struct Timed {
+    inner: Box<dyn PushPolicy>,
+    elapsed: Duration,
+}
+
+impl PushPolicy for Timed {
+    fn choose(&mut self, context: &PolicyContext, rng: &mut ChaCha8Rng) -> Result<Choice> {
+        let started = Instant::now();
+        let choice = self.inner.choose(context, rng);
+        self.elapsed += started.elapsed();
+        choice
+    }
+}
+
+/// The scenario seeds a model's training data came from (its dataset's provenance).
+fn training_seeds(loaded: &LoadedModel) -> Result<BTreeMap<u64, String>> {
+    let card_path = loaded.dir.join(CARD_FILE);
+    let inputs = loaded
+        .card
+        .data
+        .provenance
+        .as_ref()
+        .and_then(|p| p.get("inputs"))
+        .and_then(|i| i.as_array())
+        .ok_or_else(|| Error::Input {
+            path: card_path.clone(),
+            problem: "records no dataset provenance (data.provenance.inputs), so held-out scenarios cannot be checked".into(),
+        })?;
+    let mut seeds = BTreeMap::new();
+    for input in inputs {
+        let seed = input.get("seed").and_then(|s| s.as_u64()).ok_or_else(|| Error::Input {
+            path: card_path.clone(),
+            problem: "data.provenance.inputs lacks the scenario seeds (a dataset from an older extract?); re-extract \
+                      and retrain so held-out scenarios can be checked"
+                .into(),
+        })?;
+        let file = input.get("file").and_then(|f| f.as_str()).unwrap_or("?").to_string();
+        seeds.insert(seed, file);
+    }
+    Ok(seeds)
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    let position = q * (sorted.len() - 1) as f64;
+    let (lo, hi) = (position.floor() as usize, position.ceil() as usize);
+    sorted[lo] + (sorted[hi] - sorted[lo]) * (position - lo as f64)
+}
+
+/// Mean and percentile-bootstrap 95% interval of `values`, resampling with `rng`.
+pub fn bootstrap(values: &[f64], resamples: u32, rng: &mut ChaCha8Rng) -> (f64, [f64; 2]) {
+    let n = values.len();
+    let mean = values.iter().sum::<f64>() / n as f64;
+    let mut means: Vec<f64> = (0..resamples)
+        .map(|_| (0..n).map(|_| values[rng.random_range(0..n)]).sum::<f64>() / n as f64)
+        .collect();
+    means.sort_by(f64::total_cmp);
+    (mean, [percentile(&means, 0.025), percentile(&means, 0.975)])
+}
+
+/// Runs the stage.
+pub fn run(options: &EvaluateOptions) -> Result<EvaluationSummary> {
+    let config = &options.config.config;
+    let rules_config = &config.evaluate;
+    let resolution = config.world.heightmap_resolution;
+    let device = burn::tensor::Device::flex();
+    let model = match &options.policy {
+        PolicyChoice::Model(dir) => {
+            let loaded = load_model(dir, &device)?;
+            let trained = loaded.card.world.heightmap_resolution;
+            if trained != resolution {
+                return Err(Error::Input {
+                    path: dir.join(CARD_FILE),
+                    problem: format!(
+                        "describes a model trained on {trained} x {trained} heightmaps, but {} sets \
+                         world.heightmap_resolution = {resolution}; evaluate with the config the model was trained with",
+                        options.config.path.display()
+                    ),
+                });
+            }
+            if loaded.card.world != config.world {
+                tracing::warn!(
+                    "the [world] of {} differs from the model's training world; the model meets scenes it was not trained on",
+                    options.config.path.display()
+                );
+            }
+            Some(loaded)
+        }
+        _ => None,
+    };
+    let seeds: Vec<u64> = (0..rules_config.scenarios)
+        .map(|i| episode_seed(rules_config.seed, i as u64))
+        .collect();
+    if let Some(loaded) = &model {
+        let trained = training_seeds(loaded)?;
+        let overlap: Vec<(usize, u64)> = seeds
+            .iter()
+            .enumerate()
+            .filter(|(_, s)| trained.contains_key(s))
+            .map(|(i, &s)| (i, s))
+            .collect();
+        if let Some(&(i, seed)) = overlap.first() {
+            return Err(Error::Input {
+                path: loaded.dir.join(CARD_FILE),
+                problem: format!(
+                    "was trained on {} of the {} evaluation scenarios (e.g. scenario {i}, seed {seed}, is {} of its \
+                     training data); choose another evaluation seed (--seed or evaluate.seed)",
+                    overlap.len(),
+                    seeds.len(),
+                    trained[&seed]
+                ),
+            });
+        }
+    }
+    output::prepare_dir(&options.out, options.force, is_owned_output)?;
+    let rollouts = options.out.join(ROLLOUTS_DIR);
+    if rules_config.record > 0 {
+        std::fs::create_dir_all(&rollouts).map_err(|e| Error::io(&rollouts, e))?;
+    }
+
+    let rules = EpisodeRules {
+        max_pushes: rules_config.max_pushes,
+        no_change_limit: Some(rules_config.no_change_limit),
+        avoid_failed_repeats: rules_config.avoid_failed_repeats,
+    };
+    let config_toml = config.to_toml();
+    let config_sha = sha256_hex(config_toml.as_bytes());
+    let policy_name = options.policy.name();
+    let encoder = model
+        .as_ref()
+        .map(|m| InputEncoder::new(&m.card.world, &m.card.train, m.card.network.encoding));
+    let make_policy = || -> Box<dyn PushPolicy> {
+        match (&options.policy, &model, &encoder) {
+            (PolicyChoice::Model(_), Some(loaded), Some(encoder)) => {
+                Box::new(LearnedPolicy::new(loaded.model.clone(), encoder.clone(), device.clone()))
+            }
+            (PolicyChoice::Random, ..) => Box::new(ExplorationPolicy::new(Some(1.0))),
+            (PolicyChoice::TowardBox, ..) => Box::new(TowardBoxPolicy::new()),
+            _ => Box::new(ExplorationPolicy::new(Some(0.0))),
+        }
+    };
+    let mut extra_metadata = vec![("policy".to_string(), policy_name.clone())];
+    if let Some(loaded) = &model {
+        extra_metadata.push(("model".to_string(), loaded.dir.display().to_string()));
+    }
+
+    let progress = progress_bar("evaluate", "scenarios", seeds.len() as u64, options.progress);
+    let in_box = AtomicU64::new(0);
+    let finished = AtomicU64::new(0);
+    let started = Instant::now();
+    let results: Vec<Result<(EpisodeSummary, Duration, Duration)>> = worker_pool(options.jobs)?.install(|| {
+        seeds
+            .par_iter()
+            .enumerate()
+            .map(|(index, &seed)| {
+                let spec = EpisodeSpec {
+                    config,
+                    config_sha: &config_sha,
+                    config_toml: &config_toml,
+                    index: index as u32,
+                    seed,
+                    rules,
+                    extra_metadata: extra_metadata.clone(),
+                };
+                let path = (index < rules_config.record as usize).then(|| rollout_path(&options.out, index as u32));
+                let mut policy = Timed {
+                    inner: make_policy(),
+                    elapsed: Duration::ZERO,
+                };
+                let scenario_started = Instant::now();
+                let summary = run_episode(&spec, &mut policy, path.as_deref())?;
+                let wall = scenario_started.elapsed();
+                let b = in_box.fetch_add(summary.n_in_box as u64, Ordering::Relaxed) + summary.n_in_box as u64;
+                let done = finished.fetch_add(1, Ordering::Relaxed) + 1;
+                progress.set_message(format!("N_ObjB {:.2}", b as f64 / done as f64));
+                progress.inc(1);
+                Ok((summary, policy.elapsed, wall.saturating_sub(policy.elapsed)))
+            })
+            .collect()
+    });
+    progress.finish_and_clear();
+    let wall_seconds = started.elapsed().as_secs_f64();
+    let results = results.into_iter().collect::<Result<Vec<_>>>()?;
+
+    let blocks = config.world.blocks_per_scenario;
+    let mut end_reasons = BTreeMap::new();
+    for (s, ..) in &results {
+        *end_reasons.entry(s.end_reason.name().to_string()).or_insert(0u32) += 1;
+        if s.n_in_box + s.n_on_floor + s.n_left_on_table != blocks {
+            return Err(Error::Invalid(format!(
+                "scenario {} accounts for {} blocks instead of {blocks}",
+                s.index,
+                s.n_in_box + s.n_on_floor + s.n_left_on_table
+            )));
+        }
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(crate::seed::splitmix64(rules_config.seed ^ 0xB007));
+    let mut metric = |f: fn(&EpisodeSummary) -> u32, share: bool| {
+        let values: Vec<f64> = results.iter().map(|(s, ..)| f(s) as f64).collect();
+        let (mean, ci95) = bootstrap(&values, rules_config.bootstrap_samples, &mut rng);
+        let pct = |x: f64| 100.0 * x / blocks as f64;
+        Metric {
+            mean,
+            ci95,
+            percent: share.then(|| pct(mean)),
+            percent_ci95: share.then(|| [pct(ci95[0]), pct(ci95[1])]),
+        }
+    };
+    let metrics = Metrics {
+        n_obj_b: metric(|s| s.n_in_box, true),
+        n_obj_g: metric(|s| s.n_on_floor, true),
+        n_obj_t: metric(|s| s.n_left_on_table, true),
+        n_act: metric(|s| s.pushes, false),
+    };
+    let pushes: u64 = results.iter().map(|(s, ..)| s.pushes as u64).sum();
+    let policy_seconds: f64 = results.iter().map(|(_, p, _)| p.as_secs_f64()).sum();
+    let simulation_seconds: f64 = results.iter().map(|(_, _, s)| s.as_secs_f64()).sum();
+    let per_push = |seconds: f64| 1000.0 * seconds / pushes.max(1) as f64;
+    let recorded: Vec<String> = results
+        .iter()
+        .filter(|(s, ..)| !s.file.is_empty())
+        .map(|(s, ..)| format!("{ROLLOUTS_DIR}/{}", s.file))
+        .collect();
+    let model_identity = model.as_ref().map(|loaded| {
+        let card = &loaded.card;
+        let file_sha = |name: &str| {
+            std::fs::read(loaded.dir.join(name))
+                .map(|b| sha256_hex(&b))
+                .unwrap_or_default()
+        };
+        serde_json::json!({
+            "dir": loaded.dir,
+            "variant": card.variant,
+            "encoding": card.network.encoding,
+            "kernel_sigma_px_224": card.train.kernel_sigma_px_224.map_or(serde_json::json!("none"), |s| serde_json::json!(s)),
+            "losses": card.train.effective_losses(),
+            "resolution": card.network.resolution,
+            "best_epoch": card.result.best_epoch,
+            "config_json_sha256": file_sha(CARD_FILE),
+            "weights_sha256": file_sha(WEIGHTS_FILE),
+            "data_sha256": card.data.sha256,
+            "data_path": card.data.path,
+            "train_seed": card.train.seed,
+        })
+    });
+    let summary = EvaluationSummary {
+        format: "pushbox.evaluation/1",
+        pushbox_version: provenance::VERSION,
+        git_revision: provenance::git_revision(),
+        policy: policy_name,
+        model: model_identity,
+        config_file: options.config.path.clone(),
+        config_file_sha256: options.config.file_sha256.clone(),
+        seed: rules_config.seed,
+        scenarios: rules_config.scenarios,
+        blocks_per_scenario: blocks,
+        rules: serde_json::json!({
+            "max_pushes": rules.max_pushes,
+            "no_change_limit": rules_config.no_change_limit,
+            "avoid_failed_repeats": rules.avoid_failed_repeats,
+            "bootstrap_samples": rules_config.bootstrap_samples,
+        }),
+        metrics,
+        push_cap_hits: end_reasons.get(EndReason::MaxPushes.name()).copied().unwrap_or(0),
+        end_reasons,
+        settle_cap_hits: results.iter().map(|(s, ..)| s.settle_cap_hits).sum(),
+        recorded,
+        timing: Timing {
+            wall_seconds,
+            pushes,
+            policy_seconds,
+            simulation_seconds,
+            pushes_per_s: pushes as f64 / wall_seconds,
+            policy_ms_per_push: per_push(policy_seconds),
+            simulation_ms_per_push: per_push(simulation_seconds),
+        },
+    };
+    if summary.push_cap_hits > 0 {
+        tracing::warn!(
+            "{} scenarios hit the safety cap of {} pushes",
+            summary.push_cap_hits,
+            rules.max_pushes
+        );
+    }
+    let summaries: Vec<&EpisodeSummary> = results.iter().map(|(s, ..)| s).collect();
+    let summary_json = serde_json::to_string_pretty(&summary).expect("the summary serializes");
+    // The table's provenance leaves out the timing, so equal runs give equal bytes.
+    let provenance_json = serde_json::json!({
+        "format": summary.format,
+        "pushbox_version": summary.pushbox_version,
+        "git_revision": summary.git_revision,
+        "policy": summary.policy,
+        "model": summary.model,
+        "config_file_sha256": summary.config_file_sha256,
+        "seed": summary.seed,
+        "scenarios": summary.scenarios,
+        "rules": summary.rules,
+    })
+    .to_string();
+    write_atomic(&options.out.join(SCENARIOS_FILE), &scenarios_parquet(&summaries, &provenance_json)?)?;
+    // The summary goes last: a directory with summary.json is a complete evaluation.
+    write_atomic(&options.out.join(SUMMARY_FILE), summary_json.as_bytes())?;
+    Ok(summary)
+}
+
+/// scenarios.parquet: one row per scenario.
+fn scenarios_parquet(rows: &[&EpisodeSummary], provenance_json: &str) -> Result<Vec<u8>> {
+    let u32s = |f: fn(&EpisodeSummary) -> u32| Arc::new(UInt32Array::from_iter_values(rows.iter().map(|s| f(s)))) as ArrayRef;
+    let f32s = |f: fn(&EpisodeSummary) -> f64| Arc::new(Float32Array::from_iter_values(rows.iter().map(|s| f(s) as f32))) as ArrayRef;
+    let u8s = |f: fn(&EpisodeSummary) -> u32| Arc::new(UInt8Array::from_iter_values(rows.iter().map(|s| f(s) as u8))) as ArrayRef;
+    let columns: Vec<(&str, ArrayRef)> = vec![
+        ("scenario", u32s(|s| s.index)),
+        ("seed", Arc::new(UInt64Array::from_iter_values(rows.iter().map(|s| s.seed)))),
+        ("box_side", u8s(|s| s.box_side as u32)),
+        ("box_offset_m", f32s(|s| s.box_offset_m)),
+        ("box_width_m", f32s(|s| s.box_width_m)),
+        ("box_u", f32s(|s| s.box_u)),
+        ("box_v", f32s(|s| s.box_v)),
+        ("n_obj_b", u8s(|s| s.n_in_box)),
+        ("n_obj_g", u8s(|s| s.n_on_floor)),
+        ("n_obj_t", u8s(|s| s.n_left_on_table)),
+        ("n_act", u32s(|s| s.pushes)),
+        ("pushes_with_change", u32s(|s| s.pushes_with_change)),
+        ("end_reason", Arc::new(StringArray::from_iter_values(rows.iter().map(|s| s.end_reason.name())))),
+        ("settle_cap_hits", u32s(|s| s.settle_cap_hits)),
+        (
+            "rollout",
+            Arc::new(StringArray::from_iter(
+                rows.iter().map(|s| (!s.file.is_empty()).then(|| format!("{ROLLOUTS_DIR}/{}", s.file))),
+            )),
+        ),
+    ];
+    let fields: Vec<Field> = columns
+        .iter()
+        .map(|(name, array)| Field::new(*name, array.data_type().clone(), *name == "rollout"))
+        .collect();
+    let schema = Arc::new(Schema::new(fields));
+    let batch = RecordBatch::try_new(schema.clone(), columns.into_iter().map(|(_, a)| a).collect())
+        .map_err(|e| Error::Invalid(format!("cannot build the scenario table: {e}")))?;
+    let properties = parquet::file::properties::WriterProperties::builder()
+        .set_created_by(format!("pushbox {}", provenance::VERSION))
+        .set_key_value_metadata(Some(vec![parquet::file::metadata::KeyValue::new(
+            "pushbox".to_string(),
+            provenance_json.to_string(),
+        )]))
+        .build();
+    let mut bytes = Vec::new();
+    let mut writer = parquet::arrow::ArrowWriter::try_new(&mut bytes, schema, Some(properties))
+        .map_err(|e| Error::Invalid(format!("cannot write the scenario table: {e}")))?;
+    writer
+        .write(&batch)
+        .and_then(|_| writer.close().map(|_| ()))
+        .map_err(|e| Error::Invalid(format!("cannot write the scenario table: {e}")))?;
+    Ok(bytes)
+}
+
+/// The path of a recorded rollout.
+pub fn rollout_path(out: &Path, scenario: u32) -> PathBuf {
+    out.join(ROLLOUTS_DIR).join(format!("scenario-{scenario:06}.mcap"))
+}
