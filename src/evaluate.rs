@@ -516,3 +516,21 @@ fn scenarios_parquet(rows: &[&EpisodeSummary], provenance_json: &str) -> Result<
 pub fn rollout_path(out: &Path, scenario: u32) -> PathBuf {
     out.join(ROLLOUTS_DIR).join(format!("scenario-{scenario:06}.mcap"))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_bootstrap_interval_brackets_the_mean_and_collapses_on_constant_data() {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let (mean, ci) = bootstrap(&[2.0; 50], 500, &mut rng);
+        assert_eq!((mean, ci), (2.0, [2.0, 2.0]));
+        let values: Vec<f64> = (0..200).map(|i| (i % 6) as f64).collect();
+        let (mean, [lo, hi]) = bootstrap(&values, 2000, &mut rng);
+        assert!((mean - 2.48).abs() < 1e-12);
+        // The standard error is about 1.71 / sqrt(200) = 0.12, so the interval is about +-0.24.
+        assert!(lo < mean && mean < hi);
+        assert!((hi - lo - 0.47).abs() < 0.1, "[{lo}, {hi}]");
+    }
+}

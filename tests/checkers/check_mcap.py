@@ -62,6 +62,11 @@ def check_with_mcap(path):
                 heightmaps.append(parsed)
             elif channel.topic == "/heightmap/preview" and parsed.encoding != "rgb8":
                 fail(path, f"/heightmap/preview has encoding {parsed.encoding}")
+            elif channel.topic == "/policy/score":
+                if parsed.encoding != "32FC1" or len(parsed.data) != parsed.width * parsed.height * 4:
+                    fail(path, f"/policy/score has encoding {parsed.encoding} and {len(parsed.data)} bytes")
+            elif channel.topic == "/policy/score/preview" and parsed.encoding != "rgb8":
+                fail(path, f"/policy/score/preview has encoding {parsed.encoding}")
             elif channel.topic == "/push":
                 pushes.append(parsed)
             elif channel.topic == "/outcome":
@@ -94,7 +99,15 @@ def check_with_mcap(path):
         fail(path, "the outcomes' new_in_box do not add up to n_in_box")
     if "config.toml" not in attachments:
         fail(path, "no config.toml attachment")
-    return {"counts": dict(counts), "pushes": n_pushes, "resolution": res}
+    return {
+        "counts": dict(counts),
+        "pushes": n_pushes,
+        "resolution": res,
+        "policy": episode.get("policy"),
+        # NaN (no value) is reported as null.
+        "q_values": [p.q_value if p.q_value == p.q_value else None for p in pushes],
+        "mask_values": [p.mask_value if p.mask_value == p.mask_value else None for p in pushes],
+    }
 
 
 def check_with_rerun(path, counts):

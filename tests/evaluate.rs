@@ -1,0 +1,264 @@
+//! `pushbox evaluate` on the tiny profile: every baseline, a tiny trained model with recorded
+//! rollouts checked by the external MCAP readers, determinism, and bad input.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Output;
+use std::sync::OnceLock;
+
+use common::*;
+
+/// A tiny dataset (simulate seed 5) and a model trained on it, made once for this file.
+fn trained_model() -> &'static Path {
+    static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap();
+        let episodes = dir.path().join("episodes");
+        run_ok(
+            pushbox()
+                .args(["simulate", "--config"])
+                .arg(tiny_config())
+                .arg("--out")
+                .arg(&episodes)
+                .args(["--episodes", "3", "--seed", "5"]),
+        );
+        run_ok(pushbox().args(["extract", "--episodes"]).arg(&episodes).arg("--out").arg(dir.path()));
+        run_ok(
+            pushbox()
+                .args(["train", "--config"])
+                .arg(tiny_config())
+                .arg("--data")
+                .arg(dir.path().join("experiences.parquet"))
+                .arg("--out")
+                .arg(dir.path().join("model"))
+                .args(["--epochs", "1"]),
+        );
+        dir
+    })
+    .path()
+}
+
+fn model_dir() -> PathBuf {
+    trained_model().join("model")
+}
+
+fn evaluate(out: &Path, args: &[&str]) -> Output {
+    pushbox()
+        .args(["evaluate", "--config"])
+        .arg(tiny_config())
+        .arg("--out")
+        .arg(out)
+        .args(args)
+        .output()
+        .expect("the binary runs")
+}
+
+fn evaluate_ok(out: &Path, args: &[&str]) -> Output {
+    let output = evaluate(out, args);
+    assert!(output.status.success(), "evaluate {args:?} failed:\n{}", String::from_utf8_lossy(&output.stderr));
+    output
+}
+
+fn parquet_rows(path: &Path) -> serde_json::Value {
+    let output = run_ok(
+        std::process::Command::new(python())
+            .arg(repo_root().join("tests/checkers/dump_parquet.py"))
+            .arg(path),
+    );
+    serde_json::from_slice(&output.stdout).unwrap()
+}
+
+fn summary(out: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap()
+}
+
+fn assert_refused(output: &Output, wanted: &[&str]) {
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success(), "expected a failure:\n{stderr}");
+    for text in wanted {
+        assert!(stderr.contains(text), "the error lacks `{text}`:\n{stderr}");
+    }
+}
+
+/// Checks the per-scenario rows against the five-block accounting and the summary's means.
+fn check_rows_and_summary(out: &Path, scenarios: usize) -> serde_json::Value {
+    let table = parquet_rows(&out.join("scenarios.parquet"));
+    let rows = table["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), scenarios);
+    let summary = summary(out);
+    let mut sums = [0.0f64; 4];
+    for row in rows {
+        let count = |name: &str| row[name].as_u64().unwrap();
+        assert_eq!(count("n_obj_b") + count("n_obj_g") + count("n_obj_t"), 5, "{row}");
+        assert!(count("n_act") >= 1 && count("n_act") <= 60);
+        for (i, name) in ["n_obj_b", "n_obj_g", "n_obj_t", "n_act"].iter().enumerate() {
+            sums[i] += count(name) as f64;
+        }
+        let reason = row["end_reason"].as_str().unwrap();
+        assert!(["table_empty", "no_change", "max_pushes"].contains(&reason), "{reason}");
+        if count("n_obj_t") == 0 {
+            assert_eq!(reason, "table_empty");
+        }
+    }
+    for (i, name) in ["n_obj_b", "n_obj_g", "n_obj_t", "n_act"].iter().enumerate() {
+        let metric = &summary["metrics"][name];
+        let mean = metric["mean"].as_f64().unwrap();
+        assert!((mean - sums[i] / scenarios as f64).abs() < 1e-9, "{name}: {mean} vs rows");
+        let [lo, hi] = [metric["ci95"][0].as_f64().unwrap(), metric["ci95"][1].as_f64().unwrap()];
+        assert!(lo <= mean + 1e-9 && mean <= hi + 1e-9, "{name}: {lo} <= {mean} <= {hi}");
+    }
+    let ends: u64 = summary["end_reasons"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum();
+    assert_eq!(ends, scenarios as u64);
+    summary
+}
+
+#[test]
+fn every_baseline_runs_and_its_summary_agrees_with_its_rows() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut boxes = Vec::new();
+    for policy in ["random", "edge", "toward-box"] {
+        let out = dir.path().join(policy);
+        let output = evaluate_ok(&out, &["--policy", policy, "--scenarios", "4", "--record", "1"]);
+        let stdout = String::from_utf8_lossy(&output.stdout);
+        assert!(stdout.contains("N_ObjB") && stdout.contains(policy), "{stdout}");
+        let summary = check_rows_and_summary(&out, 4);
+        assert_eq!(summary["policy"], policy);
+        assert!(summary["model"].is_null());
+        assert_eq!(summary["recorded"], serde_json::json!(["rollouts/scenario-000000.mcap"]));
+        assert!(out.join("rollouts/scenario-000000.mcap").is_file());
+        assert!(!out.join("rollouts/scenario-000001.mcap").exists());
+        // Every policy meets the same scenarios: same seeds and boxes.
+        let rows = parquet_rows(&out.join("scenarios.parquet"))["rows"].clone();
+        let scenario: Vec<_> = rows
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|r| (r["seed"].clone(), r["box_side"].clone(), r["box_offset_m"].clone()))
+            .collect();
+        boxes.push(scenario);
+    }
+    assert_eq!(boxes[0], boxes[1]);
+    assert_eq!(boxes[1], boxes[2]);
+}
+
+#[test]
+fn the_same_seed_gives_identical_scenarios_whatever_the_thread_count() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b, c) = (dir.path().join("a"), dir.path().join("b"), dir.path().join("c"));
+    evaluate_ok(&a, &["--policy", "edge", "--scenarios", "4", "--jobs", "1"]);
+    evaluate_ok(&b, &["--policy", "edge", "--scenarios", "4", "--jobs", "2"]);
+    evaluate_ok(&c, &["--policy", "edge", "--scenarios", "4", "--seed", "77"]);
+    let table = |dir: &Path| std::fs::read(dir.join("scenarios.parquet")).unwrap();
+    assert_eq!(table(&a), table(&b));
+    assert_ne!(table(&a), table(&c));
+    let rollout = |dir: &Path| std::fs::read(dir.join("rollouts/scenario-000000.mcap")).unwrap();
+    assert_eq!(rollout(&a), rollout(&b), "recorded rollouts are byte-identical too");
+}
+
+#[test]
+fn a_trained_model_evaluates_and_its_rollouts_pass_the_external_checks() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("model-eval");
+    let model = model_dir();
+    evaluate_ok(&out, &["--model", model.to_str().unwrap(), "--record", "2"]);
+    let summary = check_rows_and_summary(&out, 3);
+    assert_eq!(summary["policy"], "model");
+    assert_eq!(summary["model"]["variant"], "mhead");
+    assert_eq!(summary["model"]["weights_sha256"].as_str().unwrap().len(), 64);
+    let rollouts = [out.join("rollouts/scenario-000000.mcap"), out.join("rollouts/scenario-000001.mcap")];
+    let checked = run_ok(
+        std::process::Command::new(python())
+            .arg(repo_root().join("tests/checkers/check_mcap.py"))
+            .args(&rollouts),
+    );
+    let report: serde_json::Value = serde_json::from_slice(&checked.stdout).unwrap();
+    for path in &rollouts {
+        let r = &report[path.to_str().unwrap()];
+        assert_eq!(r["policy"], "model");
+        let pushes = r["pushes"].as_u64().unwrap();
+        assert!(pushes >= 1);
+        assert_eq!(r["counts"]["/policy/score"].as_u64(), Some(pushes), "one score map per push");
+        assert_eq!(r["counts"]["/policy/score/preview"].as_u64(), Some(pushes));
+        for key in ["q_values", "mask_values"] {
+            let values = r[key].as_array().unwrap();
+            assert_eq!(values.len() as u64, pushes);
+            assert!(values.iter().all(|v| v.as_f64().is_some_and(f64::is_finite)), "{key}: {values:?}");
+        }
+        let masks: Vec<f64> = r["mask_values"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+        assert!(masks.iter().all(|m| (0.0..=1.0).contains(m)), "mask values are probabilities: {masks:?}");
+    }
+    // The rows name their rollouts.
+    let rows = parquet_rows(&out.join("scenarios.parquet"));
+    assert_eq!(rows["rows"][0]["rollout"], "rollouts/scenario-000000.mcap");
+    assert!(rows["rows"][2]["rollout"].is_null());
+    assert_eq!(rows["pushbox"]["policy"], "model");
+}
+
+#[test]
+fn avoiding_failed_repeats_is_an_option_recorded_in_the_summary() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("avoid");
+    evaluate_ok(&out, &["--policy", "toward-box", "--scenarios", "3", "--avoid-failed-repeats", "--record", "0"]);
+    let summary = check_rows_and_summary(&out, 3);
+    assert_eq!(summary["rules"]["avoid_failed_repeats"], true);
+    assert!(!out.join("rollouts").exists());
+}
+
+#[test]
+fn bad_input_is_refused_with_a_clear_error_and_no_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("eval");
+    let model = model_dir();
+
+    // A model directory missing its weights.
+    let broken = dir.path().join("broken-model");
+    std::fs::create_dir_all(&broken).unwrap();
+    std::fs::copy(model.join("config.json"), broken.join("config.json")).unwrap();
+    assert_refused(
+        &evaluate(&out, &["--model", broken.to_str().unwrap()]),
+        &["broken-model", "weights.safetensors is missing"],
+    );
+    assert!(!out.exists());
+    // Weights that do not match the card.
+    std::fs::write(broken.join("weights.safetensors"), b"not safetensors").unwrap();
+    assert_refused(&evaluate(&out, &["--model", broken.to_str().unwrap()]), &["weights.safetensors"]);
+    assert!(!out.exists());
+
+    // A model trained at 32 px evaluated with a 64 px configuration.
+    let text = std::fs::read_to_string(tiny_config())
+        .unwrap()
+        .replace("heightmap_resolution = 32", "heightmap_resolution = 64");
+    let config64 = dir.path().join("tiny64.toml");
+    std::fs::write(&config64, text).unwrap();
+    let output = pushbox()
+        .args(["evaluate", "--config"])
+        .arg(&config64)
+        .arg("--model")
+        .arg(&model)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_refused(&output, &["config.json", "trained on 32 x 32", "heightmap_resolution = 64"]);
+    assert!(!out.exists());
+
+    // Scenarios the model was trained on (the dataset was simulated with seed 5).
+    assert_refused(
+        &evaluate(&out, &["--model", model.to_str().unwrap(), "--seed", "5"]),
+        &["was trained on 3 of the 3 evaluation scenarios", "--seed"],
+    );
+    assert!(!out.exists());
+
+    // An unknown policy, and neither a model nor a policy.
+    assert_refused(&evaluate(&out, &["--policy", "greedy"]), &["greedy", "random, edge or toward-box"]);
+    assert_refused(&evaluate(&out, &[]), &["--model"]);
+    assert!(!out.exists());
+
+    // An existing --out.
+    evaluate_ok(&out, &["--policy", "random", "--scenarios", "2"]);
+    let before = dir_contents(&out);
+    assert_refused(&evaluate(&out, &["--policy", "random", "--scenarios", "2"]), &["is not empty", "--force"]);
+    assert_eq!(dir_contents(&out), before);
+    evaluate_ok(&out, &["--policy", "random", "--scenarios", "2", "--force"]);
+}
