@@ -169,3 +169,102 @@ pub fn render_sim_table(results: &[SimBenchResult]) -> String {
     }
     out
 }
+
+/// What `bench net` measures: the reference MHead network, as `torch_hourglass.py` builds it.
+#[derive(Debug, Clone, Serialize)]
+pub struct NetBenchOptions {
+    pub train: bool,
+    pub resolution: usize,
+    pub front_channels: usize,
+    pub channels: usize,
+    pub head_kernel: usize,
+    pub batch: usize,
+    pub warmup: usize,
+    pub steps: usize,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct NetBenchResult {
+    pub options: NetBenchOptions,
+    pub threads: usize,
+    pub parameters: usize,
+    /// Train: median seconds per Adam step; infer: median milliseconds per forward pass.
+    pub median: f64,
+    pub samples_per_s: f64,
+}
+
+/// Times training steps (forward, MSE on Q + BCE on M over all maps as the PyTorch script does,
+/// backward, Adam) or inference forward passes of the MHead VisEnc network on random input.
+pub fn bench_net(options: &NetBenchOptions) -> Result<NetBenchResult> {
+    use burn::module::Module;
+    use burn::optim::{AdamConfig, GradientsParams};
+    use burn::tensor::{Device, Distribution, Tensor};
+
+    use crate::model::network::{Encoding, NetworkConfig, PushNetwork};
+
+    if options.resolution == 0 || options.resolution % 16 != 0 {
+        return Err(Error::Invalid(format!("--resolution {} is not a positive multiple of 16", options.resolution)));
+    }
+    let config = NetworkConfig {
+        resolution: options.resolution,
+        front_channels: options.front_channels,
+        channels: options.channels,
+        head_kernel: options.head_kernel,
+        encoding: Encoding::VisEnc,
+        q_head: true,
+        mask_head: true,
+    };
+    let (n, b) = (options.resolution, options.batch);
+    let mut times = Vec::with_capacity(options.steps);
+    let parameters;
+    if options.train {
+        let device = Device::flex().autodiff();
+        device.seed(42);
+        let mut net = PushNetwork::new(&config, &device);
+        parameters = net.num_params();
+        let mut optim = AdamConfig::new().init();
+        let x = Tensor::<4>::random([b, 1, n, n], Distribution::Default, &device);
+        let p_box = Tensor::<2>::zeros([b, 2], &device);
+        let tq = Tensor::<4>::random([b, 16, n, n], Distribution::Default, &device);
+        let tm = Tensor::<4>::random([b, 16, n, n], Distribution::Default, &device).greater_elem(0.5).float();
+        for step in 0..options.warmup + options.steps {
+            let started = Instant::now();
+            let out = net.forward(x.clone(), p_box.clone());
+            let q = out.q.clone().expect("Q head");
+            let logits = out.mask_logits.clone().expect("mask head");
+            let mse = (q - tq.clone()).powi_scalar(2).mean();
+            let bce = (logits.clone().clamp_min(0.0) - logits.clone() * tm.clone() + (logits.abs().neg().exp() + 1.0).log()).mean();
+            let loss = mse + bce;
+            let grads = GradientsParams::from_grads(loss.backward(), &net);
+            net = optim.step(1e-4, net, grads);
+            let _: f32 = loss.into_scalar();
+            if step >= options.warmup {
+                times.push(started.elapsed().as_secs_f64());
+            }
+        }
+    } else {
+        let device = Device::flex();
+        device.seed(42);
+        let net = PushNetwork::new(&config, &device).valid();
+        parameters = net.num_params();
+        let x = Tensor::<4>::random([b, 1, n, n], Distribution::Default, &device);
+        let p_box = Tensor::<2>::zeros([b, 2], &device);
+        for step in 0..options.warmup + options.steps {
+            let started = Instant::now();
+            let out = net.forward(x.clone(), p_box.clone());
+            let _: f32 = out.q.expect("Q head").sum().into_scalar();
+            let _: f32 = out.mask.expect("mask head").sum().into_scalar();
+            if step >= options.warmup {
+                times.push(started.elapsed().as_secs_f64());
+            }
+        }
+    }
+    let seconds = median(&mut times);
+    Ok(NetBenchResult {
+        options: options.clone(),
+        threads: rayon::current_num_threads(),
+        parameters,
+        median: if options.train { seconds } else { seconds * 1e3 },
+        samples_per_s: b as f64 / seconds,
+    })
+}

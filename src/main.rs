@@ -197,6 +197,35 @@ enum BenchCommand {
     /// Heightmap rendering, physics per push and end-to-end simulation throughput.
     #[command(after_help = "Example:\n  pushbox bench sim --config pipelines/paper.toml --resolutions 224,64")]
     Sim(BenchSimArgs),
+    /// Training steps or inference passes of the reference MHead network, the twin of
+    /// ../shared/bench/torch_hourglass.py (same arguments).
+    #[command(after_help = "Examples (beside `python torch_hourglass.py train 64 32 64 64 16 2 5 7` with OMP_NUM_THREADS=2):\n  pushbox bench net --mode train --resolution 64 --front 32 --channels 64 --batch 16 --warmup 2 --steps 5 --jobs 2\n  pushbox bench net --mode infer --resolution 224 --front 32 --channels 64 --batch 1 --warmup 2 --steps 10 --jobs 2")]
+    Net(BenchNetArgs),
+}
+
+#[derive(Args, Debug)]
+struct BenchNetArgs {
+    #[arg(long, value_parser = ["train", "infer"], default_value = "train")]
+    mode: String,
+    #[arg(long, default_value_t = 64)]
+    resolution: usize,
+    /// F
+    #[arg(long, default_value_t = 32)]
+    front: usize,
+    /// C
+    #[arg(long, default_value_t = 64)]
+    channels: usize,
+    #[arg(long, default_value_t = 7)]
+    head_kernel: usize,
+    #[arg(long, default_value_t = 16)]
+    batch: usize,
+    #[arg(long, default_value_t = 2)]
+    warmup: usize,
+    #[arg(long, default_value_t = 5)]
+    steps: usize,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    jobs: Option<usize>,
 }
 
 #[derive(Args, Debug)]
@@ -430,6 +459,36 @@ fn run(cli: Cli) -> Result<()> {
         Command::Inspect(args) => {
             let text = pushbox::inspect::inspect(&args.file)?;
             print!("{text}");
+        }
+        Command::Bench(BenchCommand::Net(args)) => {
+            let options = pushbox::bench::NetBenchOptions {
+                train: args.mode == "train",
+                resolution: args.resolution,
+                front_channels: args.front,
+                channels: args.channels,
+                head_kernel: args.head_kernel,
+                batch: args.batch,
+                warmup: args.warmup,
+                steps: args.steps.max(1),
+            };
+            let result = pushbox::progress::worker_pool(args.jobs)?.install(|| pushbox::bench::bench_net(&options))?;
+            let tag = format!(
+                "pushbox-{} burn-flex threads={} mode={} res={} F={} C={} head_k={} batch={} params={}",
+                pushbox::provenance::VERSION,
+                result.threads,
+                args.mode,
+                options.resolution,
+                options.front_channels,
+                options.channels,
+                options.head_kernel,
+                options.batch,
+                result.parameters
+            );
+            if options.train {
+                println!("RESULT {tag} train median_step_s={:.4} samples_per_s={:.3} steps={}", result.median, result.samples_per_s, options.steps);
+            } else {
+                println!("RESULT {tag} infer median_ms={:.2} steps={}", result.median, options.steps);
+            }
         }
         Command::Bench(BenchCommand::Sim(args)) => {
             let config = load_config(&args.config)?;

@@ -1,6 +1,9 @@
-//! The hourglass push network of the paper (Sec. II-B, after its reference [4] and Newell et al.):
-//! a front, a four-level hourglass with skip branches and bilinear upsampling, and a Q head and/or
-//! a mask head with one output channel per push orientation. BotEnc adds a target-parameter
+//! The hourglass push network of the paper (Sec. II-B, after its reference [4] and Newell et al.),
+//! layer for layer the twin of `../shared/bench/torch_hourglass.py`: a front (7x7 conv to F, three
+//! residual blocks, the last widening to C), four levels of three blocks each with a two-block
+//! skip branch from their output and a 2x2 max-pool, three blocks at the bottleneck, a decoder of
+//! bilinear x2 upsampling (align corners) + skip and one block per level, and a Q head and/or a
+//! mask head with one output channel per push orientation. BotEnc adds a target-parameter
 //! branch (FC -> (res/16)^2 x 2 -> conv -> 8 channels) concatenated at the bottleneck and,
 //! upsampled, at every higher decoder level.
 
@@ -57,7 +60,7 @@ pub struct NetworkConfig {
     pub mask_head: bool,
 }
 
-/// Newell et al.'s residual block: 1x1 to half the channels, 3x3, 1x1, with a 1x1 shortcut when
+/// Newell et al.'s residual block: 1x1 to half the input channels, 3x3, 1x1, with a 1x1 shortcut when
 /// the channel count changes; out = ReLU(BN(body + shortcut)).
 #[derive(Module, Debug)]
 pub struct Residual {
@@ -83,7 +86,8 @@ fn bn(channels: usize, device: &Device) -> BatchNorm {
 
 impl Residual {
     pub fn new(input: usize, output: usize, device: &Device) -> Self {
-        let mid = (output / 2).max(1);
+        // Half the input width, as in the reference code (`../shared/bench/torch_hourglass.py`).
+        let mid = (input / 2).max(1);
         Self {
             reduce: conv(input, mid, 1, device),
             reduce_bn: bn(mid, device),
@@ -118,6 +122,15 @@ impl Stack {
     pub fn new(input: usize, output: usize, count: usize, device: &Device) -> Self {
         let blocks = (0..count)
             .map(|i| Residual::new(if i == 0 { input } else { output }, output, device))
+            .collect();
+        Self { blocks }
+    }
+
+    /// `count` blocks that keep `input` channels except the last, which widens to `output`
+    /// (the front of the reference code).
+    pub fn widening_last(input: usize, output: usize, count: usize, device: &Device) -> Self {
+        let blocks = (0..count)
+            .map(|i| Residual::new(input, if i + 1 == count { output } else { input }, device))
             .collect();
         Self { blocks }
     }
@@ -232,7 +245,7 @@ impl PushNetwork {
         Self {
             front_conv: conv(1, f, 7, device),
             front_bn: bn(f, device),
-            front: Stack::new(f, c, 3, device),
+            front: Stack::widening_last(f, c, 3, device),
             encoder: (0..LEVELS).map(|_| Stack::new(c, c, 3, device)).collect(),
             skips: (0..LEVELS).map(|_| Stack::new(c, c, 2, device)).collect(),
             bottleneck: Stack::new(c + extra, c, 3, device),
@@ -257,9 +270,11 @@ impl PushNetwork {
         let x = relu(self.front_bn.forward(self.front_conv.forward(heightmap)));
         let mut x = self.front.forward(x);
         let mut skips = Vec::with_capacity(LEVELS);
+        // Each level: three blocks, a two-block skip branch from their output, then the pool.
         for level in 0..LEVELS {
+            x = self.encoder[level].forward(x);
             skips.push(self.skips[level].forward(x.clone()));
-            x = self.pool.forward(self.encoder[level].forward(x));
+            x = self.pool.forward(x);
         }
         let target = self.target.as_ref().map(|t| t.forward(p_box));
         if let Some(t) = &target {
