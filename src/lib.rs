@@ -14,6 +14,7 @@ pub mod model;
 pub mod output;
 pub mod progress;
 pub mod provenance;
+pub mod report;
 pub mod rewards;
 pub mod seed;
 pub mod sim;

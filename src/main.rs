@@ -40,6 +40,9 @@ enum Command {
     /// Roll a trained model or a baseline policy out on held-out scenarios (Table II metrics).
     #[command(after_help = "Examples:\n  pushbox evaluate --config pipelines/quick.toml --model runs/quick/models/mhead-visenc --out runs/quick/eval/mhead-visenc\n  pushbox evaluate --config pipelines/quick.toml --policy toward-box --out runs/quick/eval/toward-box --scenarios 100 --record 3")]
     Evaluate(EvaluateArgs),
+    /// Build the HTML and Markdown report (Tables I-III, Figs. 4-6) from evaluation directories.
+    #[command(after_help = "Example:\n  pushbox report --out runs/quick/report runs/quick/eval/*")]
+    Report(ReportArgs),
     /// Print the paper's Table I and reward summaries for an experience table.
     #[command(after_help = "Example:\n  pushbox stats runs/quick/experiences.parquet --json")]
     Stats(StatsArgs),
@@ -173,6 +176,23 @@ struct EvaluateArgs {
     #[arg(long)]
     jobs: Option<usize>,
     /// Replace an earlier evaluation in --out.
+    #[arg(long)]
+    force: bool,
+}
+
+#[derive(Args, Debug)]
+struct ReportArgs {
+    /// Report directory: index.html, report.md, figures/.
+    #[arg(long)]
+    out: PathBuf,
+    /// Evaluation directories written by `pushbox evaluate`; models, metrics and the dataset are
+    /// found through their provenance.
+    #[arg(required = true)]
+    evaluations: Vec<PathBuf>,
+    /// Recorded rollouts drawn per evaluation.
+    #[arg(long, default_value_t = 3)]
+    rollouts: usize,
+    /// Replace an earlier report in --out.
     #[arg(long)]
     force: bool,
 }
@@ -448,6 +468,27 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Train(args) => train(args)?,
         Command::Evaluate(args) => evaluate(args)?,
+        Command::Report(args) => {
+            let options = pushbox::report::ReportOptions {
+                evaluations: args.evaluations.clone(),
+                out: args.out.clone(),
+                force: args.force,
+                rollouts_per_evaluation: args.rollouts,
+            };
+            let summary = pushbox::report::run(&options)
+                .with_context(|| format!("report into {} failed", args.out.display()))?;
+            for gap in &summary.gaps {
+                tracing::warn!("gap: {gap}");
+            }
+            println!(
+                "{} evaluations ({} models), {} figures, {} gaps",
+                summary.evaluations,
+                summary.models,
+                summary.figures.len(),
+                summary.gaps.len()
+            );
+            println!("report: {}", args.out.join(pushbox::report::INDEX_FILE).display());
+        }
         Command::Stats(args) => {
             let stats = pushbox::stats::dataset_stats(&args.file)?;
             if args.json {

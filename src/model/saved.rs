@@ -22,7 +22,9 @@ pub const CARD_FILE: &str = "config.json";
 pub const WEIGHTS_FILE: &str = "weights.safetensors";
 pub const METRICS_FILE: &str = "metrics.parquet";
 pub const CARD_FORMAT: &str = "pushbox-model";
-pub const CARD_FORMAT_VERSION: u32 = 1;
+/// 2: the network layout of the reference twin (front widening at its last block, skip branches
+/// from each level's output, residual blocks at half their input width).
+pub const CARD_FORMAT_VERSION: u32 = 2;
 
 /// The networks of one model variant.
 #[derive(Module, Debug)]
@@ -105,9 +107,17 @@ impl PushModel {
     /// Loads weights written by `safetensors_bytes`; every tensor must be present.
     pub fn load_safetensors(&mut self, path: &Path) -> Result<()> {
         let mut store = SafetensorsStore::from_file(path);
-        let result = self.load_from(&mut store).map_err(|e| Error::Input {
-            path: path.to_path_buf(),
-            problem: format!("cannot be read as model weights: {e}"),
+        let result = self.load_from(&mut store).map_err(|e| {
+            // burn lists every mismatching tensor; the first few say enough.
+            let text = e.to_string();
+            let short: String = text.chars().take(400).collect();
+            Error::Input {
+                path: path.to_path_buf(),
+                problem: format!(
+                    "cannot be read as the weights its config.json describes: {short}{}",
+                    if short.len() < text.len() { " ..." } else { "" }
+                ),
+            }
         })?;
         check_complete(path, &result)
     }

@@ -1,0 +1,677 @@
+//! The `report` stage: one self-contained `index.html` (inline SVG and PNG, no script, no
+//! network) and `report.md` (figures under `figures/`) with the paper's tables and figures for a
+//! set of evaluations: Table I of the dataset, a Table II / III style table of every policy with
+//! the published numbers beside ours and paired differences, learning curves (Fig. 5), score maps
+//! (Fig. 4), rollout drawings (Fig. 6) and the provenance of everything. Each evaluation finds its
+//! model, training metrics and dataset through provenance; whatever cannot be reached is stated
+//! on the page as a gap and the rest is still rendered.
+
+pub mod figures;
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use arrow::array::AsArray;
+use arrow::datatypes::{Float64Type, UInt32Type, UInt64Type, UInt8Type};
+use base64::Engine as _;
+use plotters::style::RGBColor;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::error::{Error, Result};
+use crate::formats::episode_read::EpisodeLog;
+use crate::formats::parquet_read::ProjectedTable;
+use crate::model::input::{BoxInfo, InputEncoder};
+use crate::model::policy::LearnedPolicy;
+use crate::model::saved::{load_model, LoadedModel, METRICS_FILE};
+use crate::output::write_atomic;
+use crate::provenance;
+use crate::sim::frame::{push_theta, HeightmapFrame};
+use figures::{Arrow, Curve, Panel};
+
+pub const INDEX_FILE: &str = "index.html";
+pub const MARKDOWN_FILE: &str = "report.md";
+pub const FIGURES_DIR: &str = "figures";
+
+#[derive(Debug, Clone)]
+pub struct ReportOptions {
+    pub evaluations: Vec<PathBuf>,
+    pub out: PathBuf,
+    pub force: bool,
+    /// Recorded rollouts drawn per evaluation (Fig. 6).
+    pub rollouts_per_evaluation: usize,
+}
+
+/// What the report found.
+#[derive(Debug, Clone)]
+pub struct ReportSummary {
+    pub evaluations: usize,
+    pub models: usize,
+    pub figures: Vec<String>,
+    pub gaps: Vec<String>,
+}
+
+/// The published numbers (Tables II and III): (variant, encoding, sigma or None, losses) ->
+/// (N_ObjB, N_ObjG, N_ObjT, N_Act).
+fn paper_row(variant: &str, encoding: &str, sigma: Option<f64>, losses: &str) -> Option<[f64; 4]> {
+    let rows: [(&str, &str, Option<f64>, &str, [f64; 4]); 15] = [
+        ("shead", "botenc", Some(5.0), "q", [4.05, 0.62, 0.34, 11.7]),
+        ("shead", "visenc", Some(5.0), "q", [4.21, 0.58, 0.21, 10.3]),
+        ("tnets", "botenc", Some(5.0), "q,m", [4.30, 0.67, 0.03, 11.1]),
+        ("tnets", "visenc", Some(5.0), "q,m", [4.39, 0.53, 0.09, 9.7]),
+        ("mhead", "botenc", Some(5.0), "q,qm,m", [4.47, 0.52, 0.01, 10.1]),
+        ("mhead", "visenc", Some(5.0), "q,qm,m", [4.50, 0.47, 0.03, 16.8]),
+        ("mhead", "combined", Some(5.0), "q,qm,m", [4.47, 0.53, 0.00, 9.8]),
+        ("mhead", "botenc", None, "q,qm,m", [4.26, 0.74, 0.00, 9.7]),
+        ("mhead", "visenc", None, "q,qm,m", [4.41, 0.59, 0.01, 14.8]),
+        ("mhead", "botenc", Some(10.0), "q,qm,m", [4.45, 0.54, 0.01, 10.2]),
+        ("mhead", "visenc", Some(10.0), "q,qm,m", [4.63, 0.32, 0.04, 18.8]),
+        ("mhead", "botenc", Some(20.0), "q,qm,m", [3.93, 0.50, 0.56, 13.9]),
+        ("mhead", "visenc", Some(20.0), "q,qm,m", [4.01, 0.43, 0.56, 21.7]),
+        ("mhead", "botenc", Some(5.0), "qm", [4.32, 0.67, 0.01, 9.4]),
+        ("mhead", "visenc", Some(5.0), "qm", [4.39, 0.55, 0.06, 17.5]),
+    ];
+    let extra: [(&str, &str, Option<f64>, &str, [f64; 4]); 2] = [
+        ("mhead", "botenc", Some(5.0), "q,m", [4.37, 0.63, 0.00, 9.9]),
+        ("mhead", "visenc", Some(5.0), "q,m", [4.45, 0.47, 0.08, 16.5]),
+    ];
+    rows.iter()
+        .chain(extra.iter())
+        .find(|(v, e, s, l, _)| *v == variant && *e == encoding && *s == sigma && *l == losses)
+        .map(|row| row.4)
+}
+
+/// The paper's Table I (D_off).
+const PAPER_TABLE_I: [u64; 4] = [82458, 51189, 8232, 969];
+
+struct Scenario {
+    seed: u64,
+    n: [f64; 4],
+}
+
+struct ModelEntry {
+    loaded: LoadedModel,
+    /// (epoch, train loss, validation loss)
+    metrics: Vec<(u32, f64, f64)>,
+}
+
+struct Evaluation {
+    dir: PathBuf,
+    name: String,
+    summary: serde_json::Value,
+    scenarios: Vec<Scenario>,
+    model: Option<ModelEntry>,
+    rollouts: Vec<PathBuf>,
+}
+
+fn read_json(path: &Path) -> Result<serde_json::Value> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    serde_json::from_slice(&bytes).map_err(|e| Error::Input {
+        path: path.to_path_buf(),
+        problem: format!("is not valid JSON: {e}"),
+    })
+}
+
+fn read_scenarios(path: &Path) -> Result<Vec<Scenario>> {
+    let columns = ["seed", "n_obj_b", "n_obj_g", "n_obj_t", "n_act"];
+    let mut table = ProjectedTable::open(path, &columns)?;
+    let mut out = Vec::new();
+    while let Some(batch) = table.next_batch()? {
+        let seed = table.column(&batch, "seed")?.as_primitive_opt::<UInt64Type>().cloned();
+        let count = |name: &str| -> Result<Vec<f64>> {
+            let column = table.column(&batch, name)?;
+            if let Some(a) = column.as_primitive_opt::<UInt8Type>() {
+                return Ok(a.values().iter().map(|&v| v as f64).collect());
+            }
+            if let Some(a) = column.as_primitive_opt::<UInt32Type>() {
+                return Ok(a.values().iter().map(|&v| v as f64).collect());
+            }
+            Err(table.error(format!("column `{name}` has an unexpected type")))
+        };
+        let seed = seed.ok_or_else(|| table.error("column `seed` is not uint64"))?;
+        let (b, g, t, a) = (count("n_obj_b")?, count("n_obj_g")?, count("n_obj_t")?, count("n_act")?);
+        for i in 0..batch.num_rows() {
+            out.push(Scenario {
+                seed: seed.value(i),
+                n: [b[i], g[i], t[i], a[i]],
+            });
+        }
+    }
+    Ok(out)
+}
+
+fn read_metrics(path: &Path) -> Result<Vec<(u32, f64, f64)>> {
+    let mut table = ProjectedTable::open(path, &["epoch", "train_loss", "val_loss"])?;
+    let mut out = Vec::new();
+    while let Some(batch) = table.next_batch()? {
+        let epoch = table.column(&batch, "epoch")?.as_primitive_opt::<UInt32Type>().cloned();
+        let train = table.column(&batch, "train_loss")?.as_primitive_opt::<Float64Type>().cloned();
+        let val = table.column(&batch, "val_loss")?.as_primitive_opt::<Float64Type>().cloned();
+        let (Some(epoch), Some(train), Some(val)) = (epoch, train, val) else {
+            return Err(table.error("has unexpected column types"));
+        };
+        for i in 0..epoch.len() {
+            out.push((epoch.value(i), train.value(i), val.value(i)));
+        }
+    }
+    Ok(out)
+}
+
+fn load_evaluation(dir: &Path, gaps: &mut Vec<String>) -> Result<Evaluation> {
+    let summary = read_json(&dir.join(crate::evaluate::SUMMARY_FILE))?;
+    let scenarios = read_scenarios(&dir.join(crate::evaluate::SCENARIOS_FILE))?;
+    let policy = summary["policy"].as_str().unwrap_or("?").to_string();
+    let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or(policy.clone());
+    let mut model = None;
+    if policy == "model" {
+        match summary["model"]["dir"].as_str() {
+            None => gaps.push(format!("{}: summary.json names no model directory", dir.display())),
+            Some(model_dir) => match load_model(Path::new(model_dir), &burn::tensor::Device::flex()) {
+                Err(e) => gaps.push(format!("{name}: its model is not reachable ({e}); score maps and learning curve left out")),
+                Ok(loaded) => {
+                    let metrics = match read_metrics(&loaded.dir.join(METRICS_FILE)) {
+                        Ok(m) => m,
+                        Err(e) => {
+                            gaps.push(format!("{name}: the training metrics are not readable ({e})"));
+                            Vec::new()
+                        }
+                    };
+                    model = Some(ModelEntry { loaded, metrics });
+                }
+            },
+        }
+    }
+    let rollouts = summary["recorded"]
+        .as_array()
+        .map(|files| files.iter().filter_map(|f| f.as_str()).map(|f| dir.join(f)).collect())
+        .unwrap_or_default();
+    Ok(Evaluation {
+        dir: dir.to_path_buf(),
+        name,
+        summary,
+        scenarios,
+        model,
+        rollouts,
+    })
+}
+
+fn html_escape(text: &str) -> String {
+    text.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
+}
+
+/// A table rendered twice: HTML and Markdown.
+struct Table {
+    header: Vec<String>,
+    rows: Vec<Vec<String>>,
+}
+
+impl Table {
+    fn html(&self) -> String {
+        let mut s = String::from("<table>\n<tr>");
+        for h in &self.header {
+            let _ = write!(s, "<th>{}</th>", html_escape(h));
+        }
+        s.push_str("</tr>\n");
+        for row in &self.rows {
+            s.push_str("<tr>");
+            for cell in row {
+                let _ = write!(s, "<td>{}</td>", html_escape(cell));
+            }
+            s.push_str("</tr>\n");
+        }
+        s.push_str("</table>\n");
+        s
+    }
+
+    fn markdown(&self) -> String {
+        let cell = |c: &str| c.replace('|', "\\|");
+        let mut s = format!("| {} |\n", self.header.iter().map(|h| cell(h)).collect::<Vec<_>>().join(" | "));
+        let _ = writeln!(s, "|{}|", vec![" --- "; self.header.len()].join("|"));
+        for row in &self.rows {
+            let _ = writeln!(s, "| {} |", row.iter().map(|c| cell(c)).collect::<Vec<_>>().join(" | "));
+        }
+        s
+    }
+}
+
+/// The page being built, in both formats.
+struct Page {
+    html: String,
+    markdown: String,
+    figures: Vec<(String, Vec<u8>)>,
+}
+
+impl Page {
+    fn section(&mut self, id: &str, title: &str) {
+        let _ = writeln!(self.html, "<h2 id=\"{id}\">{}</h2>", html_escape(title));
+        let _ = writeln!(self.markdown, "\n## {title}\n");
+    }
+
+    fn paragraph(&mut self, text: &str) {
+        let _ = writeln!(self.html, "<p>{}</p>", html_escape(text));
+        let _ = writeln!(self.markdown, "{text}\n");
+    }
+
+    fn table(&mut self, table: &Table) {
+        self.html.push_str(&table.html());
+        self.markdown.push_str(&table.markdown());
+        self.markdown.push('\n');
+    }
+
+    fn svg(&mut self, name: &str, caption: &str, svg: String) {
+        // Inline SVG: drop the XML declaration, keep the element.
+        let element = svg.find("<svg").map_or(svg.as_str(), |i| &svg[i..]);
+        let _ = writeln!(self.html, "<figure>{element}<figcaption>{}</figcaption></figure>", html_escape(caption));
+        let _ = writeln!(self.markdown, "![{caption}]({FIGURES_DIR}/{name})\n");
+        self.figures.push((name.to_string(), svg.into_bytes()));
+    }
+
+    fn png(&mut self, name: &str, caption: &str, png: Vec<u8>) {
+        let data = base64::engine::general_purpose::STANDARD.encode(&png);
+        let _ = writeln!(
+            self.html,
+            "<figure><img alt=\"{0}\" src=\"data:image/png;base64,{data}\"><figcaption>{0}</figcaption></figure>",
+            html_escape(caption)
+        );
+        let _ = writeln!(self.markdown, "![{caption}]({FIGURES_DIR}/{name})\n");
+        self.figures.push((name.to_string(), png));
+    }
+}
+
+fn metric_cell(summary: &serde_json::Value, name: &str, percent: bool) -> String {
+    let m = &summary["metrics"][name];
+    let mean = m["mean"].as_f64().unwrap_or(f64::NAN);
+    let (lo, hi) = (m["ci95"][0].as_f64().unwrap_or(f64::NAN), m["ci95"][1].as_f64().unwrap_or(f64::NAN));
+    if percent {
+        format!("{mean:.2} ({:.1}%) [{lo:.2}, {hi:.2}]", m["percent"].as_f64().unwrap_or(f64::NAN))
+    } else {
+        format!("{mean:.1} [{lo:.1}, {hi:.1}]")
+    }
+}
+
+fn paired_difference(a: &Evaluation, b: &Evaluation, metric: usize, rng: &mut ChaCha8Rng) -> Option<(f64, [f64; 2])> {
+    let seeds_a: Vec<u64> = a.scenarios.iter().map(|s| s.seed).collect();
+    let seeds_b: Vec<u64> = b.scenarios.iter().map(|s| s.seed).collect();
+    if seeds_a != seeds_b || seeds_a.is_empty() {
+        return None;
+    }
+    let differences: Vec<f64> = a.scenarios.iter().zip(&b.scenarios).map(|(x, y)| x.n[metric] - y.n[metric]).collect();
+    Some(crate::evaluate::bootstrap(&differences, 2000, rng))
+}
+
+/// Score maps of one state (Fig. 4): Q, M and Q_m of the chosen orientation with the push drawn.
+fn score_map_figure(entry: &ModelEntry, rollout: &Path) -> Result<(String, Vec<u8>)> {
+    let log = EpisodeLog::read(rollout)?;
+    let card = &entry.loaded.card;
+    let n = log.resolution;
+    let encoder = InputEncoder::new(&card.world, &card.train, card.network.encoding);
+    let policy = LearnedPolicy::new(entry.loaded.model.clone(), encoder, burn::tensor::Device::flex());
+    let info = BoxInfo {
+        uv: [log.meta::<f64>("box_u")? as f32, log.meta::<f64>("box_v")? as f32],
+        side: log.meta::<u8>("box_side")?,
+        inner_width_m: log.meta::<f64>("box_inner_width_m")? as f32,
+    };
+    let maps = policy.maps(&log.heightmaps[0], &info)?;
+    let plane = n * n;
+    let best = maps
+        .score
+        .iter()
+        .enumerate()
+        .filter(|(_, v)| !v.is_nan())
+        .fold((0usize, f32::NEG_INFINITY), |acc, (i, &v)| if v > acc.1 { (i, v) } else { acc });
+    let k = best.0 / plane;
+    let (row, col) = ((best.0 % plane) / n, best.0 % n);
+    let frame = HeightmapFrame::new(n, card.world.workspace_side_m);
+    let length_px = card.world.push_length_m / frame.pixel_m();
+    let theta = push_theta(k as u32);
+    let arrow = Arrow {
+        start: (col as f64, row as f64),
+        end: (col as f64 + length_px * theta.cos(), row as f64 + length_px * theta.sin()),
+    };
+    let white = RGBColor(255, 255, 255);
+    let slice = |v: &Vec<f32>| v[k * plane..(k + 1) * plane].to_vec();
+    let q = slice(&maps.q);
+    let mut panels = vec![(String::from("Q"), q, "Q (reward estimate)".to_string())];
+    if let Some(mask) = &maps.mask {
+        panels.push(("M".into(), slice(mask), "M (change probability)".into()));
+        panels.push(("Q_m = Q * M".into(), slice(&maps.score), "Q * M".into()));
+    }
+    let panels: Vec<Panel> = panels
+        .iter()
+        .map(|(title, values, bar)| Panel {
+            title: format!("{title}, orientation {k} ({:.1} deg)", theta.to_degrees()),
+            values,
+            resolution: n,
+            bar_label: bar.clone(),
+            arrows: vec![(arrow, white, None)],
+            target: Some((info.uv[0] as f64, info.uv[1] as f64)),
+        })
+        .collect();
+    let caption = format!(
+        "{} {:?}: maps of the first state of {} for the chosen orientation; the arrow is the selected push (k {k}, row {row}, col {col})",
+        card.variant.name(),
+        card.network.encoding,
+        rollout.file_name().unwrap_or_default().to_string_lossy()
+    );
+    let short = format!("{} {:?}: push (k {k}, row {row}, col {col})", card.variant.name(), card.network.encoding);
+    Ok((caption, figures::heatmap_row(&short, &panels)?))
+}
+
+/// A rollout drawing (Fig. 6): the first heightmap with every push as a numbered arrow, early
+/// (black) to late (red).
+fn rollout_figure(rollout: &Path, label: &str) -> Result<(String, Vec<u8>)> {
+    let log = EpisodeLog::read(rollout)?;
+    let n = log.resolution;
+    let side: f64 = log.meta("workspace_side_m")?;
+    let frame = HeightmapFrame::new(n, side);
+    let total = log.pushes.len().max(1);
+    let arrows = log
+        .pushes
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let (u0, v0) = frame.world_to_uv(p.start_x, p.start_y);
+            let (u1, v1) = frame.world_to_uv(p.end_x, p.end_y);
+            let t = if total > 1 { i as f64 / (total - 1) as f64 } else { 0.0 };
+            let color = RGBColor((255.0 * t) as u8, 0, 0);
+            (Arrow { start: (u0, v0), end: (u1, v1) }, color, Some(format!("{}", i + 1)))
+        })
+        .collect();
+    let in_box: u32 = log.meta("n_in_box")?;
+    let on_floor: u32 = log.meta("n_on_floor")?;
+    let caption = format!(
+        "{label}, {}: {} pushes, {in_box} into the box, {on_floor} onto the floor (arrows numbered, black early to red late; the blue circle is p_box)",
+        rollout.file_name().unwrap_or_default().to_string_lossy(),
+        log.pushes.len()
+    );
+    let panel = Panel {
+        title: "first heightmap (m)".into(),
+        values: &log.heightmaps[0],
+        resolution: n,
+        bar_label: "height (m)".into(),
+        arrows,
+        target: Some((log.meta::<f64>("box_u")?, log.meta::<f64>("box_v")?)),
+    };
+    let short = format!("{label}: {} pushes, {in_box} in box, {on_floor} on floor", log.pushes.len());
+    Ok((caption, figures::heatmap_row(&short, &[panel])?))
+}
+
+fn is_owned_output(name: &str) -> bool {
+    matches!(name, INDEX_FILE | MARKDOWN_FILE | FIGURES_DIR)
+}
+
+/// Runs the stage.
+pub fn run(options: &ReportOptions) -> Result<ReportSummary> {
+    if options.evaluations.is_empty() {
+        return Err(Error::Invalid("no evaluation directories given; pass RUN/eval/* (directories written by `pushbox evaluate`)".into()));
+    }
+    let mut gaps = Vec::new();
+    let mut evaluations = Vec::new();
+    for dir in &options.evaluations {
+        match load_evaluation(dir, &mut gaps) {
+            Ok(e) => evaluations.push(e),
+            Err(e) => gaps.push(format!("{} is left out: {e}", dir.display())),
+        }
+    }
+    if evaluations.is_empty() {
+        return Err(Error::Input {
+            path: options.evaluations[0].clone(),
+            problem: format!("no readable evaluation among the {} given: {}", options.evaluations.len(), gaps.join("; ")),
+        });
+    }
+    crate::output::prepare_dir(&options.out, options.force, is_owned_output)?;
+
+    let mut page = Page {
+        html: String::new(),
+        markdown: String::new(),
+        figures: Vec::new(),
+    };
+
+    // Table I: the dataset of the first model that names a reachable one.
+    page.section("table-i", "Table I: the dataset");
+    let dataset = evaluations
+        .iter()
+        .filter_map(|e| e.model.as_ref())
+        .map(|m| m.loaded.card.data.path.clone())
+        .next();
+    match dataset.as_ref().map(|p| (p, crate::stats::dataset_stats(p))) {
+        Some((path, Ok(stats))) => {
+            let t = &stats.table_i;
+            let pct = |n: u64| format!("{n} ({:.1}%)", 100.0 * n as f64 / t.pushes.max(1) as f64);
+            let paper = |n: u64| format!("{n} ({:.1}%)", 100.0 * n as f64 / PAPER_TABLE_I[0] as f64);
+            page.paragraph(&format!("{} ({} episodes)", path.display(), stats.episodes));
+            page.table(&Table {
+                header: vec!["".into(), "this dataset".into(), "paper (D_off)".into()],
+                rows: vec![
+                    vec!["Total number of pushes".into(), t.pushes.to_string(), PAPER_TABLE_I[0].to_string()],
+                    vec!["- leading to changes".into(), pct(t.leading_to_changes), paper(PAPER_TABLE_I[1])],
+                    vec!["- at least one object fell to the ground".into(), pct(t.with_object_on_floor), paper(PAPER_TABLE_I[2])],
+                    vec!["- at least one object fell into the box".into(), pct(t.with_object_in_box), paper(PAPER_TABLE_I[3])],
+                ],
+            });
+        }
+        Some((path, Err(e))) => {
+            let gap = format!("the dataset {} is not readable ({e}); Table I left out", path.display());
+            page.paragraph(&format!("Gap: {gap}"));
+            gaps.push(gap);
+        }
+        None => {
+            let gap = "no evaluated model leads to a dataset; Table I left out".to_string();
+            page.paragraph(&format!("Gap: {gap}"));
+            gaps.push(gap);
+        }
+    }
+
+    // Table II / III: every policy.
+    page.section("policies", "Tables II and III: policies on held-out scenarios");
+    let mut rows = Vec::new();
+    for e in &evaluations {
+        let s = &e.summary;
+        let (variant, encoding, sigma, losses) = match &e.model {
+            Some(m) => {
+                let t = &m.loaded.card.train;
+                (
+                    m.loaded.card.variant.name().to_string(),
+                    serde_json::to_value(t.encoding).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default(),
+                    t.kernel_sigma_px_224,
+                    t.effective_losses().iter().map(|l| l.name()).collect::<Vec<_>>().join(","),
+                )
+            }
+            None => (s["policy"].as_str().unwrap_or("?").to_string(), "-".into(), None, "-".into()),
+        };
+        let paper = e
+            .model
+            .as_ref()
+            .and_then(|_| paper_row(&variant, &encoding, sigma, &losses))
+            .map(|p| format!("{:.2} / {:.2} / {:.2} / {:.1}", p[0], p[1], p[2], p[3]))
+            .unwrap_or_else(|| "-".into());
+        rows.push(vec![
+            e.name.clone(),
+            variant,
+            encoding,
+            if e.model.is_some() { sigma.map_or("none".into(), |s| format!("{s}")) } else { "-".into() },
+            losses,
+            metric_cell(s, "n_obj_b", true),
+            metric_cell(s, "n_obj_g", true),
+            metric_cell(s, "n_obj_t", true),
+            metric_cell(s, "n_act", false),
+            format!("{}", s["scenarios"]),
+            paper,
+        ]);
+    }
+    page.paragraph(
+        "Means over scenarios with bootstrap 95% intervals in brackets; percentages of the five blocks. The last \
+         column is the paper's published N_ObjB / N_ObjG / N_ObjT / N_Act for the same configuration (Tables II, III; \
+         224 x 224 px, 300 scenarios, CoppeliaSim), where one exists.",
+    );
+    page.table(&Table {
+        header: ["evaluation", "model", "encoding", "kernel sigma (224 px)", "losses", "N_ObjB (%)", "N_ObjG (%)", "N_ObjT (%)", "N_Act", "scenarios", "paper B / G / T / Act"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect(),
+        rows,
+    });
+    let mut rng = ChaCha8Rng::seed_from_u64(0x5EED);
+    let mut pairs = Vec::new();
+    for (i, a) in evaluations.iter().enumerate() {
+        for b in evaluations.iter().skip(i + 1) {
+            if let Some((mean, [lo, hi])) = paired_difference(a, b, 0, &mut rng) {
+                let act = paired_difference(a, b, 3, &mut rng).expect("same scenarios");
+                pairs.push(vec![
+                    format!("{} - {}", a.name, b.name),
+                    format!("{mean:+.2} [{lo:+.2}, {hi:+.2}]"),
+                    format!("{:+.1} [{:+.1}, {:+.1}]", act.0, act.1[0], act.1[1]),
+                ]);
+            }
+        }
+    }
+    page.section("paired", "Paired differences on shared scenarios");
+    if pairs.is_empty() {
+        page.paragraph("No two evaluations share their scenarios (same seeds), so no paired difference is shown.");
+    } else {
+        page.paragraph("Per-scenario differences, mean and paired bootstrap 95% interval; an interval excluding 0 is a difference the scenarios resolve.");
+        page.table(&Table {
+            header: vec!["pair".into(), "delta N_ObjB".into(), "delta N_Act".into()],
+            rows: pairs,
+        });
+    }
+
+    // Fig. 5: learning curves.
+    page.section("learning-curves", "Learning curves (Fig. 5)");
+    let with_metrics: Vec<&Evaluation> = evaluations.iter().filter(|e| e.model.as_ref().is_some_and(|m| !m.metrics.is_empty())).collect();
+    if with_metrics.is_empty() {
+        page.paragraph("No evaluated model with readable training metrics.");
+    } else {
+        let curves = |pick: fn(&(u32, f64, f64)) -> f64| -> Vec<Curve> {
+            with_metrics
+                .iter()
+                .map(|e| Curve {
+                    label: e.name.clone(),
+                    points: e.model.as_ref().expect("filtered").metrics.iter().map(|m| (m.0 as f64, pick(m))).collect(),
+                })
+                .collect()
+        };
+        page.svg(
+            "validation-loss.svg",
+            "Validation loss per epoch (at the performed action only, so it compares across kernels)",
+            figures::line_chart("Validation loss", "loss (Eq. 8 terms, plain)", &curves(|m| m.2))?,
+        );
+        page.svg(
+            "train-loss.svg",
+            "Training loss per epoch (the optimized loss, kernel included)",
+            figures::line_chart("Training loss", "loss (Eq. 8 terms, as trained)", &curves(|m| m.1))?,
+        );
+    }
+
+    // Fig. 4: score maps.
+    page.section("score-maps", "Score maps (Fig. 4)");
+    let mut any_maps = false;
+    for e in &evaluations {
+        let (Some(model), Some(rollout)) = (&e.model, e.rollouts.first()) else { continue };
+        match score_map_figure(model, rollout) {
+            Ok((caption, png)) => {
+                page.png(&format!("score-maps-{}.png", e.name), &caption, png);
+                any_maps = true;
+            }
+            Err(err) => {
+                let gap = format!("{}: score maps not drawn ({err})", e.name);
+                page.paragraph(&format!("Gap: {gap}"));
+                gaps.push(gap);
+            }
+        }
+    }
+    if !any_maps {
+        page.paragraph("No evaluated model with a recorded rollout (evaluate with --record K).");
+    }
+
+    // Fig. 6: rollouts.
+    page.section("rollouts", "Rollouts (Fig. 6)");
+    let mut any_rollout = false;
+    for e in &evaluations {
+        for rollout in e.rollouts.iter().take(options.rollouts_per_evaluation) {
+            match rollout_figure(rollout, &e.name) {
+                Ok((caption, png)) => {
+                    let stem = rollout.file_stem().unwrap_or_default().to_string_lossy().into_owned();
+                    page.png(&format!("rollout-{}-{stem}.png", e.name), &caption, png);
+                    any_rollout = true;
+                }
+                Err(err) => {
+                    let gap = format!("{}: rollout {} not drawn ({err})", e.name, rollout.display());
+                    page.paragraph(&format!("Gap: {gap}"));
+                    gaps.push(gap);
+                }
+            }
+        }
+    }
+    if !any_rollout {
+        page.paragraph("No recorded rollouts (evaluate with --record K).");
+    }
+
+    // Provenance.
+    page.section("provenance", "Provenance");
+    let mut rows = Vec::new();
+    for e in &evaluations {
+        let s = &e.summary;
+        rows.push(vec![
+            e.name.clone(),
+            e.dir.display().to_string(),
+            format!("pushbox {} ({})", s["pushbox_version"].as_str().unwrap_or("?"), s["git_revision"].as_str().unwrap_or("?")),
+            format!("{} (sha256 {})", s["config_file"].as_str().unwrap_or("?"), s["config_file_sha256"].as_str().unwrap_or("?")),
+            format!("{}", s["seed"]),
+            match &e.model {
+                Some(m) => {
+                    let c = &m.loaded.card;
+                    format!(
+                        "{} (train seed {}, best epoch {}), data {} (sha256 {})",
+                        m.loaded.dir.display(),
+                        c.train.seed,
+                        c.result.best_epoch,
+                        c.data.path.display(),
+                        c.data.sha256
+                    )
+                }
+                None => "-".into(),
+            },
+        ]);
+    }
+    page.table(&Table {
+        header: ["evaluation", "directory", "built by", "config", "scenario seed", "model and data"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect(),
+        rows,
+    });
+    page.paragraph(&format!("Report built by pushbox {} ({}).", provenance::VERSION, provenance::git_revision()));
+    if !gaps.is_empty() {
+        page.section("gaps", "Gaps");
+        for gap in &gaps {
+            page.paragraph(gap);
+        }
+    }
+
+    // Assemble and write: figures, then report.md, then index.html last.
+    let figures_dir = options.out.join(FIGURES_DIR);
+    std::fs::create_dir_all(&figures_dir).map_err(|e| Error::io(&figures_dir, e))?;
+    for (name, bytes) in &page.figures {
+        write_atomic(&figures_dir.join(name), bytes)?;
+    }
+    let title = "pushbox report";
+    let markdown = format!("# {title}\n{}", page.markdown);
+    write_atomic(&options.out.join(MARKDOWN_FILE), markdown.as_bytes())?;
+    let html = format!(
+        "<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n<title>{title}</title>\n<style>\n\
+         body {{ font-family: sans-serif; margin: 2em; color: #222; max-width: 1400px; }}\n\
+         table {{ border-collapse: collapse; margin: 1em 0; }}\n\
+         th, td {{ border: 1px solid #bbb; padding: 4px 8px; text-align: left; font-size: 14px; }}\n\
+         th {{ background: #eee; }}\n figure {{ margin: 1em 0; }}\n img, svg {{ max-width: 100%; height: auto; }}\n\
+         figcaption {{ font-size: 13px; color: #555; }}\n</style>\n</head>\n<body>\n<h1>{title}</h1>\n{}\n</body>\n</html>\n",
+        page.html
+    );
+    write_atomic(&options.out.join(INDEX_FILE), html.as_bytes())?;
+    Ok(ReportSummary {
+        evaluations: evaluations.len(),
+        models: evaluations.iter().filter(|e| e.model.is_some()).count(),
+        figures: page.figures.iter().map(|(n, _)| n.clone()).collect(),
+        gaps,
+    })
+}

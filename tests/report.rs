@@ -1,0 +1,143 @@
+//! `pushbox report` on a tiny run: every section, a self-contained page that an HTML parser
+//! reads and headless Chromium renders, the Markdown twin with its figures, and gaps stated when
+//! a model or dataset cannot be reached.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use common::*;
+
+/// simulate -> extract -> train -> evaluate (the model and two baselines) on the tiny profile.
+fn tiny_run(dir: &Path) -> Vec<PathBuf> {
+    let episodes = dir.join("episodes");
+    run_ok(pushbox().args(["simulate", "--config"]).arg(tiny_config()).arg("--out").arg(&episodes).args(["--episodes", "3"]));
+    run_ok(pushbox().args(["extract", "--episodes"]).arg(&episodes).arg("--out").arg(dir));
+    let model = dir.join("models/mhead-visenc");
+    run_ok(
+        pushbox()
+            .args(["train", "--config"])
+            .arg(tiny_config())
+            .arg("--data")
+            .arg(dir.join("experiences.parquet"))
+            .arg("--out")
+            .arg(&model)
+            .args(["--epochs", "2"]),
+    );
+    let mut evals = Vec::new();
+    for (name, who) in [("mhead-visenc", vec!["--model", model.to_str().unwrap()]), ("random", vec!["--policy", "random"]), ("toward-box", vec!["--policy", "toward-box"])] {
+        let out = dir.join("eval").join(name);
+        run_ok(pushbox().args(["evaluate", "--config"]).arg(tiny_config()).arg("--out").arg(&out).args(&who));
+        evals.push(out);
+    }
+    evals
+}
+
+fn chromium() -> PathBuf {
+    let found = std::env::var_os("PUSHBOX_TEST_CHROMIUM").map(PathBuf::from).or_else(|| {
+        ["/usr/bin/chromium", "/usr/bin/chromium-browser"].iter().map(PathBuf::from).find(|p| p.exists())
+    });
+    found.expect("headless Chromium is not installed: `apt-get install chromium` (.ci/run does) or set PUSHBOX_TEST_CHROMIUM")
+}
+
+#[test]
+fn a_tiny_run_gives_a_complete_self_contained_report_that_a_browser_renders() {
+    let dir = tempfile::tempdir().unwrap();
+    let evals = tiny_run(dir.path());
+    let out = dir.path().join("report");
+    let output = run_ok(pushbox().args(["report", "--out"]).arg(&out).args(&evals));
+    assert!(String::from_utf8_lossy(&output.stdout).contains("3 evaluations (1 models)"));
+
+    let html = std::fs::read_to_string(out.join("index.html")).unwrap();
+    for id in ["table-i", "policies", "paired", "learning-curves", "score-maps", "rollouts", "provenance"] {
+        assert!(html.contains(&format!("id=\"{id}\"")), "section {id} is missing");
+    }
+    assert!(!html.contains("id=\"gaps\""), "a complete run has no gaps");
+    for text in ["Total number of pushes", "82458", "N_ObjB", "4.50 / 0.47 / 0.03 / 16.8", "toward-box", "mhead-visenc - random"] {
+        assert!(html.contains(text), "the page lacks {text:?}");
+    }
+
+    // It parses, and everything it shows is inside it.
+    let dom = tl::parse(&html, tl::ParserOptions::default()).expect("index.html parses");
+    let mut images = 0;
+    for node in dom.nodes() {
+        let Some(tag) = node.as_tag() else { continue };
+        let name = tag.name().as_utf8_str().to_lowercase();
+        assert_ne!(name, "script", "the page runs no script");
+        assert_ne!(name, "link", "the page links no external stylesheet or font");
+        for attribute in ["src", "href"] {
+            if let Some(Some(value)) = tag.attributes().get(attribute) {
+                let value = value.as_utf8_str();
+                assert!(value.starts_with("data:") || value.starts_with('#'), "{name} {attribute}={value} is an external resource");
+            }
+        }
+        if name == "img" {
+            images += 1;
+        }
+    }
+    let svgs = dom.query_selector("svg").map(|q| q.count()).unwrap_or(0);
+    assert!(svgs >= 2, "the two learning curves are inline SVG ({svgs})");
+    assert!(images >= 1 + 3 * 2, "score maps and two rollouts per evaluation ({images} images)");
+
+    // The Markdown twin points at files that exist.
+    let markdown = std::fs::read_to_string(out.join("report.md")).unwrap();
+    let figures: Vec<&str> = markdown.split("](figures/").skip(1).map(|rest| rest.split(')').next().unwrap()).collect();
+    assert!(figures.len() >= 9, "{figures:?}");
+    for figure in &figures {
+        let path = out.join("figures").join(figure);
+        assert!(path.is_file() && std::fs::metadata(&path).unwrap().len() > 1000, "{} is missing or empty", path.display());
+    }
+    assert!(markdown.contains("| evaluation | model |"));
+
+    // A real browser renders it to something that is not blank.
+    let shot = dir.path().join("shot.png");
+    let profile = dir.path().join("chromium-profile");
+    let status = Command::new(chromium())
+        .args(["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking"])
+        .arg(format!("--user-data-dir={}", profile.display()))
+        .arg("--window-size=1280,2400")
+        .arg(format!("--screenshot={}", shot.display()))
+        .arg(format!("file://{}", out.join("index.html").display()))
+        .output()
+        .expect("chromium runs");
+    assert!(shot.is_file(), "no screenshot: {}", String::from_utf8_lossy(&status.stderr));
+    let image = image::open(&shot).unwrap().to_rgb8();
+    let pixels = image.pixels().count();
+    let non_white = image.pixels().filter(|p| p.0.iter().any(|&c| c < 235)).count();
+    let mut colours: Vec<[u8; 3]> = image.pixels().map(|p| [p.0[0] & 0xF0, p.0[1] & 0xF0, p.0[2] & 0xF0]).collect();
+    colours.sort();
+    colours.dedup();
+    assert!(non_white * 20 > pixels, "the screenshot is nearly blank ({non_white} of {pixels} pixels drawn)");
+    assert!(colours.len() > 50, "the screenshot shows only {} colours", colours.len());
+}
+
+#[test]
+fn unreachable_models_and_bad_lists_are_reported_clearly() {
+    let dir = tempfile::tempdir().unwrap();
+    let evals = tiny_run(dir.path());
+    // The model directory disappears: the report still renders, stating the gap.
+    std::fs::remove_dir_all(dir.path().join("models")).unwrap();
+    let out = dir.path().join("report");
+    let output = run_ok(pushbox().args(["report", "--out"]).arg(&out).args(&evals));
+    assert!(String::from_utf8_lossy(&output.stdout).contains("gaps"));
+    let html = std::fs::read_to_string(out.join("index.html")).unwrap();
+    assert!(html.contains("id=\"gaps\""));
+    assert!(html.contains("its model is not reachable"), "the page names the missing model");
+    assert!(html.contains("Table I left out"));
+    assert!(html.contains("toward-box"), "the baselines are still shown");
+
+    // A directory that is not an evaluation is left out with the reason; nothing usable is an error.
+    let output = pushbox().args(["report", "--out"]).arg(dir.path().join("r2")).arg(dir.path().join("episodes")).output().unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success());
+    assert!(stderr.contains("no readable evaluation") && stderr.contains("summary.json"), "{stderr}");
+    assert!(!dir.path().join("r2").exists());
+    let output = pushbox().args(["report", "--out"]).arg(dir.path().join("r3")).output().unwrap();
+    assert!(!output.status.success());
+    assert!(String::from_utf8_lossy(&output.stderr).contains("EVALUATIONS"));
+    // An existing report is not overwritten without --force.
+    let output = pushbox().args(["report", "--out"]).arg(&out).args(&evals).output().unwrap();
+    assert!(!output.status.success());
+    assert!(String::from_utf8_lossy(&output.stderr).contains("--force"));
+}
