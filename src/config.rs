@@ -545,6 +545,22 @@ impl Config {
         sha256_hex(self.to_toml().as_bytes())
     }
 
+    /// sha256 of the resolved TOML of some sections (`world`, `simulation`, ...): what a stage
+    /// reads, so a pipeline reruns a stage only when those settings change.
+    pub fn sections_sha256(&self, sections: &[&str]) -> std::result::Result<String, String> {
+        let value = toml::Value::try_from(self).map_err(|e| e.to_string())?;
+        let table = value.as_table().ok_or("the configuration is not a table")?;
+        let mut picked = toml::map::Map::new();
+        for &name in sections {
+            let section = table
+                .get(name)
+                .ok_or_else(|| format!("unknown section `{name}`; expected one of {}", table.keys().cloned().collect::<Vec<_>>().join(", ")))?;
+            picked.insert(name.to_string(), section.clone());
+        }
+        let text = toml::to_string(&toml::Value::Table(picked)).map_err(|e| e.to_string())?;
+        Ok(sha256_hex(text.as_bytes()))
+    }
+
     /// Checks every value; on failure returns the dotted field name and what was expected.
     pub fn validate(&self) -> std::result::Result<(), (String, String)> {
         let w = &self.world;

@@ -194,15 +194,29 @@ fn writer_properties(row_group_rows: usize, provenance_json: Option<&str>) -> Wr
 
 /// Lists the `*.mcap` files of a directory in name order.
 pub fn list_logs(dir: &Path) -> Result<Vec<PathBuf>> {
-    let entries = std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))?;
     let mut files = Vec::new();
-    for entry in entries {
-        let path = entry.map_err(|e| Error::io(dir, e))?.path();
-        if path.extension().is_some_and(|e| e == "mcap") && path.is_file() {
-            files.push(path);
+    let mut add_logs = |dir: &Path, subdirs: Option<&mut Vec<PathBuf>>| -> Result<()> {
+        let mut subdirs = subdirs;
+        for entry in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
+            let path = entry.map_err(|e| Error::io(dir, e))?.path();
+            if path.extension().is_some_and(|e| e == "mcap") && path.is_file() {
+                files.push(path);
+            } else if path.is_dir() {
+                if let Some(list) = subdirs.as_mut() {
+                    list.push(path);
+                }
+            }
         }
+        Ok(())
+    };
+    // The logs in DIR and in its immediate subdirectories (the shards of `simulate --shard`).
+    let mut subdirs = Vec::new();
+    add_logs(dir, Some(&mut subdirs))?;
+    for sub in &subdirs {
+        add_logs(sub, None)?;
     }
-    files.sort();
+    // Episode order: file names carry the global episode index, whichever shard wrote them.
+    files.sort_by(|a, b| a.file_name().cmp(&b.file_name()).then_with(|| a.cmp(b)));
     if files.is_empty() {
         return Err(Error::Input {
             path: dir.to_path_buf(),

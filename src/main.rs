@@ -46,6 +46,10 @@ enum Command {
     /// Print the paper's Table I and reward summaries for an experience table.
     #[command(after_help = "Example:\n  pushbox stats runs/quick/experiences.parquet --json")]
     Stats(StatsArgs),
+    /// Print the sha256 of some sections of a configuration (what a stage reads; the Makefile's
+    /// stamps use it so a stage reruns only when its settings change).
+    #[command(after_help = "Example:\n  pushbox config-hash --config pipelines/quick.toml world simulation")]
+    ConfigHash(ConfigHashArgs),
     /// Print a human summary of a pushbox file (.mcap episode log or .parquet table).
     #[command(after_help = "Examples:\n  pushbox inspect runs/quick/episodes/episode-000000.mcap\n  pushbox inspect runs/quick/experiences.parquet")]
     Inspect(InspectArgs),
@@ -68,6 +72,11 @@ struct SimulateArgs {
     /// Run seed; episode i uses a seed derived from it and i (default: simulation.seed).
     #[arg(long)]
     seed: Option<u64>,
+    /// Simulate only shard I of N (contiguous slices of the episode indices; logs keep their
+    /// global indices), e.g. `--shard 0/4` in one job and `--shard 3/4` in another, each into its
+    /// own directory under one parent that `extract --episodes PARENT` reads.
+    #[arg(long, value_name = "I/N")]
+    shard: Option<String>,
     /// Worker threads (default: all cores). Outputs do not depend on it.
     #[arg(long)]
     jobs: Option<usize>,
@@ -78,7 +87,8 @@ struct SimulateArgs {
 
 #[derive(Args, Debug)]
 struct ExtractArgs {
-    /// Directory of episode logs (*.mcap) written by `simulate`.
+    /// Directory of episode logs (*.mcap) written by `simulate`, or the parent of shard
+    /// directories (`simulate --shard`); logs in its immediate subdirectories are read too.
     #[arg(long)]
     episodes: PathBuf,
     /// Run directory: experiences.parquet, episodes.parquet and dataset.json are written here.
@@ -195,6 +205,15 @@ struct ReportArgs {
     /// Replace an earlier report in --out.
     #[arg(long)]
     force: bool,
+}
+
+#[derive(Args, Debug)]
+struct ConfigHashArgs {
+    #[arg(long)]
+    config: PathBuf,
+    /// Sections: profile, world, simulation, rewards, train, evaluate.
+    #[arg(required = true)]
+    sections: Vec<String>,
 }
 
 #[derive(Args, Debug)]
@@ -425,6 +444,14 @@ fn run(cli: Cli) -> Result<()> {
             let options = pushbox::simulate::SimulateOptions {
                 episodes: args.episodes.unwrap_or(config.config.simulation.episodes),
                 seed: args.seed.unwrap_or(config.config.simulation.seed),
+                shard: args
+                    .shard
+                    .as_deref()
+                    .map(|text| -> Result<(u32, u32)> {
+                        let (i, n) = text.split_once('/').context("--shard: expected I/N, e.g. 0/4")?;
+                        Ok((i.trim().parse().context("--shard: I is not a number")?, n.trim().parse().context("--shard: N is not a number")?))
+                    })
+                    .transpose()?,
                 config,
                 out: args.out.clone(),
                 jobs: args.jobs,
@@ -467,6 +494,15 @@ fn run(cli: Cli) -> Result<()> {
             println!("dataset: {}", args.out.display());
         }
         Command::Train(args) => train(args)?,
+        Command::ConfigHash(args) => {
+            let config = load_config(&args.config)?;
+            let sections: Vec<&str> = args.sections.iter().map(String::as_str).collect();
+            let sha = config
+                .config
+                .sections_sha256(&sections)
+                .map_err(|problem| anyhow::anyhow!("{}: {problem}", args.config.display()))?;
+            println!("{sha}");
+        }
         Command::Evaluate(args) => evaluate(args)?,
         Command::Report(args) => {
             let options = pushbox::report::ReportOptions {

@@ -33,6 +33,9 @@ pub struct SimulateOptions {
     pub out: PathBuf,
     pub episodes: u32,
     pub seed: u64,
+    /// (i, n): simulate only the i-th of n contiguous slices of the episode indices, so
+    /// collection runs as independent jobs; logs keep their global indices.
+    pub shard: Option<(u32, u32)>,
     pub jobs: Option<usize>,
     pub force: bool,
     pub progress: bool,
@@ -105,6 +108,11 @@ pub struct RunSummary {
     pub config_sha256: String,
     pub seed: u64,
     pub episodes: u32,
+    /// "i/n" when this run is one shard of a larger collection.
+    pub shard: Option<String>,
+    /// Episode indices this run simulated: [first, end).
+    pub first_episode: u32,
+    pub end_episode: u32,
     pub pushes: u64,
     pub pushes_with_change: u64,
     pub pushes_into_box: u64,
@@ -156,11 +164,21 @@ pub fn run(options: &SimulateOptions) -> Result<RunSummary> {
     let config_toml = config.to_toml();
     let config_sha = sha256_hex(config_toml.as_bytes());
 
-    let progress = progress_bar("simulate", "episodes", options.episodes as u64, options.progress);
+    let (first, end) = match options.shard {
+        None => (0, options.episodes),
+        Some((i, n)) => {
+            if n == 0 || i >= n {
+                return Err(Error::Invalid(format!("--shard {i}/{n}: expected 0 <= i < n")));
+            }
+            let slice = |k: u32| (k as u64 * options.episodes as u64 / n as u64) as u32;
+            (slice(i), slice(i + 1))
+        }
+    };
+    let progress = progress_bar("simulate", "episodes", (end - first) as u64, options.progress);
     let pool = worker_pool(options.jobs)?;
     let pushes_done = std::sync::atomic::AtomicU64::new(0);
     let results: Vec<Result<EpisodeSummary>> = pool.install(|| {
-        (0..options.episodes)
+        (first..end)
             .into_par_iter()
             .map(|index| {
                 let path = options.out.join(episode_file_name(index));
@@ -186,6 +204,9 @@ pub fn run(options: &SimulateOptions) -> Result<RunSummary> {
         config_sha256: config_sha,
         seed: options.seed,
         episodes: options.episodes,
+        shard: options.shard.map(|(i, n)| format!("{i}/{n}")),
+        first_episode: first,
+        end_episode: end,
         pushes: sum(|e| e.pushes),
         pushes_with_change: sum(|e| e.pushes_with_change),
         pushes_into_box: sum(|e| e.pushes_into_box),

@@ -199,3 +199,35 @@ fn log_without_push_topic() -> Vec<u8> {
     }
     cursor.into_inner()
 }
+
+#[test]
+fn shards_simulated_as_separate_jobs_extract_to_the_same_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    let whole = dir.path().join("whole");
+    simulate(&whole, &tiny_config(), 5, 2);
+    let parent = dir.path().join("sharded");
+    for shard in ["0/2", "1/2"] {
+        run_ok(
+            pushbox()
+                .args(["simulate", "--config"])
+                .arg(tiny_config())
+                .arg("--out")
+                .arg(parent.join(format!("shard-{}", &shard[..1])))
+                .args(["--episodes", "5", "--seed", "2", "--shard", shard]),
+        );
+    }
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(parent.join("shard-1/simulate.json")).unwrap()).unwrap();
+    assert_eq!((manifest["first_episode"].as_u64(), manifest["end_episode"].as_u64()), (Some(2), Some(5)));
+    assert!(parent.join("shard-1/episode-000004.mcap").is_file() && !parent.join("shard-1/episode-000000.mcap").exists());
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    assert!(extract(&whole, &a, &[]).status.success());
+    assert!(extract(&parent, &b, &[]).status.success());
+    assert_eq!(
+        std::fs::read(a.join("experiences.parquet")).unwrap(),
+        std::fs::read(b.join("experiences.parquet")).unwrap(),
+        "the union of the shards is the unsharded dataset"
+    );
+    let bad = pushbox().args(["simulate", "--config"]).arg(tiny_config()).arg("--out").arg(dir.path().join("x")).args(["--shard", "2/2"]).output().unwrap();
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("--shard"));
+}

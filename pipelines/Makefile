@@ -1,0 +1,108 @@
+# pushbox pipelines: simulate -> extract -> train -> evaluate -> report with real file targets.
+#
+#   make -f pipelines/Makefile PROFILE=quick            # the main job; ends with the report's path
+#   make -f pipelines/Makefile PROFILE=quick ablation   # the paper's model grid (Tables II and III)
+#   make -f pipelines/Makefile PROFILE=tiny RUN=/tmp/x  # outputs under another directory
+#
+# Run from the repository root. Each stage depends on a stamp holding the sha256 of the config
+# sections it reads, rewritten only when that hash changes: touching the config reruns nothing,
+# changing [train] reruns training, evaluation and the report but not simulation or extraction.
+# A stage writes its files under temporary names and renames them when complete, so a killed
+# stage leaves no target that looks up to date; .DELETE_ON_ERROR removes a target whose recipe
+# failed.
+
+PROFILE ?= quick
+CONFIG  ?= pipelines/$(PROFILE).toml
+RUN     ?= runs/$(PROFILE)
+BIN     ?= target/release/pushbox
+# Extra flags for every stage, e.g. JOBS=--jobs=2.
+JOBS    ?=
+
+STAMPS := $(RUN)/stamps
+MODEL  ?= mhead-visenc
+BASELINES := random edge toward-box
+
+.DELETE_ON_ERROR:
+.SUFFIXES:
+.PHONY: all ablation clean-run
+.SECONDARY:
+
+all: $(RUN)/report/index.html
+	@echo "report: $(RUN)/report/index.html"
+
+# --- the binary ------------------------------------------------------------------------------
+SOURCES := Cargo.toml Cargo.lock build.rs $(wildcard schemas/*.proto) $(shell find src assets -type f 2>/dev/null)
+$(BIN): $(SOURCES)
+	cargo build --release --locked
+	@touch $@
+
+# --- config stamps: <name>.sha changes only when the hash of its sections changes -------------
+SECTIONS_simulate := world simulation
+SECTIONS_extract  := world rewards
+SECTIONS_train    := world train
+SECTIONS_evaluate := world simulation rewards evaluate
+
+# <name>.checked takes the mtime of <name>.sha, so once nothing changed both are up to date
+# (also for `make -q`); after a mere touch of the config only this cheap check reruns.
+$(STAMPS)/%.checked: $(CONFIG) | $(BIN)
+	@mkdir -p $(STAMPS)
+	@$(BIN) config-hash --config $(CONFIG) $(SECTIONS_$*) > $(STAMPS)/$*.sha.new
+	@if cmp -s $(STAMPS)/$*.sha.new $(STAMPS)/$*.sha; then rm $(STAMPS)/$*.sha.new; \
+	 else mv $(STAMPS)/$*.sha.new $(STAMPS)/$*.sha; echo "config [$(SECTIONS_$*)] for $* changed"; fi
+	@touch -r $(STAMPS)/$*.sha $@
+
+$(STAMPS)/%.sha: $(STAMPS)/%.checked ;
+
+# --- stages ----------------------------------------------------------------------------------
+$(RUN)/episodes/simulate.json: $(STAMPS)/simulate.sha
+	$(BIN) simulate --config $(CONFIG) --out $(RUN)/episodes --force $(JOBS)
+
+$(RUN)/experiences.parquet $(RUN)/episodes.parquet $(RUN)/dataset.json &: $(RUN)/episodes/simulate.json $(STAMPS)/extract.sha
+	$(BIN) extract --episodes $(RUN)/episodes --out $(RUN) --config $(CONFIG) --force $(JOBS)
+
+# Model names and their flags: Table II (variant x encoding) and Table III (kernel, losses).
+FLAGS_shead-botenc      := --model shead --encoding botenc
+FLAGS_shead-visenc      := --model shead --encoding visenc
+FLAGS_tnets-botenc      := --model tnets --encoding botenc
+FLAGS_tnets-visenc      := --model tnets --encoding visenc
+FLAGS_mhead-botenc      := --model mhead --encoding botenc
+FLAGS_mhead-visenc      := --model mhead --encoding visenc
+FLAGS_mhead-combined    := --model mhead --encoding combined
+FLAGS_mhead-botenc-sigma-none := --model mhead --encoding botenc --kernel-sigma none
+FLAGS_mhead-visenc-sigma-none := --model mhead --encoding visenc --kernel-sigma none
+FLAGS_mhead-botenc-sigma-10   := --model mhead --encoding botenc --kernel-sigma 10
+FLAGS_mhead-visenc-sigma-10   := --model mhead --encoding visenc --kernel-sigma 10
+FLAGS_mhead-botenc-sigma-20   := --model mhead --encoding botenc --kernel-sigma 20
+FLAGS_mhead-visenc-sigma-20   := --model mhead --encoding visenc --kernel-sigma 20
+FLAGS_mhead-botenc-losses-qm  := --model mhead --encoding botenc --losses qm
+FLAGS_mhead-visenc-losses-qm  := --model mhead --encoding visenc --losses qm
+FLAGS_mhead-botenc-losses-q-m := --model mhead --encoding botenc --losses q,m
+FLAGS_mhead-visenc-losses-q-m := --model mhead --encoding visenc --losses q,m
+ABLATION := shead-botenc shead-visenc tnets-botenc tnets-visenc mhead-botenc mhead-visenc mhead-combined \
+            mhead-botenc-sigma-none mhead-visenc-sigma-none mhead-botenc-sigma-10 mhead-visenc-sigma-10 \
+            mhead-botenc-sigma-20 mhead-visenc-sigma-20 mhead-botenc-losses-qm mhead-visenc-losses-qm \
+            mhead-botenc-losses-q-m mhead-visenc-losses-q-m
+
+$(RUN)/models/%/config.json: $(RUN)/experiences.parquet $(STAMPS)/train.sha
+	$(BIN) train --config $(CONFIG) --data $(RUN)/experiences.parquet --out $(RUN)/models/$* --force $(FLAGS_$*) $(JOBS)
+
+$(RUN)/eval/%/summary.json: $(RUN)/models/%/config.json $(STAMPS)/evaluate.sha
+	$(BIN) evaluate --config $(CONFIG) --model $(RUN)/models/$* --out $(RUN)/eval/$* --force $(JOBS)
+
+# Baselines run on the same scenarios (same evaluate.seed) and need no model.
+$(RUN)/baselines/%/summary.json: $(STAMPS)/evaluate.sha
+	$(BIN) evaluate --config $(CONFIG) --policy $* --out $(RUN)/baselines/$* --force $(JOBS)
+
+MAIN_EVALS := $(RUN)/eval/$(MODEL)/summary.json $(BASELINES:%=$(RUN)/baselines/%/summary.json)
+$(RUN)/report/index.html: $(MAIN_EVALS) $(BIN)
+	$(BIN) report --out $(RUN)/report --force $(dir $(MAIN_EVALS))
+
+ABLATION_EVALS := $(ABLATION:%=$(RUN)/eval/%/summary.json) $(BASELINES:%=$(RUN)/baselines/%/summary.json)
+$(RUN)/ablation-report/index.html: $(ABLATION_EVALS) $(BIN)
+	$(BIN) report --out $(RUN)/ablation-report --force $(dir $(ABLATION_EVALS))
+
+ablation: $(RUN)/ablation-report/index.html
+	@echo "report: $(RUN)/ablation-report/index.html"
+
+clean-run:
+	rm -rf $(RUN)

@@ -1,0 +1,131 @@
+//! The tiny pipeline through `make -f pipelines/Makefile`: every stage's output, a second `make`
+//! that does nothing, and a killed stage that leaves no target make considers up to date.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant, SystemTime};
+
+use common::*;
+
+fn make(run: &Path, extra: &[String]) -> Command {
+    let mut command = Command::new("make");
+    command
+        .arg("-C")
+        .arg(repo_root())
+        .args(["-f", "pipelines/Makefile", "PROFILE=tiny"])
+        .arg(format!("RUN={}", run.display()))
+        .arg(format!("BIN={}", env!("CARGO_BIN_EXE_pushbox")))
+        .args(extra);
+    command
+}
+
+fn mtimes(dir: &Path) -> Vec<(PathBuf, SystemTime)> {
+    fn walk(dir: &Path, out: &mut Vec<(PathBuf, SystemTime)>) {
+        for entry in std::fs::read_dir(dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                walk(&path, out);
+            } else {
+                out.push((path.clone(), std::fs::metadata(&path).unwrap().modified().unwrap()));
+            }
+        }
+    }
+    let mut out = Vec::new();
+    walk(dir, &mut out);
+    out.sort();
+    out
+}
+
+#[test]
+fn the_tiny_pipeline_runs_through_make_and_a_second_make_does_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("tiny");
+    let output = run_ok(&mut make(&run, &[]));
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(stdout.contains(&format!("report: {}/report/index.html", run.display())), "{stdout}");
+    for file in [
+        "episodes/simulate.json",
+        "episodes/episode-000000.mcap",
+        "experiences.parquet",
+        "episodes.parquet",
+        "dataset.json",
+        "models/mhead-visenc/config.json",
+        "models/mhead-visenc/weights.safetensors",
+        "models/mhead-visenc/metrics.parquet",
+        "eval/mhead-visenc/summary.json",
+        "eval/mhead-visenc/scenarios.parquet",
+        "baselines/random/summary.json",
+        "baselines/edge/summary.json",
+        "baselines/toward-box/summary.json",
+        "report/index.html",
+        "report/report.md",
+    ] {
+        assert!(run.join(file).is_file(), "{file} is missing");
+    }
+    // The outputs are valid: each stage's reader accepts them.
+    run_ok(pushbox().arg("stats").arg(run.join("experiences.parquet")));
+    run_ok(pushbox().arg("inspect").arg(run.join("models/mhead-visenc")));
+    run_ok(pushbox().arg("inspect").arg(run.join("episodes/episode-000000.mcap")));
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("eval/mhead-visenc/summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["policy"], "model");
+    let baseline: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("baselines/toward-box/summary.json")).unwrap()).unwrap();
+    assert_eq!(baseline["seed"], summary["seed"], "baselines meet the model's scenarios");
+    let html = std::fs::read_to_string(run.join("report/index.html")).unwrap();
+    assert!(html.contains("toward-box") && html.contains("mhead-visenc") && !html.contains("id=\"gaps\""));
+
+    // A second make runs no stage and changes no file.
+    let before = mtimes(&run);
+    let again = run_ok(&mut make(&run, &[]));
+    let stdout = String::from_utf8_lossy(&again.stdout);
+    for stage in ["simulate", "extract", "train", "evaluate", "report --out"] {
+        assert!(!stdout.contains(&format!("pushbox {stage}")), "the second make ran {stage}:\n{stdout}");
+    }
+    assert_eq!(mtimes(&run), before, "the second make touched files");
+    let question = make(&run, &["-q".into(), format!("{}/report/index.html", run.display())]).status().unwrap();
+    assert!(question.success(), "make -q says the report is out of date");
+}
+
+#[test]
+fn a_killed_stage_leaves_no_target_that_make_considers_up_to_date() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("tiny");
+    // A long training so the kill lands inside it.
+    let text = std::fs::read_to_string(tiny_config())
+        .unwrap()
+        .replace("epochs = 2", "epochs = 500")
+        .replace("patience = 2", "patience = 500");
+    let config = dir.path().join("tiny-long.toml");
+    std::fs::write(&config, text).unwrap();
+    let extra = [format!("CONFIG={}", config.display())];
+    let mut child = {
+        use std::os::unix::process::CommandExt;
+        make(&run, &extra).stdout(Stdio::null()).stderr(Stdio::null()).process_group(0).spawn().unwrap()
+    };
+    let checkpoint = run.join("models/mhead-visenc/checkpoint/state.json");
+    let started = Instant::now();
+    while !checkpoint.exists() {
+        assert!(started.elapsed() < Duration::from_secs(240), "training never wrote a checkpoint");
+        assert!(child.try_wait().unwrap().is_none(), "make ended before training was under way");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    // Kill the whole job (make and the running stage) without any chance to clean up.
+    let status = Command::new("kill").args(["-KILL", "--"]).arg(format!("-{}", child.id())).status().unwrap();
+    assert!(status.success());
+    child.wait().unwrap();
+    let model = run.join("models/mhead-visenc/config.json");
+    assert!(!model.exists(), "a killed training left a model card");
+    let question = make(&run, &extra.iter().cloned().chain([model.display().to_string(), "-q".into()]).collect::<Vec<_>>())
+        .status()
+        .unwrap();
+    assert!(!question.success(), "make considers the killed stage's target up to date");
+    // The finished stages before it still count as done.
+    let data = run.join("experiences.parquet");
+    let question = make(&run, &extra.iter().cloned().chain([data.display().to_string(), "-q".into()]).collect::<Vec<_>>())
+        .status()
+        .unwrap();
+    assert!(question.success(), "make wants to redo the finished extract");
+}
