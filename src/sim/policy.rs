@@ -234,3 +234,52 @@ impl PushPolicy for TowardBoxPolicy {
         self.fallback.choose(context, rng)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::world::{BoxPlacement, TableSide};
+    use rand::SeedableRng;
+
+    #[test]
+    fn toward_box_pushes_a_lone_block_at_the_box_from_behind() {
+        let world_config = WorldConfig {
+            heightmap_resolution: 64,
+            ..WorldConfig::default()
+        };
+        let sim_config = SimulationConfig::default();
+        // Box on the +x side; a cube left of the table centre.
+        let placement = BoxPlacement::new(&world_config, TableSide::PlusX, 0.0, 0.15);
+        let mut world = World::new(&world_config, &sim_config, placement);
+        world.place_block(4, [-0.06, 0.02, world_config.table_height_m + 0.03], 0.0);
+        let mut hm = Vec::new();
+        world.render_hm1(&mut hm);
+        let context = PolicyContext {
+            hm1: &hm,
+            world: &world,
+            world_config: &world_config,
+            sim_config: &sim_config,
+            banned: &[],
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let choice = TowardBoxPolicy::new().choose(&context, &mut rng).unwrap();
+        assert_eq!(choice.source, PushSource::Policy, "a reachable block is pushed, not the fallback");
+        // The box centre is at +x: the push heads within 45 degrees of +x (k 0, 1 or 15)...
+        assert!([0, 1, 15].contains(&choice.action.rotation), "{:?}", choice.action);
+        // ...and starts behind the block, clear of it.
+        let (x, _) = world.frame.pixel_center(choice.action.row as usize, choice.action.col as usize);
+        assert!(x < -0.06 - 0.02, "the push starts at x = {x}, not behind the block");
+        assert!(x > -0.06 - 0.07, "the push starts too far behind the block (x = {x})");
+        let plan = world.plan_push(choice.action, &hm);
+        assert!(
+            plan.fingertip_bottom_z < world_config.table_height_m + 0.02,
+            "the fingertip would ride over the block ({})",
+            plan.fingertip_bottom_z
+        );
+        // A banned push is not repeated.
+        let banned = [choice.action];
+        let context = PolicyContext { banned: &banned, ..context };
+        let again = TowardBoxPolicy::new().choose(&context, &mut rng).unwrap();
+        assert_ne!(again.action, choice.action);
+    }
+}
