@@ -113,7 +113,7 @@ fn a_killed_stage_leaves_no_target_that_make_considers_up_to_date() {
         std::thread::sleep(Duration::from_millis(100));
     }
     // Kill the whole job (make and the running stage) without any chance to clean up.
-    let status = Command::new("sh").arg("-c").arg(format!("kill -KILL -- -{}", child.id())).status().unwrap();
+    let status = Command::new("sh").arg("-c").arg(format!("kill -s KILL -- -{}", child.id())).status().unwrap();
     assert!(status.success());
     child.wait().unwrap();
     let model = run.join("models/mhead-visenc/config.json");
