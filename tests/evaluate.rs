@@ -220,6 +220,15 @@ fn bad_input_is_refused_with_a_clear_error_and_no_output() {
         &["broken-model", "weights.safetensors is missing"],
     );
     assert!(!out.exists());
+    // A card whose networks do not fit its variant.
+    let card = std::fs::read_to_string(model.join("config.json")).unwrap();
+    let edited = card.replacen("\"q_head\": true", "\"q_head\": false", 1);
+    assert_ne!(card, edited);
+    std::fs::write(broken.join("config.json"), edited).unwrap();
+    std::fs::copy(model.join("weights.safetensors"), broken.join("weights.safetensors")).unwrap();
+    assert_refused(&evaluate(&out, &["--model", broken.to_str().unwrap()]), &["config.json", "do not fit its variant"]);
+    assert!(!out.exists());
+    std::fs::copy(model.join("config.json"), broken.join("config.json")).unwrap();
     // Weights that do not match the card.
     std::fs::write(broken.join("weights.safetensors"), b"not safetensors").unwrap();
     assert_refused(&evaluate(&out, &["--model", broken.to_str().unwrap()]), &["weights.safetensors"]);

@@ -232,6 +232,21 @@ pub fn load_model(dir: &Path, device: &Device) -> Result<LoadedModel> {
             ),
         });
     }
+    // The networks must be the ones the variant and training section describe (a hand-edited
+    // card could otherwise build a network without the heads the policy reads).
+    let expected = network_configs(&card.train, card.network.resolution);
+    if card.network != expected.0 || card.mask_network != expected.1 || card.variant != card.train.model {
+        return Err(Error::Input {
+            path: card_path,
+            problem: format!(
+                "describes networks that do not fit its variant {} and its train section (expected network {:?} and \
+                 mask_network {:?})",
+                card.variant.name(),
+                expected.0,
+                expected.1
+            ),
+        });
+    }
     let mut model = PushModel::new(&card.network, card.mask_network.as_ref(), device);
     model.load_safetensors(&weights_path)?;
     Ok(LoadedModel {
