@@ -493,23 +493,9 @@ fn scenarios_parquet(rows: &[&EpisodeSummary], provenance_json: &str) -> Result<
         .map(|(name, array)| Field::new(*name, array.data_type().clone(), *name == "rollout"))
         .collect();
     let schema = Arc::new(Schema::new(fields));
-    let batch = RecordBatch::try_new(schema.clone(), columns.into_iter().map(|(_, a)| a).collect())
+    let batch = RecordBatch::try_new(schema, columns.into_iter().map(|(_, a)| a).collect())
         .map_err(|e| Error::Invalid(format!("cannot build the scenario table: {e}")))?;
-    let properties = parquet::file::properties::WriterProperties::builder()
-        .set_created_by(format!("pushbox {}", provenance::VERSION))
-        .set_key_value_metadata(Some(vec![parquet::file::metadata::KeyValue::new(
-            "pushbox".to_string(),
-            provenance_json.to_string(),
-        )]))
-        .build();
-    let mut bytes = Vec::new();
-    let mut writer = parquet::arrow::ArrowWriter::try_new(&mut bytes, schema, Some(properties))
-        .map_err(|e| Error::Invalid(format!("cannot write the scenario table: {e}")))?;
-    writer
-        .write(&batch)
-        .and_then(|_| writer.close().map(|_| ()))
-        .map_err(|e| Error::Invalid(format!("cannot write the scenario table: {e}")))?;
-    Ok(bytes)
+    crate::formats::parquet_write::single_batch_parquet(&batch, provenance_json, "scenario table")
 }
 
 /// The path of a recorded rollout.

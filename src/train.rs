@@ -912,21 +912,7 @@ pub fn metrics_parquet(metrics: &[EpochMetrics], card_json: &str) -> Result<Vec<
     fields.push(Field::new("improved", DataType::Boolean, false));
     columns.push(Arc::new(BooleanArray::from_iter(metrics.iter().map(|m| Some(m.improved)))));
     let schema = Arc::new(Schema::new(fields));
-    let batch = RecordBatch::try_new(schema.clone(), columns)
+    let batch = RecordBatch::try_new(schema, columns)
         .map_err(|e| Error::Invalid(format!("cannot build the metrics table: {e}")))?;
-    let properties = parquet::file::properties::WriterProperties::builder()
-        .set_created_by(format!("pushbox {}", provenance::VERSION))
-        .set_key_value_metadata(Some(vec![parquet::file::metadata::KeyValue::new(
-            "pushbox".to_string(),
-            card_json.to_string(),
-        )]))
-        .build();
-    let mut bytes = Vec::new();
-    let mut writer = parquet::arrow::ArrowWriter::try_new(&mut bytes, schema, Some(properties))
-        .map_err(|e| Error::Invalid(format!("cannot write the metrics table: {e}")))?;
-    writer
-        .write(&batch)
-        .and_then(|_| writer.close().map(|_| ()))
-        .map_err(|e| Error::Invalid(format!("cannot write the metrics table: {e}")))?;
-    Ok(bytes)
+    crate::formats::parquet_write::single_batch_parquet(&batch, card_json, "metrics table")
 }

@@ -4,6 +4,7 @@
 pub mod episode_log;
 pub mod episode_read;
 pub mod parquet_read;
+pub mod parquet_write;
 
 /// Our own messages, generated at build time from `schemas/pushbox.proto`.
 pub mod proto {
