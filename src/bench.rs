@@ -181,6 +181,7 @@ pub struct NetBenchOptions {
     pub batch: usize,
     pub warmup: usize,
     pub steps: usize,
+    pub kernels: crate::model::fast::Kernels,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -220,7 +221,7 @@ pub fn bench_net(options: &NetBenchOptions) -> Result<NetBenchResult> {
     if options.train {
         let device = Device::flex().autodiff();
         device.seed(42);
-        let mut net = PushNetwork::new(&config, &device);
+        let mut net = PushNetwork::new(&config, &device).with_kernels(options.kernels);
         parameters = net.num_params();
         let mut optim = AdamConfig::new().init();
         let x = Tensor::<4>::random([b, 1, n, n], Distribution::Default, &device);
@@ -245,7 +246,7 @@ pub fn bench_net(options: &NetBenchOptions) -> Result<NetBenchResult> {
     } else {
         let device = Device::flex();
         device.seed(42);
-        let net = PushNetwork::new(&config, &device).valid();
+        let net = PushNetwork::new(&config, &device).with_kernels(options.kernels).valid();
         parameters = net.num_params();
         let x = Tensor::<4>::random([b, 1, n, n], Distribution::Default, &device);
         let p_box = Tensor::<2>::zeros([b, 2], &device);

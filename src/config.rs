@@ -46,6 +46,8 @@ pub struct EvaluateConfig {
     pub record: u32,
     /// Bootstrap resamples for the 95% confidence intervals.
     pub bootstrap_samples: u32,
+    /// Which kernels run the learned policies' networks.
+    pub kernels: crate::model::fast::Kernels,
 }
 
 impl Default for EvaluateConfig {
@@ -58,6 +60,7 @@ impl Default for EvaluateConfig {
             avoid_failed_repeats: false,
             record: 5,
             bootstrap_samples: 2000,
+            kernels: crate::model::fast::Kernels::Fast,
         }
     }
 }
@@ -181,6 +184,9 @@ pub struct TrainConfig {
     pub memory_budget_mib: u64,
     /// Rows held by the shuffle buffer when streaming.
     pub shuffle_buffer_rows: usize,
+    /// Which kernels run the network: pushbox's fast CPU kernels or burn's own ops (the
+    /// reference). Results agree within float tolerance, not bit for bit, so it is recorded.
+    pub kernels: crate::model::fast::Kernels,
 }
 
 impl Default for TrainConfig {
@@ -208,6 +214,7 @@ impl Default for TrainConfig {
             heightmap_scale_m: 0.1,
             memory_budget_mib: 4096,
             shuffle_buffer_rows: 2048,
+            kernels: crate::model::fast::Kernels::Fast,
         }
     }
 }

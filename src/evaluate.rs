@@ -290,7 +290,11 @@ pub fn run(options: &EvaluateOptions) -> Result<EvaluationSummary> {
     let make_policy = || -> Box<dyn PushPolicy> {
         match (&options.policy, &model, &encoder) {
             (PolicyChoice::Model(_), Some(loaded), Some(encoder)) => {
-                Box::new(LearnedPolicy::new(loaded.model.clone(), encoder.clone(), device.clone()))
+                Box::new(LearnedPolicy::new(
+                    loaded.model.clone().with_kernels(rules_config.kernels),
+                    encoder.clone(),
+                    device.clone(),
+                ))
             }
             (PolicyChoice::Random, ..) => Box::new(ExplorationPolicy::new(Some(1.0))),
             (PolicyChoice::TowardBox, ..) => Box::new(TowardBoxPolicy::new()),

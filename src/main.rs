@@ -141,6 +141,10 @@ struct TrainArgs {
     batch_size: Option<usize>,
     #[arg(long)]
     learning_rate: Option<f64>,
+    /// Kernels that run the network: fast (pushbox's CPU kernels) or burn (burn's own ops, the
+    /// reference) (default: the config's).
+    #[arg(long, value_parser = ["fast", "burn"])]
+    kernels: Option<String>,
     /// Worker threads (default: all cores).
     #[arg(long)]
     jobs: Option<usize>,
@@ -182,6 +186,10 @@ struct EvaluateArgs {
     /// Never repeat a push that changed nothing since the scene last changed.
     #[arg(long)]
     avoid_failed_repeats: bool,
+    /// Kernels that run the network: fast (pushbox's CPU kernels) or burn (burn's own ops, the
+    /// reference) (default: the config's).
+    #[arg(long, value_parser = ["fast", "burn"])]
+    kernels: Option<String>,
     /// Worker threads (default: all cores). Outputs do not depend on it.
     #[arg(long)]
     jobs: Option<usize>,
@@ -262,6 +270,9 @@ struct BenchNetArgs {
     warmup: usize,
     #[arg(long, default_value_t = 5)]
     steps: usize,
+    /// fast (pushbox's CPU kernels) or burn (burn's own ops, the reference).
+    #[arg(long, value_parser = ["fast", "burn"], default_value = "fast")]
+    kernels: String,
     /// Worker threads (default: all cores).
     #[arg(long)]
     jobs: Option<usize>,
@@ -349,6 +360,9 @@ fn train_config(args: &TrainArgs) -> Result<pushbox::config::LoadedConfig> {
     if let Some(learning_rate) = args.learning_rate {
         train.learning_rate = learning_rate;
     }
+    if let Some(kernels) = &args.kernels {
+        train.kernels = kernels.parse().map_err(anyhow::Error::msg)?;
+    }
     if let Err((field, problem)) = train.validate() {
         anyhow::bail!("{} with the command-line flags: {field}: {problem}", args.config.display());
     }
@@ -403,6 +417,9 @@ fn evaluate(args: EvaluateArgs) -> Result<()> {
     }
     if args.avoid_failed_repeats {
         e.avoid_failed_repeats = true;
+    }
+    if let Some(kernels) = &args.kernels {
+        e.kernels = kernels.parse().map_err(anyhow::Error::msg)?;
     }
     let policy = match (&args.model, &args.policy) {
         (Some(dir), _) => PolicyChoice::Model(dir.clone()),
@@ -547,11 +564,13 @@ fn run(cli: Cli) -> Result<()> {
                 batch: args.batch,
                 warmup: args.warmup,
                 steps: args.steps.max(1),
+                kernels: args.kernels.parse().map_err(anyhow::Error::msg)?,
             };
             let result = pushbox::progress::worker_pool(args.jobs)?.install(|| pushbox::bench::bench_net(&options))?;
             let tag = format!(
-                "pushbox-{} burn-flex threads={} mode={} res={} F={} C={} head_k={} batch={} params={}",
+                "pushbox-{} burn-flex kernels={} threads={} mode={} res={} F={} C={} head_k={} batch={} params={}",
                 pushbox::provenance::VERSION,
+                options.kernels,
                 result.threads,
                 args.mode,
                 options.resolution,

@@ -426,7 +426,7 @@ impl<'o> Trainer<'o> {
         let device = Device::flex().autodiff();
         device.seed(train_config.seed);
         let (net_config, mask_config) = network_configs(&train_config, resolution);
-        let mut model = PushModel::new(&net_config, mask_config.as_ref(), &device);
+        let mut model = PushModel::new(&net_config, mask_config.as_ref(), &device).with_kernels(train_config.kernels);
         let mut best = model.valid();
         let mut target = (train_config.gamma > 0.0).then(|| model.valid());
         let mut optimizer = AdamConfig::new().init();

@@ -3,6 +3,7 @@
 //! the training data, and a trained model as saved on disk.
 
 pub mod data;
+pub mod fast;
 pub mod input;
 pub mod loss;
 pub mod network;

@@ -16,6 +16,7 @@ use burn::tensor::activation::{relu, sigmoid};
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
+use crate::model::fast::{batch_norm, conv2d, Kernels};
 use crate::sim::ROTATIONS;
 
 /// Hourglass levels: the bottleneck is res / 2^LEVELS.
@@ -100,15 +101,15 @@ impl Residual {
         }
     }
 
-    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let body = relu(self.reduce_bn.forward(self.reduce.forward(x.clone())));
-        let body = relu(self.spatial_bn.forward(self.spatial.forward(body)));
-        let body = self.expand_bn.forward(self.expand.forward(body));
+    pub fn forward(&self, x: Tensor<4>, kernels: Kernels) -> Tensor<4> {
+        let body = batch_norm(&self.reduce_bn, conv2d(&self.reduce, x.clone(), kernels), true, kernels);
+        let body = batch_norm(&self.spatial_bn, conv2d(&self.spatial, body, kernels), true, kernels);
+        let body = batch_norm(&self.expand_bn, conv2d(&self.expand, body, kernels), false, kernels);
         let shortcut = match &self.shortcut {
-            Some(c) => c.forward(x),
+            Some(c) => conv2d(c, x, kernels),
             None => x,
         };
-        relu(self.out_bn.forward(body + shortcut))
+        batch_norm(&self.out_bn, body + shortcut, true, kernels)
     }
 }
 
@@ -135,9 +136,9 @@ impl Stack {
         Self { blocks }
     }
 
-    pub fn forward(&self, mut x: Tensor<4>) -> Tensor<4> {
+    pub fn forward(&self, mut x: Tensor<4>, kernels: Kernels) -> Tensor<4> {
         for block in &self.blocks {
-            x = block.forward(x);
+            x = block.forward(x, kernels);
         }
         x
     }
@@ -162,8 +163,9 @@ impl Head {
         }
     }
 
-    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        self.second.forward(relu(self.first_bn.forward(self.first.forward(x))))
+    pub fn forward(&self, x: Tensor<4>, kernels: Kernels) -> Tensor<4> {
+        let hidden = batch_norm(&self.first_bn, conv2d(&self.first, x, kernels), true, kernels);
+        conv2d(&self.second, hidden, kernels)
     }
 }
 
@@ -185,10 +187,10 @@ impl TargetBranch {
     }
 
     /// `p_box`: [batch, 2], normalized by the resolution.
-    pub fn forward(&self, p_box: Tensor<2>) -> Tensor<4> {
+    pub fn forward(&self, p_box: Tensor<2>, kernels: Kernels) -> Tensor<4> {
         let [batch, _] = p_box.dims();
         let x = relu(self.fc.forward(p_box)).reshape([batch, 2, self.side, self.side]);
-        relu(self.conv.forward(x))
+        relu(conv2d(&self.conv, x, kernels))
     }
 }
 
@@ -236,6 +238,9 @@ pub struct PushNetwork {
     target: Option<TargetBranch>,
     q_head: Option<Head>,
     mask_head: Option<Head>,
+    /// How the layers run (not saved: an execution choice, not part of the model).
+    #[module(skip)]
+    kernels: Kernels,
 }
 
 impl PushNetwork {
@@ -262,25 +267,37 @@ impl PushNetwork {
                 .then(|| TargetBranch::new(config.resolution >> LEVELS, device)),
             q_head: config.q_head.then(|| Head::new(c, config.head_kernel, device)),
             mask_head: config.mask_head.then(|| Head::new(c, config.head_kernel, device)),
+            kernels: Kernels::default(),
         }
+    }
+
+    /// The same network running on `kernels`.
+    pub fn with_kernels(mut self, kernels: Kernels) -> Self {
+        self.kernels = kernels;
+        self
+    }
+
+    pub fn kernels(&self) -> Kernels {
+        self.kernels
     }
 
     /// `heightmap`: [batch, 1, res, res] normalized input; `p_box`: [batch, 2] normalized.
     pub fn forward(&self, heightmap: Tensor<4>, p_box: Tensor<2>) -> Outputs {
-        let x = relu(self.front_bn.forward(self.front_conv.forward(heightmap)));
-        let mut x = self.front.forward(x);
+        let kernels = self.kernels;
+        let x = batch_norm(&self.front_bn, conv2d(&self.front_conv, heightmap, kernels), true, kernels);
+        let mut x = self.front.forward(x, kernels);
         let mut skips = Vec::with_capacity(LEVELS);
         // Each level: three blocks, a two-block skip branch from their output, then the pool.
         for level in 0..LEVELS {
-            x = self.encoder[level].forward(x);
-            skips.push(self.skips[level].forward(x.clone()));
+            x = self.encoder[level].forward(x, kernels);
+            skips.push(self.skips[level].forward(x.clone(), kernels));
             x = self.pool.forward(x);
         }
-        let target = self.target.as_ref().map(|t| t.forward(p_box));
+        let target = self.target.as_ref().map(|t| t.forward(p_box, kernels));
         if let Some(t) = &target {
             x = Tensor::cat(vec![x, t.clone()], 1);
         }
-        x = self.bottleneck.forward(x);
+        x = self.bottleneck.forward(x, kernels);
         let mut target_up = target;
         for level in (0..LEVELS).rev() {
             x = self.up.forward(x) + skips[level].clone();
@@ -289,10 +306,10 @@ impl PushNetwork {
                 x = Tensor::cat(vec![x, t.clone()], 1);
                 target_up = Some(t);
             }
-            x = self.decoder[LEVELS - 1 - level].forward(x);
+            x = self.decoder[LEVELS - 1 - level].forward(x, kernels);
         }
-        let q = self.q_head.as_ref().map(|h| h.forward(x.clone()));
-        let mask_logits = self.mask_head.as_ref().map(|h| h.forward(x));
+        let q = self.q_head.as_ref().map(|h| h.forward(x.clone(), kernels));
+        let mask_logits = self.mask_head.as_ref().map(|h| h.forward(x, kernels));
         Outputs {
             mask: mask_logits.clone().map(sigmoid),
             mask_logits,
@@ -353,8 +370,8 @@ mod tests {
     fn the_target_branch_output_depends_on_p_box() {
         let device = Device::flex();
         let branch = TargetBranch::new(4, &device);
-        let a = branch.forward(Tensor::<2>::from_floats([[0.2, 0.8]], &device));
-        let b = branch.forward(Tensor::<2>::from_floats([[0.7, 0.1]], &device));
+        let a = branch.forward(Tensor::<2>::from_floats([[0.2, 0.8]], &device), Kernels::Fast);
+        let b = branch.forward(Tensor::<2>::from_floats([[0.7, 0.1]], &device), Kernels::Fast);
         assert_eq!(a.dims(), [1, TARGET_CHANNELS, 4, 4]);
         let difference: f32 = (a - b).abs().sum().into_scalar();
         assert!(difference > 1e-4, "BotEnc ignores p_box");

@@ -74,6 +74,14 @@ impl PushModel {
         }
     }
 
+    /// The same model running on `kernels`.
+    pub fn with_kernels(self, kernels: crate::model::fast::Kernels) -> Self {
+        Self {
+            net: self.net.with_kernels(kernels),
+            mask_net: self.mask_net.map(|m| m.with_kernels(kernels)),
+        }
+    }
+
     /// Q from `net`, the mask from `mask_net` when there is one, else from `net`.
     pub fn forward(&self, heightmap: Tensor<4>, p_box: Tensor<2>) -> Outputs {
         match &self.mask_net {

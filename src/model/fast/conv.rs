@@ -1,0 +1,415 @@
+//! Stride-1 "same" 2D convolution (odd square kernel, padding kernel/2, one group, bias) on
+//! contiguous NCHW f32 slices, forward and backward, as im2col over row tiles plus `gemm`.
+//!
+//! Every convolution of the push network has this form. Burn Flex runs 2D convolutions as 3D
+//! ones through an NHWC copy of the input, and its weight gradient is a convolution whose kernel
+//! is the whole feature map, which moves k^2 copies of the input through memory; here each
+//! image's patch matrix is built row tile by row tile straight from NCHW planes (whole-row
+//! copies) and multiplied in place, and the weight gradient is one GEMM per tile.
+//!
+//! Work is split into (image, row tile) items that rayon runs in parallel. Tiles depend only on
+//! the shapes, never on the thread count, and the weight and bias gradients are reduced over a
+//! fixed number of item groups in a fixed order, so results are bit for bit the same for any
+//! number of threads and any scheduling.
+
+use gemm::{gemm, Parallelism};
+use rayon::prelude::*;
+
+/// Most f32 values in one tile's patch matrix (4 MiB): bounds memory and keeps a tile in cache.
+const PATCH_BUDGET: usize = 1 << 20;
+/// Items per call the tiling aims for when the batch is small, so single-image inference still
+/// spreads over threads.
+const TARGET_ITEMS: usize = 16;
+/// Groups the weight-gradient reduction is split into (fixed, for determinism).
+const GRADIENT_GROUPS: usize = 8;
+
+/// The geometry of one convolution call.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SameConv {
+    pub batch: usize,
+    pub c_in: usize,
+    pub c_out: usize,
+    pub height: usize,
+    pub width: usize,
+    pub kernel: usize,
+}
+
+/// Gradients of one convolution; each is `None` when it was not asked for.
+#[derive(Debug, Default)]
+pub struct ConvGradients {
+    pub x: Option<Vec<f32>>,
+    pub weight: Option<Vec<f32>>,
+    pub bias: Option<Vec<f32>>,
+}
+
+/// One unit of parallel work: output rows `row0..row0 + rows` of image `image`.
+#[derive(Debug, Clone, Copy)]
+struct Item {
+    image: usize,
+    row0: usize,
+    rows: usize,
+}
+
+/// A raw pointer that rayon tasks may share because each writes a disjoint region.
+#[derive(Clone, Copy)]
+struct SharedOut(*mut f32);
+unsafe impl Send for SharedOut {}
+unsafe impl Sync for SharedOut {}
+
+impl SameConv {
+    fn plane(&self) -> usize {
+        self.height * self.width
+    }
+
+    /// Rows of the patch matrix: c_in * k * k.
+    fn patch(&self) -> usize {
+        self.c_in * self.kernel * self.kernel
+    }
+
+    pub fn input_len(&self) -> usize {
+        self.batch * self.c_in * self.plane()
+    }
+
+    pub fn output_len(&self) -> usize {
+        self.batch * self.c_out * self.plane()
+    }
+
+    pub fn weight_len(&self) -> usize {
+        self.c_out * self.patch()
+    }
+
+    fn check(&self, x: &[f32], weight: &[f32]) {
+        assert!(self.kernel % 2 == 1, "same convolution needs an odd kernel, got {}", self.kernel);
+        assert_eq!(x.len(), self.input_len(), "input length for {self:?}");
+        assert_eq!(weight.len(), self.weight_len(), "weight length for {self:?}");
+    }
+
+    fn items(&self) -> Vec<Item> {
+        let per_row = self.patch() * self.width;
+        let budget_rows = if self.kernel == 1 { self.height } else { (PATCH_BUDGET / per_row.max(1)).max(1) };
+        let tiles_wanted = TARGET_ITEMS.div_ceil(self.batch.max(1));
+        let rows = budget_rows.min(self.height.div_ceil(tiles_wanted)).clamp(1, self.height.max(1));
+        let mut items = Vec::new();
+        for image in 0..self.batch {
+            let mut row0 = 0;
+            while row0 < self.height {
+                let take = rows.min(self.height - row0);
+                items.push(Item { image, row0, rows: take });
+                row0 += take;
+            }
+        }
+        items
+    }
+
+    /// Fills `patches` ([c_in * k * k, rows * width], row-major) for output rows
+    /// `row0..row0 + rows` of one image `x_image` ([c_in, height, width]).
+    fn im2col(&self, x_image: &[f32], row0: usize, rows: usize, patches: &mut [f32]) {
+        let (k, pad, h, w) = (self.kernel, self.kernel / 2, self.height, self.width);
+        let n = rows * w;
+        for ci in 0..self.c_in {
+            let plane = &x_image[ci * h * w..(ci + 1) * h * w];
+            for ky in 0..k {
+                for kx in 0..k {
+                    let patch_row = &mut patches[((ci * k + ky) * k + kx) * n..][..n];
+                    for r in 0..rows {
+                        let dst = &mut patch_row[r * w..(r + 1) * w];
+                        let source_row = (row0 + r + ky) as isize - pad as isize;
+                        if source_row < 0 || source_row >= h as isize {
+                            dst.fill(0.0);
+                            continue;
+                        }
+                        let src = &plane[source_row as usize * w..(source_row as usize + 1) * w];
+                        // dst[c] = src[c + kx - pad], zero outside the row.
+                        if kx >= pad {
+                            let shift = (kx - pad).min(w);
+                            dst[..w - shift].copy_from_slice(&src[shift..]);
+                            dst[w - shift..].fill(0.0);
+                        } else {
+                            let shift = (pad - kx).min(w);
+                            dst[..shift].fill(0.0);
+                            dst[shift..].copy_from_slice(&src[..w - shift]);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// The right-hand matrix of an item, [patch, rows * width]: the input rows themselves for a
+    /// 1x1 kernel, else the item's patch matrix built in `buffer`. Returns (pointer, row stride).
+    fn patch_matrix(&self, x: &[f32], item: Item, buffer: &mut Vec<f32>) -> (*const f32, usize) {
+        let x_image = &x[item.image * self.c_in * self.plane()..][..self.c_in * self.plane()];
+        if self.kernel == 1 {
+            (x_image[item.row0 * self.width..].as_ptr(), self.plane())
+        } else {
+            let n = item.rows * self.width;
+            buffer.resize(self.patch() * n, 0.0);
+            self.im2col(x_image, item.row0, item.rows, buffer);
+            (buffer.as_ptr(), n)
+        }
+    }
+
+    /// y = conv(x, weight) + bias, all contiguous: x [batch, c_in, h, w], weight
+    /// [c_out, c_in, k, k], bias [c_out]; returns [batch, c_out, h, w].
+    pub fn forward(&self, x: &[f32], weight: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
+        self.check(x, weight);
+        if let Some(bias) = bias {
+            assert_eq!(bias.len(), self.c_out, "bias length for {self:?}");
+        }
+        let mut y = vec![0.0f32; self.output_len()];
+        let out = SharedOut(y.as_mut_ptr());
+        let (plane, patch) = (self.plane(), self.patch());
+        self.items().into_par_iter().for_each_init(Vec::new, |buffer, item| {
+            let out = out;
+            let n = item.rows * self.width;
+            let (rhs, rhs_rs) = self.patch_matrix(x, item, buffer);
+            // SAFETY: each item writes only columns row0*w..row0*w+n of its image's c_out rows,
+            // which no other item touches; all pointers stay inside their slices.
+            unsafe {
+                let dst = out.0.add(item.image * self.c_out * plane + item.row0 * self.width);
+                gemm(
+                    self.c_out,
+                    n,
+                    patch,
+                    dst,
+                    1,
+                    plane as isize,
+                    false,
+                    weight.as_ptr(),
+                    1,
+                    patch as isize,
+                    rhs,
+                    1,
+                    rhs_rs as isize,
+                    0.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    Parallelism::None,
+                );
+                if let Some(bias) = bias {
+                    for (co, &b) in bias.iter().enumerate() {
+                        let row = std::slice::from_raw_parts_mut(dst.add(co * plane), n);
+                        row.iter_mut().for_each(|v| *v += b);
+                    }
+                }
+            }
+        });
+        y
+    }
+
+    /// The gradients of `forward` for the output gradient `grad_y` ([batch, c_out, h, w]).
+    pub fn backward(&self, x: &[f32], weight: &[f32], grad_y: &[f32], want: [bool; 3]) -> ConvGradients {
+        self.check(x, weight);
+        assert_eq!(grad_y.len(), self.output_len(), "output gradient length for {self:?}");
+        let [want_x, want_weight, want_bias] = want;
+        ConvGradients {
+            x: want_x.then(|| self.input_gradient(weight, grad_y)),
+            weight: want_weight.then(|| self.weight_gradient(x, grad_y)),
+            bias: want_bias.then(|| self.bias_gradient(grad_y)),
+        }
+    }
+
+    /// dx is the same convolution of dy with the kernel flipped and its channel axes swapped.
+    fn input_gradient(&self, weight: &[f32], grad_y: &[f32]) -> Vec<f32> {
+        let k = self.kernel;
+        let mut flipped = vec![0.0f32; weight.len()];
+        for co in 0..self.c_out {
+            for ci in 0..self.c_in {
+                for ky in 0..k {
+                    for kx in 0..k {
+                        flipped[((ci * self.c_out + co) * k + (k - 1 - ky)) * k + (k - 1 - kx)] =
+                            weight[((co * self.c_in + ci) * k + ky) * k + kx];
+                    }
+                }
+            }
+        }
+        let transposed = SameConv { c_in: self.c_out, c_out: self.c_in, ..*self };
+        transposed.forward(grad_y, &flipped, None)
+    }
+
+    /// dW = sum over items of dy[:, tile] * patches(tile)^T.
+    fn weight_gradient(&self, x: &[f32], grad_y: &[f32]) -> Vec<f32> {
+        let items = self.items();
+        let (plane, patch) = (self.plane(), self.patch());
+        let group_len = items.len().div_ceil(GRADIENT_GROUPS).max(1);
+        let partials: Vec<Vec<f32>> = items
+            .par_chunks(group_len)
+            .map(|group| {
+                let mut partial = vec![0.0f32; self.weight_len()];
+                let mut buffer = Vec::new();
+                for &item in group {
+                    let n = item.rows * self.width;
+                    let (patches, patches_rs) = self.patch_matrix(x, item, &mut buffer);
+                    let dy = &grad_y[item.image * self.c_out * plane + item.row0 * self.width..];
+                    // SAFETY: dy covers c_out rows of stride `plane` from this offset, the patch
+                    // matrix covers `patch` rows of stride `patches_rs`, partial is c_out x patch.
+                    unsafe {
+                        gemm(
+                            self.c_out,
+                            patch,
+                            n,
+                            partial.as_mut_ptr(),
+                            1,
+                            patch as isize,
+                            true,
+                            dy.as_ptr(),
+                            1,
+                            plane as isize,
+                            patches,
+                            patches_rs as isize,
+                            1,
+                            1.0,
+                            1.0,
+                            false,
+                            false,
+                            false,
+                            Parallelism::None,
+                        );
+                    }
+                }
+                partial
+            })
+            .collect();
+        let mut total = vec![0.0f32; self.weight_len()];
+        for partial in &partials {
+            total.iter_mut().zip(partial).for_each(|(t, p)| *t += p);
+        }
+        total
+    }
+
+    fn bias_gradient(&self, grad_y: &[f32]) -> Vec<f32> {
+        let plane = self.plane();
+        let mut total = vec![0.0f32; self.c_out];
+        for image in 0..self.batch {
+            for (co, t) in total.iter_mut().enumerate() {
+                let start = (image * self.c_out + co) * plane;
+                *t += grad_y[start..start + plane].iter().sum::<f32>();
+            }
+        }
+        total
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The definition, one output at a time.
+    fn naive_forward(shape: &SameConv, x: &[f32], weight: &[f32], bias: &[f32]) -> Vec<f32> {
+        let (k, pad, h, w) = (shape.kernel as isize, shape.kernel as isize / 2, shape.height as isize, shape.width as isize);
+        let mut y = vec![0.0f32; shape.output_len()];
+        for b in 0..shape.batch {
+            for co in 0..shape.c_out {
+                for oy in 0..h {
+                    for ox in 0..w {
+                        let mut sum = bias[co] as f64;
+                        for ci in 0..shape.c_in {
+                            for ky in 0..k {
+                                for kx in 0..k {
+                                    let (iy, ix) = (oy + ky - pad, ox + kx - pad);
+                                    if iy < 0 || iy >= h || ix < 0 || ix >= w {
+                                        continue;
+                                    }
+                                    let xv = x[((b * shape.c_in + ci) * h as usize + iy as usize) * w as usize + ix as usize];
+                                    let wv = weight[((co * shape.c_in + ci) * k as usize + ky as usize) * k as usize + kx as usize];
+                                    sum += xv as f64 * wv as f64;
+                                }
+                            }
+                        }
+                        y[((b * shape.c_out + co) * h as usize + oy as usize) * w as usize + ox as usize] = sum as f32;
+                    }
+                }
+            }
+        }
+        y
+    }
+
+    fn values(len: usize, seed: u32) -> Vec<f32> {
+        let mut state = seed.wrapping_mul(2654435761).wrapping_add(1);
+        (0..len)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 17;
+                state ^= state << 5;
+                (state as f32 / u32::MAX as f32) * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    fn assert_close(got: &[f32], want: &[f32], what: &str) {
+        assert_eq!(got.len(), want.len(), "{what}: length");
+        for (i, (g, w)) in got.iter().zip(want).enumerate() {
+            assert!((g - w).abs() <= 1e-4 * (1.0 + w.abs()), "{what}[{i}]: {g} vs {w}");
+        }
+    }
+
+    const SHAPES: [SameConv; 4] = [
+        SameConv { batch: 2, c_in: 3, c_out: 5, height: 6, width: 7, kernel: 3 },
+        SameConv { batch: 1, c_in: 4, c_out: 2, height: 9, width: 5, kernel: 1 },
+        SameConv { batch: 3, c_in: 2, c_out: 4, height: 5, width: 5, kernel: 7 },
+        SameConv { batch: 1, c_in: 2, c_out: 3, height: 2, width: 2, kernel: 5 },
+    ];
+
+    #[test]
+    fn forward_matches_the_definition() {
+        for (i, shape) in SHAPES.iter().enumerate() {
+            let x = values(shape.input_len(), i as u32);
+            let weight = values(shape.weight_len(), 100 + i as u32);
+            let bias = values(shape.c_out, 200 + i as u32);
+            assert_close(&shape.forward(&x, &weight, Some(&bias)), &naive_forward(shape, &x, &weight, &bias), &format!("{shape:?}"));
+        }
+    }
+
+    /// The gradients of sum(y * g) by finite differences of the naive forward pass, in f64.
+    #[test]
+    fn backward_matches_finite_differences() {
+        for (i, shape) in SHAPES.iter().enumerate() {
+            let x = values(shape.input_len(), 10 + i as u32);
+            let weight = values(shape.weight_len(), 110 + i as u32);
+            let bias = values(shape.c_out, 210 + i as u32);
+            let g = values(shape.output_len(), 310 + i as u32);
+            let objective = |x: &[f32], weight: &[f32], bias: &[f32]| -> f64 {
+                naive_forward(shape, x, weight, bias).iter().zip(&g).map(|(y, g)| *y as f64 * *g as f64).sum()
+            };
+            let grads = shape.backward(&x, &weight, &g, [true, true, true]);
+            // The objective is linear in each argument, so a unit step gives the exact derivative.
+            let derivative = |which: usize, index: usize| -> f32 {
+                let (mut x2, mut w2, mut b2) = (x.clone(), weight.clone(), bias.clone());
+                match which {
+                    0 => x2[index] += 1.0,
+                    1 => w2[index] += 1.0,
+                    _ => b2[index] += 1.0,
+                }
+                (objective(&x2, &w2, &b2) - objective(&x, &weight, &bias)) as f32
+            };
+            let numeric_x: Vec<f32> = (0..x.len()).map(|j| derivative(0, j)).collect();
+            let numeric_w: Vec<f32> = (0..weight.len()).map(|j| derivative(1, j)).collect();
+            let numeric_b: Vec<f32> = (0..bias.len()).map(|j| derivative(2, j)).collect();
+            assert_close(grads.x.as_ref().unwrap(), &numeric_x, &format!("dx {shape:?}"));
+            assert_close(grads.weight.as_ref().unwrap(), &numeric_w, &format!("dW {shape:?}"));
+            assert_close(grads.bias.as_ref().unwrap(), &numeric_b, &format!("db {shape:?}"));
+        }
+    }
+
+    #[test]
+    fn results_do_not_depend_on_the_thread_count() {
+        let shape = SameConv { batch: 3, c_in: 6, c_out: 4, height: 11, width: 9, kernel: 3 };
+        let x = values(shape.input_len(), 1);
+        let weight = values(shape.weight_len(), 2);
+        let g = values(shape.output_len(), 3);
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| {
+                let grads = shape.backward(&x, &weight, &g, [true, true, true]);
+                (shape.forward(&x, &weight, None), grads.x.unwrap(), grads.weight.unwrap())
+            })
+        };
+        let one = run(1);
+        for threads in [2, 3] {
+            let other = run(threads);
+            assert!(one.0 == other.0 && one.1 == other.1 && one.2 == other.2, "{threads} threads differ from 1");
+        }
+    }
+}

@@ -1,0 +1,393 @@
+//! Fast CPU kernels for the push network, plugged into burn as a backend extension with their
+//! own backward pass (burn's `extension` feature), beside burn's plain ops as the reference.
+//!
+//! [`Kernels::Fast`] (the default) routes every convolution of the network through
+//! [`conv::SameConv`] and every training-mode batch norm (with the ReLU after it) through
+//! [`norm::ChannelLayout`]; [`Kernels::Burn`] keeps burn's own `Conv2d` and `BatchNorm`. Both
+//! compute the same function; tests check values and gradients agree within float tolerance.
+
+pub mod conv;
+pub mod norm;
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::NodeId;
+use burn::backend::flex::FlexTensor;
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{backend_extension, Autodiff, AutodiffBackend, Backend, Dispatch, Flex};
+use burn::nn::conv::Conv2d;
+use burn::nn::{BatchNorm, PaddingConfig2d};
+use burn::tensor::activation::relu as burn_relu;
+use burn::tensor::{Tensor, TensorData};
+use serde::{Deserialize, Serialize};
+
+use self::conv::SameConv;
+use self::norm::ChannelLayout;
+
+/// Which implementation runs the network's hot operations.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Kernels {
+    /// pushbox's CPU kernels (`model::fast`).
+    #[default]
+    Fast,
+    /// burn's own operations, the reference.
+    Burn,
+}
+
+impl std::str::FromStr for Kernels {
+    type Err = String;
+
+    fn from_str(text: &str) -> Result<Self, Self::Err> {
+        match text {
+            "fast" => Ok(Kernels::Fast),
+            "burn" => Ok(Kernels::Burn),
+            other => Err(format!("unknown kernels {other:?}: expected \"fast\" or \"burn\"")),
+        }
+    }
+}
+
+impl std::fmt::Display for Kernels {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Kernels::Fast => "fast",
+            Kernels::Burn => "burn",
+        })
+    }
+}
+
+/// The custom operations, dispatched to Flex and to autodiff over Flex.
+#[backend_extension(Flex, Autodiff)]
+pub trait FastOps: Backend {
+    /// Stride-1 convolution with padding kernel/2: x [b, c_in, h, w], weight [c_out, c_in, k, k],
+    /// bias [c_out].
+    fn same_conv2d(x: FloatTensor<Self>, weight: FloatTensor<Self>, bias: FloatTensor<Self>) -> FloatTensor<Self>;
+
+    /// Training-mode batch norm over [b, c, h, w] with batch statistics, then ReLU when `relu`;
+    /// returns (output, mean, biased variance).
+    fn batch_norm_train(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        epsilon: f64,
+        relu: bool,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+}
+
+/// The values of a Flex tensor in row-major order (a view when it is already contiguous).
+fn contiguous_values(tensor: &FlexTensor) -> std::borrow::Cow<'_, [f32]> {
+    match tensor.as_slice::<f32>() {
+        Some(values) => std::borrow::Cow::Borrowed(values),
+        None => std::borrow::Cow::Owned(tensor.to_contiguous().as_slice::<f32>().expect("contiguous f32").to_vec()),
+    }
+}
+
+fn flex_tensor(values: Vec<f32>, shape: Vec<usize>) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(values, shape))
+}
+
+fn dims4(tensor: &FlexTensor) -> [usize; 4] {
+    let shape = tensor.layout().shape();
+    assert_eq!(shape.len(), 4, "same_conv2d: expected a rank-4 tensor, got shape {shape:?}");
+    [shape[0], shape[1], shape[2], shape[3]]
+}
+
+fn conv_shape(x: &FlexTensor, weight: &FlexTensor) -> SameConv {
+    let [batch, c_in, height, width] = dims4(x);
+    let [c_out, weight_c_in, kernel, kernel_w] = dims4(weight);
+    assert!(weight_c_in == c_in && kernel == kernel_w, "same_conv2d: weight {:?} does not fit input {:?}", dims4(weight), dims4(x));
+    SameConv { batch, c_in, c_out, height, width, kernel }
+}
+
+fn flex_same_conv2d(x: &FlexTensor, weight: &FlexTensor, bias: &FlexTensor) -> FlexTensor {
+    let shape = conv_shape(x, weight);
+    let y = shape.forward(&contiguous_values(x), &contiguous_values(weight), Some(&contiguous_values(bias)));
+    flex_tensor(y, vec![shape.batch, shape.c_out, shape.height, shape.width])
+}
+
+fn channel_layout(x: &FlexTensor) -> ChannelLayout {
+    let [batch, channels, height, width] = dims4(x);
+    ChannelLayout { batch, channels, plane: height * width }
+}
+
+fn flex_batch_norm_train(x: &FlexTensor, gamma: &FlexTensor, beta: &FlexTensor, epsilon: f64, relu: bool) -> [FlexTensor; 3] {
+    let layout = channel_layout(x);
+    let result = layout.forward(&contiguous_values(x), &contiguous_values(gamma), &contiguous_values(beta), epsilon, relu);
+    [
+        flex_tensor(result.y, dims4(x).to_vec()),
+        flex_tensor(result.mean, vec![layout.channels]),
+        flex_tensor(result.variance, vec![layout.channels]),
+    ]
+}
+
+impl FastOps for Flex {
+    fn same_conv2d(x: FlexTensor, weight: FlexTensor, bias: FlexTensor) -> FlexTensor {
+        flex_same_conv2d(&x, &weight, &bias)
+    }
+
+    fn batch_norm_train(
+        x: FlexTensor,
+        gamma: FlexTensor,
+        beta: FlexTensor,
+        epsilon: f64,
+        relu: bool,
+    ) -> (FlexTensor, FlexTensor, FlexTensor) {
+        let [y, mean, variance] = flex_batch_norm_train(&x, &gamma, &beta, epsilon, relu);
+        (y, mean, variance)
+    }
+}
+
+#[derive(Debug)]
+struct BatchNormTrainBackward;
+
+impl Backward<Flex, 3> for BatchNormTrainBackward {
+    /// The checkpointed input and gamma, then the output (the ReLU mask), mean and variance as
+    /// the forward pass computed them.
+    type State = (NodeId, NodeId, FlexTensor, FlexTensor, FlexTensor, f64, bool);
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, checkpointer: &mut Checkpointer) {
+        let [node_x, node_gamma, node_beta] = ops.parents;
+        let grad_y: FlexTensor = grads.consume::<Flex>(&ops.node);
+        let (x_state, gamma_state, y, mean, variance, epsilon, relu) = ops.state;
+        let x: FlexTensor = checkpointer.retrieve_node_output(x_state);
+        let gamma: FlexTensor = checkpointer.retrieve_node_output(gamma_state);
+        let layout = channel_layout(&x);
+        let gradients = layout.backward(
+            &contiguous_values(&x),
+            &contiguous_values(&y),
+            &contiguous_values(&gamma),
+            &contiguous_values(&mean),
+            &contiguous_values(&variance),
+            epsilon,
+            relu,
+            &contiguous_values(&grad_y),
+        );
+        if let Some(node) = node_x {
+            grads.register::<Flex>(node.id, flex_tensor(gradients.x, dims4(&x).to_vec()));
+        }
+        if let Some(node) = node_gamma {
+            grads.register::<Flex>(node.id, flex_tensor(gradients.gamma, vec![layout.channels]));
+        }
+        if let Some(node) = node_beta {
+            grads.register::<Flex>(node.id, flex_tensor(gradients.beta, vec![layout.channels]));
+        }
+    }
+}
+
+#[derive(Debug)]
+struct SameConv2dBackward;
+
+impl Backward<Flex, 3> for SameConv2dBackward {
+    /// The checkpointed input and weight.
+    type State = (NodeId, NodeId);
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, checkpointer: &mut Checkpointer) {
+        let [node_x, node_weight, node_bias] = ops.parents;
+        let grad_y: FlexTensor = grads.consume::<Flex>(&ops.node);
+        let (x_state, weight_state) = ops.state;
+        let x: FlexTensor = checkpointer.retrieve_node_output(x_state);
+        let weight: FlexTensor = checkpointer.retrieve_node_output(weight_state);
+        let shape = conv_shape(&x, &weight);
+        let want = [node_x.is_some(), node_weight.is_some(), node_bias.is_some()];
+        let gradients = shape.backward(&contiguous_values(&x), &contiguous_values(&weight), &contiguous_values(&grad_y), want);
+        if let (Some(node), Some(dx)) = (node_x, gradients.x) {
+            grads.register::<Flex>(node.id, flex_tensor(dx, dims4(&x).to_vec()));
+        }
+        if let (Some(node), Some(dw)) = (node_weight, gradients.weight) {
+            grads.register::<Flex>(node.id, flex_tensor(dw, dims4(&weight).to_vec()));
+        }
+        if let (Some(node), Some(db)) = (node_bias, gradients.bias) {
+            grads.register::<Flex>(node.id, flex_tensor(db, vec![shape.c_out]));
+        }
+    }
+}
+
+impl<C: CheckpointStrategy> FastOps for Autodiff<Flex, C> {
+    fn same_conv2d(x: FloatTensor<Self>, weight: FloatTensor<Self>, bias: FloatTensor<Self>) -> FloatTensor<Self> {
+        match SameConv2dBackward.prepare::<C>([x.node(), weight.node(), bias.node()]).compute_bound().stateful() {
+            OpsKind::Tracked(mut prep) => {
+                let x_state = prep.checkpoint(&x);
+                let weight_state = prep.checkpoint(&weight);
+                let y = flex_same_conv2d(x.primitive(), weight.primitive(), bias.primitive());
+                prep.finish((x_state, weight_state), y)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(flex_same_conv2d(x.primitive(), weight.primitive(), bias.primitive())),
+        }
+    }
+
+    fn batch_norm_train(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        epsilon: f64,
+        relu: bool,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        match BatchNormTrainBackward.prepare::<C>([x.node(), gamma.node(), beta.node()]).compute_bound().stateful() {
+            OpsKind::Tracked(mut prep) => {
+                let x_state = prep.checkpoint(&x);
+                let gamma_state = prep.checkpoint(&gamma);
+                let [y, mean, variance] = flex_batch_norm_train(x.primitive(), gamma.primitive(), beta.primitive(), epsilon, relu);
+                let state = (x_state, gamma_state, y.clone(), mean.clone(), variance.clone(), epsilon, relu);
+                (prep.finish(state, y), Self::from_inner(mean), Self::from_inner(variance))
+            }
+            OpsKind::UnTracked(prep) => {
+                let [y, mean, variance] = flex_batch_norm_train(x.primitive(), gamma.primitive(), beta.primitive(), epsilon, relu);
+                (prep.finish(y), Self::from_inner(mean), Self::from_inner(variance))
+            }
+        }
+    }
+}
+
+/// Whether `conv` has the form the fast kernel computes.
+fn is_same_conv(conv: &Conv2d) -> bool {
+    let [kh, kw] = conv.kernel_size;
+    let pad = kh / 2;
+    kh == kw
+        && kh % 2 == 1
+        && conv.stride == [1, 1]
+        && conv.dilation == [1, 1]
+        && conv.groups == 1
+        && conv.bias.is_some()
+        && matches!(conv.padding, PaddingConfig2d::Explicit(a, b, c, d) if [a, b, c, d] == [pad; 4])
+}
+
+/// `conv.forward(x)` through the chosen kernels (burn's own when the layer is not a same
+/// convolution).
+pub fn conv2d(conv: &Conv2d, x: Tensor<4>, kernels: Kernels) -> Tensor<4> {
+    if kernels == Kernels::Burn || !is_same_conv(conv) {
+        return conv.forward(x);
+    }
+    let bias = conv.bias.as_ref().expect("checked by is_same_conv").val();
+    Tensor::from_dispatch(<Dispatch as FastOps>::same_conv2d(
+        x.into_dispatch(),
+        conv.weight.val().into_dispatch(),
+        bias.into_dispatch(),
+    ))
+}
+
+/// `bn.forward(x)`, then ReLU when `relu`, through the chosen kernels. In training (an autodiff
+/// device and a trainable layer) the fast path also updates the running statistics exactly as
+/// burn's `BatchNorm` does; otherwise (inference) burn's own normalization runs.
+pub fn batch_norm(bn: &BatchNorm, x: Tensor<4>, relu: bool, kernels: Kernels) -> Tensor<4> {
+    let training = x.device().is_autodiff() && bn.training.is_enabled();
+    if kernels == Kernels::Burn || !training {
+        let y = bn.forward(x);
+        return if relu { burn_relu(y) } else { y };
+    }
+    let (y, mean, variance) = <Dispatch as FastOps>::batch_norm_train(
+        x.into_dispatch(),
+        bn.gamma.val().into_dispatch(),
+        bn.beta.val().into_dispatch(),
+        bn.epsilon,
+        relu,
+    );
+    let (mean, variance) = (Tensor::<1>::from_dispatch(mean), Tensor::<1>::from_dispatch(variance));
+    let device = mean.device();
+    let running_mean = bn
+        .running_mean
+        .value_sync()
+        .to_device(&device)
+        .mul_scalar(1.0 - bn.momentum)
+        .add(mean.detach().mul_scalar(bn.momentum));
+    let running_var = bn
+        .running_var
+        .value_sync()
+        .to_device(&device)
+        .mul_scalar(1.0 - bn.momentum)
+        .add(variance.detach().mul_scalar(bn.momentum));
+    bn.running_mean.update(running_mean.detach());
+    bn.running_var.update(running_var.detach());
+    Tensor::from_dispatch(y)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::nn::conv::Conv2dConfig;
+    use burn::tensor::{Device, Distribution};
+
+    fn layer(c_in: usize, c_out: usize, kernel: usize, device: &Device) -> Conv2d {
+        Conv2dConfig::new([c_in, c_out], [kernel, kernel])
+            .with_padding(PaddingConfig2d::Explicit(kernel / 2, kernel / 2, kernel / 2, kernel / 2))
+            .init(device)
+    }
+
+    fn max_difference(a: Tensor<4>, b: Tensor<4>) -> f32 {
+        (a - b).abs().max().into_scalar()
+    }
+
+    #[test]
+    fn fast_convolution_matches_burn_in_values_and_gradients() {
+        let device = Device::flex().autodiff();
+        device.seed(7);
+        for (batch, c_in, c_out, size, kernel) in [(2, 3, 5, 8, 3), (1, 8, 4, 16, 1), (3, 2, 16, 12, 7), (2, 16, 16, 4, 3)] {
+            let conv = layer(c_in, c_out, kernel, &device);
+            assert!(is_same_conv(&conv), "the test layer must take the fast path");
+            let x = Tensor::<4>::random([batch, c_in, size, size], Distribution::Default, &device).require_grad();
+            let target = Tensor::<4>::random([batch, c_out, size, size], Distribution::Default, &device);
+            let run = |kernels: Kernels| {
+                let y = conv2d(&conv, x.clone(), kernels);
+                let loss = (y.clone() * target.clone()).sum();
+                let grads = loss.backward();
+                let dx = x.grad(&grads).expect("dx");
+                let dw = conv.weight.val().grad(&grads).expect("dW");
+                let db = conv.bias.as_ref().unwrap().val().grad(&grads).expect("db");
+                (y.inner(), dx, dw, db)
+            };
+            let (y_fast, dx_fast, dw_fast, db_fast) = run(Kernels::Fast);
+            let (y_burn, dx_burn, dw_burn, db_burn) = run(Kernels::Burn);
+            let what = format!("b{batch} {c_in}->{c_out} {size}px k{kernel}");
+            assert!(max_difference(y_fast, y_burn) < 1e-4, "{what}: outputs differ");
+            assert!(max_difference(dx_fast, dx_burn) < 1e-4, "{what}: input gradients differ");
+            assert!(max_difference(dw_fast, dw_burn) < 1e-3, "{what}: weight gradients differ");
+            let db: f32 = (db_fast - db_burn).abs().max().into_scalar();
+            assert!(db < 1e-3, "{what}: bias gradients differ by {db}");
+        }
+    }
+
+    #[test]
+    fn fast_batch_norm_matches_burn_in_values_gradients_and_running_statistics() {
+        use burn::module::Module;
+        use burn::nn::BatchNormConfig;
+        let device = Device::flex().autodiff();
+        device.seed(11);
+        for (batch, channels, size, relu) in [(2, 3, 8, false), (4, 16, 5, true), (1, 2, 33, true)] {
+            let run = |kernels: Kernels| {
+                // Two identical layers, each trained one step on the same input.
+                device.seed(5);
+                let bn = BatchNormConfig::new(channels).init(&device);
+                let gamma_init = Tensor::<1>::random([channels], Distribution::Default, &device);
+                let bn = BatchNorm { gamma: burn::module::Param::from_tensor(gamma_init), ..bn };
+                let x = (Tensor::<4>::random([batch, channels, size, size], Distribution::Default, &device) * 3.0 - 1.0).require_grad();
+                let target = Tensor::<4>::random([batch, channels, size, size], Distribution::Default, &device);
+                let y = batch_norm(&bn, x.clone(), relu, kernels);
+                let grads = (y.clone() * target).sum().backward();
+                let dx = x.grad(&grads).expect("dx");
+                let dgamma = bn.gamma.val().grad(&grads).expect("dgamma");
+                let dbeta = bn.beta.val().grad(&grads).expect("dbeta");
+                let bn = bn.valid();
+                (y.inner(), dx, dgamma, dbeta, bn.running_mean.value(), bn.running_var.value())
+            };
+            let fast = run(Kernels::Fast);
+            let burn = run(Kernels::Burn);
+            let what = format!("b{batch} c{channels} {size}px relu {relu}");
+            assert!(max_difference(fast.0, burn.0) < 1e-4, "{what}: outputs differ");
+            assert!(max_difference(fast.1, burn.1) < 1e-4, "{what}: input gradients differ");
+            let d1 = |a: Tensor<1>, b: Tensor<1>| -> f32 { (a - b).abs().max().into_scalar() };
+            assert!(d1(fast.2, burn.2) < 1e-3, "{what}: gamma gradients differ");
+            assert!(d1(fast.3, burn.3) < 1e-3, "{what}: beta gradients differ");
+            assert!(d1(fast.4, burn.4) < 1e-5, "{what}: running means differ");
+            assert!(d1(fast.5, burn.5) < 1e-5, "{what}: running variances differ");
+        }
+    }
+
+    #[test]
+    fn kernels_parse_and_print() {
+        for kernels in [Kernels::Fast, Kernels::Burn] {
+            assert_eq!(kernels.to_string().parse::<Kernels>(), Ok(kernels));
+        }
+        assert!("gpu".parse::<Kernels>().unwrap_err().contains("\"fast\" or \"burn\""));
+    }
+}
