@@ -16,7 +16,7 @@ use burn::tensor::activation::{relu, sigmoid};
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
-use crate::model::fast::{batch_norm, conv2d, Kernels};
+use crate::model::fast::{batch_norm, conv2d, max_pool2x2, upsample2x, Kernels};
 use crate::sim::ROTATIONS;
 
 /// Hourglass levels: the bottleneck is res / 2^LEVELS.
@@ -291,7 +291,7 @@ impl PushNetwork {
         for level in 0..LEVELS {
             x = self.encoder[level].forward(x, kernels);
             skips.push(self.skips[level].forward(x.clone(), kernels));
-            x = self.pool.forward(x);
+            x = max_pool2x2(&self.pool, x, kernels);
         }
         let target = self.target.as_ref().map(|t| t.forward(p_box, kernels));
         if let Some(t) = &target {
@@ -300,9 +300,9 @@ impl PushNetwork {
         x = self.bottleneck.forward(x, kernels);
         let mut target_up = target;
         for level in (0..LEVELS).rev() {
-            x = self.up.forward(x) + skips[level].clone();
+            x = upsample2x(&self.up, x, kernels) + skips[level].clone();
             if let Some(t) = target_up.take() {
-                let t = self.up.forward(t);
+                let t = upsample2x(&self.up, t, kernels);
                 x = Tensor::cat(vec![x, t.clone()], 1);
                 target_up = Some(t);
             }

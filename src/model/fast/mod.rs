@@ -3,11 +3,13 @@
 //!
 //! [`Kernels::Fast`] (the default) routes every convolution of the network through
 //! [`conv::SameConv`] and every training-mode batch norm (with the ReLU after it) through
-//! [`norm::ChannelLayout`]; [`Kernels::Burn`] keeps burn's own `Conv2d` and `BatchNorm`. Both
+//! [`norm::ChannelLayout`], and the pooling and upsampling through [`resample::Planes`];
+//! [`Kernels::Burn`] keeps burn's own `Conv2d`, `BatchNorm`, `MaxPool2d`, `Interpolate2d`. Both
 //! compute the same function; tests check values and gradients agree within float tolerance.
 
 pub mod conv;
 pub mod norm;
+pub mod resample;
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -18,6 +20,8 @@ use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{backend_extension, Autodiff, AutodiffBackend, Backend, Dispatch, Flex};
 use burn::nn::conv::Conv2d;
+use burn::nn::interpolate::Interpolate2d;
+use burn::nn::pool::MaxPool2d;
 use burn::nn::{BatchNorm, PaddingConfig2d};
 use burn::tensor::activation::relu as burn_relu;
 use burn::tensor::{Tensor, TensorData};
@@ -25,6 +29,7 @@ use serde::{Deserialize, Serialize};
 
 use self::conv::SameConv;
 use self::norm::ChannelLayout;
+use self::resample::Planes;
 
 /// Which implementation runs the network's hot operations.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -74,6 +79,12 @@ pub trait FastOps: Backend {
         epsilon: f64,
         relu: bool,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+
+    /// 2x2 max pooling with stride 2 over [b, c, h, w].
+    fn max_pool2x2(x: FloatTensor<Self>) -> FloatTensor<Self>;
+
+    /// x2 bilinear upsampling with aligned corners over [b, c, h, w].
+    fn upsample2x(x: FloatTensor<Self>) -> FloatTensor<Self>;
 }
 
 /// The values of a Flex tensor in row-major order (a view when it is already contiguous).
@@ -122,7 +133,31 @@ fn flex_batch_norm_train(x: &FlexTensor, gamma: &FlexTensor, beta: &FlexTensor, 
     ]
 }
 
+fn planes(x: &FlexTensor) -> Planes {
+    let [batch, channels, height, width] = dims4(x);
+    Planes { planes: batch * channels, height, width }
+}
+
+fn flex_max_pool2x2(x: &FlexTensor) -> (FlexTensor, Vec<u8>) {
+    let [batch, channels, height, width] = dims4(x);
+    let (y, winner) = planes(x).max_pool2x2(&contiguous_values(x));
+    (flex_tensor(y, vec![batch, channels, height / 2, width / 2]), winner)
+}
+
+fn flex_upsample2x(x: &FlexTensor) -> FlexTensor {
+    let [batch, channels, height, width] = dims4(x);
+    flex_tensor(planes(x).upsample2x(&contiguous_values(x)), vec![batch, channels, 2 * height, 2 * width])
+}
+
 impl FastOps for Flex {
+    fn max_pool2x2(x: FlexTensor) -> FlexTensor {
+        flex_max_pool2x2(&x).0
+    }
+
+    fn upsample2x(x: FlexTensor) -> FlexTensor {
+        flex_upsample2x(&x)
+    }
+
     fn same_conv2d(x: FlexTensor, weight: FlexTensor, bias: FlexTensor) -> FlexTensor {
         flex_same_conv2d(&x, &weight, &bias)
     }
@@ -204,7 +239,66 @@ impl Backward<Flex, 3> for SameConv2dBackward {
     }
 }
 
+#[derive(Debug)]
+struct MaxPool2x2Backward;
+
+impl Backward<Flex, 1> for MaxPool2x2Backward {
+    /// The input's shape and each output's winning input.
+    type State = ([usize; 4], std::sync::Arc<Vec<u8>>);
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let [node_x] = ops.parents;
+        let grad_y: FlexTensor = grads.consume::<Flex>(&ops.node);
+        let (dims, winner) = ops.state;
+        if let Some(node) = node_x {
+            let [batch, channels, height, width] = dims;
+            let layout = Planes { planes: batch * channels, height, width };
+            let dx = layout.max_pool2x2_backward(&contiguous_values(&grad_y), &winner);
+            grads.register::<Flex>(node.id, flex_tensor(dx, dims.to_vec()));
+        }
+    }
+}
+
+#[derive(Debug)]
+struct Upsample2xBackward;
+
+impl Backward<Flex, 1> for Upsample2xBackward {
+    /// The input's shape.
+    type State = [usize; 4];
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let [node_x] = ops.parents;
+        let grad_y: FlexTensor = grads.consume::<Flex>(&ops.node);
+        if let Some(node) = node_x {
+            let [batch, channels, height, width] = ops.state;
+            let layout = Planes { planes: batch * channels, height, width };
+            let dx = layout.upsample2x_backward(&contiguous_values(&grad_y));
+            grads.register::<Flex>(node.id, flex_tensor(dx, ops.state.to_vec()));
+        }
+    }
+}
+
 impl<C: CheckpointStrategy> FastOps for Autodiff<Flex, C> {
+    fn max_pool2x2(x: FloatTensor<Self>) -> FloatTensor<Self> {
+        match MaxPool2x2Backward.prepare::<C>([x.node()]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let (y, winner) = flex_max_pool2x2(x.primitive());
+                prep.finish((dims4(x.primitive()), std::sync::Arc::new(winner)), y)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(flex_max_pool2x2(x.primitive()).0),
+        }
+    }
+
+    fn upsample2x(x: FloatTensor<Self>) -> FloatTensor<Self> {
+        match Upsample2xBackward.prepare::<C>([x.node()]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let y = flex_upsample2x(x.primitive());
+                prep.finish(dims4(x.primitive()), y)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(flex_upsample2x(x.primitive())),
+        }
+    }
+
     fn same_conv2d(x: FloatTensor<Self>, weight: FloatTensor<Self>, bias: FloatTensor<Self>) -> FloatTensor<Self> {
         match SameConv2dBackward.prepare::<C>([x.node(), weight.node(), bias.node()]).compute_bound().stateful() {
             OpsKind::Tracked(mut prep) => {
@@ -302,6 +396,23 @@ pub fn batch_norm(bn: &BatchNorm, x: Tensor<4>, relu: bool, kernels: Kernels) ->
     Tensor::from_dispatch(y)
 }
 
+/// `pool.forward(x)` through the chosen kernels; `pool` must be the network's 2x2, stride-2 pool.
+pub fn max_pool2x2(pool: &MaxPool2d, x: Tensor<4>, kernels: Kernels) -> Tensor<4> {
+    match kernels {
+        Kernels::Burn => pool.forward(x),
+        Kernels::Fast => Tensor::from_dispatch(<Dispatch as FastOps>::max_pool2x2(x.into_dispatch())),
+    }
+}
+
+/// `up.forward(x)` through the chosen kernels; `up` must be the network's x2 bilinear,
+/// aligned-corner upsampling.
+pub fn upsample2x(up: &Interpolate2d, x: Tensor<4>, kernels: Kernels) -> Tensor<4> {
+    match kernels {
+        Kernels::Burn => up.forward(x),
+        Kernels::Fast => Tensor::from_dispatch(<Dispatch as FastOps>::upsample2x(x.into_dispatch())),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -380,6 +491,40 @@ mod tests {
             assert!(d1(fast.3, burn.3) < 1e-3, "{what}: beta gradients differ");
             assert!(d1(fast.4, burn.4) < 1e-5, "{what}: running means differ");
             assert!(d1(fast.5, burn.5) < 1e-5, "{what}: running variances differ");
+        }
+    }
+
+    #[test]
+    fn fast_pooling_and_upsampling_match_burn_in_values_and_gradients() {
+        use burn::nn::interpolate::{Interpolate2dConfig, InterpolateMode};
+        use burn::nn::pool::MaxPool2dConfig;
+        let device = Device::flex().autodiff();
+        device.seed(13);
+        let pool = MaxPool2dConfig::new([2, 2]).with_strides([2, 2]).init();
+        let up = Interpolate2dConfig::new()
+            .with_scale_factor(Some([2.0, 2.0]))
+            .with_mode(InterpolateMode::Linear)
+            .with_align_corners(true)
+            .init();
+        for (batch, channels, size) in [(2, 3, 8), (1, 16, 4), (3, 2, 2), (1, 1, 16)] {
+            let x = Tensor::<4>::random([batch, channels, size, size], Distribution::Default, &device).require_grad();
+            let what = format!("b{batch} c{channels} {size}px");
+            for (name, op) in [("max pool", 0), ("upsample", 1)] {
+                let run = |kernels: Kernels| {
+                    let y = if op == 0 { max_pool2x2(&pool, x.clone(), kernels) } else { upsample2x(&up, x.clone(), kernels) };
+                    let target = Tensor::<4>::random(y.dims(), Distribution::Default, &device);
+                    device.seed(1);
+                    let grads = (y.clone() * target).sum().backward();
+                    (y.inner(), x.grad(&grads).expect("dx"))
+                };
+                device.seed(1);
+                let (y_fast, dx_fast) = run(Kernels::Fast);
+                device.seed(1);
+                let (y_burn, dx_burn) = run(Kernels::Burn);
+                assert_eq!(y_fast.dims(), y_burn.dims(), "{name} {what}: shapes differ");
+                assert!(max_difference(y_fast, y_burn) < 1e-5, "{name} {what}: outputs differ");
+                assert!(max_difference(dx_fast, dx_burn) < 1e-4, "{name} {what}: input gradients differ");
+            }
         }
     }
 

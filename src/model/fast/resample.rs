@@ -1,0 +1,174 @@
+//! The hourglass's resampling, forward and backward, on contiguous NCHW f32 slices: 2x2 max
+//! pooling with stride 2, and x2 bilinear upsampling with aligned corners.
+//!
+//! Burn Flex runs both single-threaded (pooling as a 3D pool); here planes run in parallel, and
+//! each plane's gradient is accumulated in a fixed order, so results do not depend on threads.
+
+use rayon::prelude::*;
+
+/// `planes` maps of `height` x `width` (planes = batch * channels).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Planes {
+    pub planes: usize,
+    pub height: usize,
+    pub width: usize,
+}
+
+impl Planes {
+    fn plane(&self) -> usize {
+        self.height * self.width
+    }
+
+    fn len(&self) -> usize {
+        self.planes * self.plane()
+    }
+
+    /// y = 2x2 max pool (floor of odd sizes) and, per output, which of its four inputs won
+    /// (row-major; the first on ties).
+    pub fn max_pool2x2(&self, x: &[f32]) -> (Vec<f32>, Vec<u8>) {
+        assert_eq!(x.len(), self.len(), "max pool input length for {self:?}");
+        let (oh, ow) = (self.height / 2, self.width / 2);
+        let mut y = vec![0.0f32; self.planes * oh * ow];
+        let mut winner = vec![0u8; self.planes * oh * ow];
+        if oh * ow == 0 {
+            return (y, winner);
+        }
+        y.par_chunks_mut(oh * ow)
+            .zip(winner.par_chunks_mut(oh * ow))
+            .zip(x.par_chunks(self.plane()))
+            .for_each(|((y, winner), x)| {
+                for r in 0..oh {
+                    let (top, bottom) = (&x[2 * r * self.width..], &x[(2 * r + 1) * self.width..]);
+                    for c in 0..ow {
+                        let candidates = [top[2 * c], top[2 * c + 1], bottom[2 * c], bottom[2 * c + 1]];
+                        let mut best = 0;
+                        for (i, &v) in candidates.iter().enumerate().skip(1) {
+                            if v > candidates[best] || (candidates[best].is_nan() && !v.is_nan()) {
+                                best = i;
+                            }
+                        }
+                        y[r * ow + c] = candidates[best];
+                        winner[r * ow + c] = best as u8;
+                    }
+                }
+            });
+        (y, winner)
+    }
+
+    /// The input gradient of `max_pool2x2`: each output's gradient goes to its winner.
+    pub fn max_pool2x2_backward(&self, grad_y: &[f32], winner: &[u8]) -> Vec<f32> {
+        let (oh, ow) = (self.height / 2, self.width / 2);
+        assert!(grad_y.len() == self.planes * oh * ow && winner.len() == grad_y.len(), "max pool gradient length for {self:?}");
+        let mut dx = vec![0.0f32; self.len()];
+        if oh * ow == 0 {
+            return dx;
+        }
+        dx.par_chunks_mut(self.plane())
+            .zip(grad_y.par_chunks(oh * ow).zip(winner.par_chunks(oh * ow)))
+            .for_each(|(dx, (g, winner))| {
+                for r in 0..oh {
+                    for c in 0..ow {
+                        let w = winner[r * ow + c] as usize;
+                        dx[(2 * r + w / 2) * self.width + 2 * c + w % 2] = g[r * ow + c];
+                    }
+                }
+            });
+        dx
+    }
+
+    /// Source index and weight of the upper neighbour for each of `2n` aligned-corner outputs.
+    fn taps(n: usize) -> Vec<(usize, usize, f32)> {
+        let out = 2 * n;
+        (0..out)
+            .map(|o| {
+                if n == 1 {
+                    return (0, 0, 0.0);
+                }
+                let source = o as f64 * (n - 1) as f64 / (out - 1) as f64;
+                let low = (source.floor() as usize).min(n - 1);
+                let high = (low + 1).min(n - 1);
+                (low, high, (source - low as f64) as f32)
+            })
+            .collect()
+    }
+
+    /// x2 bilinear upsampling with aligned corners: [planes, h, w] -> [planes, 2h, 2w].
+    pub fn upsample2x(&self, x: &[f32]) -> Vec<f32> {
+        assert_eq!(x.len(), self.len(), "upsample input length for {self:?}");
+        let (rows, cols) = (Self::taps(self.height), Self::taps(self.width));
+        let (oh, ow) = (2 * self.height, 2 * self.width);
+        let mut y = vec![0.0f32; self.planes * oh * ow];
+        y.par_chunks_mut(oh * ow).zip(x.par_chunks(self.plane())).for_each(|(y, x)| {
+            for (r, &(r0, r1, fr)) in rows.iter().enumerate() {
+                let (top, bottom) = (&x[r0 * self.width..][..self.width], &x[r1 * self.width..][..self.width]);
+                for (c, &(c0, c1, fc)) in cols.iter().enumerate() {
+                    let upper = top[c0] + (top[c1] - top[c0]) * fc;
+                    let lower = bottom[c0] + (bottom[c1] - bottom[c0]) * fc;
+                    y[r * ow + c] = upper + (lower - upper) * fr;
+                }
+            }
+        });
+        y
+    }
+
+    /// The input gradient of `upsample2x`.
+    pub fn upsample2x_backward(&self, grad_y: &[f32]) -> Vec<f32> {
+        let (rows, cols) = (Self::taps(self.height), Self::taps(self.width));
+        let (oh, ow) = (2 * self.height, 2 * self.width);
+        assert_eq!(grad_y.len(), self.planes * oh * ow, "upsample gradient length for {self:?}");
+        let mut dx = vec![0.0f32; self.len()];
+        dx.par_chunks_mut(self.plane()).zip(grad_y.par_chunks(oh * ow)).for_each(|(dx, g)| {
+            for (r, &(r0, r1, fr)) in rows.iter().enumerate() {
+                for (c, &(c0, c1, fc)) in cols.iter().enumerate() {
+                    let v = g[r * ow + c];
+                    dx[r0 * self.width + c0] += v * (1.0 - fr) * (1.0 - fc);
+                    dx[r0 * self.width + c1] += v * (1.0 - fr) * fc;
+                    dx[r1 * self.width + c0] += v * fr * (1.0 - fc);
+                    dx[r1 * self.width + c1] += v * fr * fc;
+                }
+            }
+        });
+        dx
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn upsampling_keeps_corners_and_interpolates_linearly() {
+        let planes = Planes { planes: 1, height: 2, width: 3 };
+        let x = [0.0, 1.0, 2.0, 10.0, 11.0, 12.0];
+        let y = planes.upsample2x(&x);
+        assert_eq!(y.len(), 4 * 6);
+        assert_eq!((y[0], y[5], y[18], y[23]), (0.0, 2.0, 10.0, 12.0));
+        // A linear ramp stays a linear ramp.
+        for r in 0..4 {
+            for c in 0..6 {
+                let want = 10.0 * r as f32 / 3.0 + 2.0 * c as f32 / 5.0;
+                assert!((y[r * 6 + c] - want).abs() < 1e-5, "({r}, {c}): {} vs {want}", y[r * 6 + c]);
+            }
+        }
+    }
+
+    #[test]
+    fn upsampling_backward_is_the_adjoint() {
+        // <up(x), g> == <x, up^T(g)> for any x, g.
+        let planes = Planes { planes: 2, height: 3, width: 5 };
+        let x: Vec<f32> = (0..planes.len()).map(|i| ((i * 7919) % 13) as f32 - 6.0).collect();
+        let g: Vec<f32> = (0..4 * planes.len()).map(|i| ((i * 104729) % 11) as f32 - 5.0).collect();
+        let lhs: f64 = planes.upsample2x(&x).iter().zip(&g).map(|(a, b)| (*a as f64) * (*b as f64)).sum();
+        let rhs: f64 = x.iter().zip(planes.upsample2x_backward(&g)).map(|(a, b)| (*a as f64) * (b as f64)).sum();
+        assert!((lhs - rhs).abs() < 1e-3 * (1.0 + lhs.abs()), "{lhs} vs {rhs}");
+    }
+
+    #[test]
+    fn max_pool_routes_the_gradient_to_the_winner() {
+        let planes = Planes { planes: 1, height: 2, width: 4 };
+        let x = [1.0, 5.0, 3.0, 3.0, 2.0, 0.0, 9.0, 3.0];
+        let (y, winner) = planes.max_pool2x2(&x);
+        assert_eq!(y, vec![5.0, 9.0]);
+        assert_eq!(planes.max_pool2x2_backward(&[1.0, 2.0], &winner), vec![0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 2.0, 0.0]);
+    }
+}
