@@ -229,6 +229,33 @@ fn one_seed_gives_identical_weights_and_metrics_and_another_seed_does_not() {
     assert_ne!(weights(&a), weights(&c), "another seed gave the same weights");
 }
 
+/// The fast kernels and burn's own ops compute the same training losses, batch statistics and
+/// running statistics: with a learning rate too small to move the weights, every loss of every
+/// epoch agrees to float tolerance (not bit for bit: sums run in another order), and the card
+/// records which kernels ran. (With a real learning rate the runs drift apart: Adam's first steps
+/// are about lr * sign(g), so float noise in near-zero gradient components flips whole updates;
+/// the unit tests in `model::fast` compare gradients directly.)
+#[test]
+fn fast_kernels_and_burn_ops_train_to_the_same_losses() {
+    let dir = tempfile::tempdir().unwrap();
+    let (fast, burn) = (dir.path().join("fast"), dir.path().join("burn"));
+    train_ok(&fast, &["--epochs", "2", "--learning-rate", "1e-12"]);
+    train_ok(&burn, &["--epochs", "2", "--learning-rate", "1e-12", "--kernels", "burn"]);
+    assert_eq!(card(&fast)["train"]["kernels"], "fast");
+    assert_eq!(card(&burn)["train"]["kernels"], "burn");
+    let (a, b) = (losses(&python_view(&fast)), losses(&python_view(&burn)));
+    assert_eq!(a.len(), b.len(), "different epoch counts");
+    let mut compared = 0;
+    for (row_a, row_b) in a.iter().zip(&b) {
+        for (name, value) in row_a.as_object().unwrap() {
+            let (Some(x), Some(y)) = (value.as_f64(), row_b[name].as_f64()) else { continue };
+            assert!((x - y).abs() <= 1e-4 * (1.0 + x.abs()), "{name}: fast {x} vs burn {y}");
+            compared += 1;
+        }
+    }
+    assert!(compared >= 8, "only {compared} numbers compared");
+}
+
 #[test]
 fn resume_after_an_interruption_reaches_the_same_result() {
     let dir = tempfile::tempdir().unwrap();

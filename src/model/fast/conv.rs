@@ -50,11 +50,30 @@ struct Item {
     rows: usize,
 }
 
+thread_local! {
+    /// Each worker thread's patch-matrix buffer, kept across calls: allocating and zeroing up
+    /// to 4 MiB per work item cost more than the copies that fill it.
+    static PATCHES: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
 /// A raw pointer that rayon tasks may share because each writes a disjoint region.
 #[derive(Clone, Copy)]
 struct SharedOut(*mut f32);
 unsafe impl Send for SharedOut {}
 unsafe impl Sync for SharedOut {}
+
+/// A vector of `len` values, each written by `write` through the pointer it is given, without
+/// zeroing the memory first (a full pass over memory per output tensor).
+///
+/// # Safety
+/// `write` must write every one of the `len` values and read none before writing it.
+pub(crate) unsafe fn written_by(len: usize, write: impl FnOnce(*mut f32)) -> Vec<f32> {
+    let mut values = Vec::<f32>::with_capacity(len);
+    write(values.as_mut_ptr());
+    // SAFETY: the caller guarantees all `len` values are initialized.
+    unsafe { values.set_len(len) };
+    values
+}
 
 impl SameConv {
     fn plane(&self) -> usize {
@@ -79,22 +98,40 @@ impl SameConv {
     }
 
     fn check(&self, x: &[f32], weight: &[f32]) {
-        assert!(self.kernel % 2 == 1, "same convolution needs an odd kernel, got {}", self.kernel);
+        assert!(
+            self.kernel % 2 == 1,
+            "same convolution needs an odd kernel, got {}",
+            self.kernel
+        );
         assert_eq!(x.len(), self.input_len(), "input length for {self:?}");
-        assert_eq!(weight.len(), self.weight_len(), "weight length for {self:?}");
+        assert_eq!(
+            weight.len(),
+            self.weight_len(),
+            "weight length for {self:?}"
+        );
     }
 
     fn items(&self) -> Vec<Item> {
         let per_row = self.patch() * self.width;
-        let budget_rows = if self.kernel == 1 { self.height } else { (PATCH_BUDGET / per_row.max(1)).max(1) };
+        let budget_rows = if self.kernel == 1 {
+            self.height
+        } else {
+            (PATCH_BUDGET / per_row.max(1)).max(1)
+        };
         let tiles_wanted = TARGET_ITEMS.div_ceil(self.batch.max(1));
-        let rows = budget_rows.min(self.height.div_ceil(tiles_wanted)).clamp(1, self.height.max(1));
+        let rows = budget_rows
+            .min(self.height.div_ceil(tiles_wanted))
+            .clamp(1, self.height.max(1));
         let mut items = Vec::new();
         for image in 0..self.batch {
             let mut row0 = 0;
             while row0 < self.height {
                 let take = rows.min(self.height - row0);
-                items.push(Item { image, row0, rows: take });
+                items.push(Item {
+                    image,
+                    row0,
+                    rows: take,
+                });
                 row0 += take;
             }
         }
@@ -143,8 +180,11 @@ impl SameConv {
             (x_image[item.row0 * self.width..].as_ptr(), self.plane())
         } else {
             let n = item.rows * self.width;
-            buffer.resize(self.patch() * n, 0.0);
-            self.im2col(x_image, item.row0, item.rows, buffer);
+            let needed = self.patch() * n;
+            if buffer.len() < needed {
+                buffer.resize(needed, 0.0);
+            }
+            self.im2col(x_image, item.row0, item.rows, &mut buffer[..needed]);
             (buffer.as_ptr(), n)
         }
     }
@@ -156,53 +196,82 @@ impl SameConv {
         if let Some(bias) = bias {
             assert_eq!(bias.len(), self.c_out, "bias length for {self:?}");
         }
-        let mut y = vec![0.0f32; self.output_len()];
-        let out = SharedOut(y.as_mut_ptr());
         let (plane, patch) = (self.plane(), self.patch());
-        self.items().into_par_iter().for_each_init(Vec::new, |buffer, item| {
-            let out = out;
-            let n = item.rows * self.width;
-            let (rhs, rhs_rs) = self.patch_matrix(x, item, buffer);
-            // SAFETY: each item writes only columns row0*w..row0*w+n of its image's c_out rows,
-            // which no other item touches; all pointers stay inside their slices.
-            unsafe {
-                let dst = out.0.add(item.image * self.c_out * plane + item.row0 * self.width);
-                gemm(
-                    self.c_out,
-                    n,
-                    patch,
-                    dst,
-                    1,
-                    plane as isize,
-                    false,
-                    weight.as_ptr(),
-                    1,
-                    patch as isize,
-                    rhs,
-                    1,
-                    rhs_rs as isize,
-                    0.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    Parallelism::None,
-                );
-                if let Some(bias) = bias {
-                    for (co, &b) in bias.iter().enumerate() {
-                        let row = std::slice::from_raw_parts_mut(dst.add(co * plane), n);
-                        row.iter_mut().for_each(|v| *v += b);
+        // SAFETY: the items tile every (image, row) once, and each item's GEMM writes all c_out
+        // rows of its columns (read_dst = false) before the bias is added to them.
+        unsafe {
+            written_by(self.output_len(), |y| {
+                self.forward_into(SharedOut(y), x, weight, bias, plane, patch)
+            })
+        }
+    }
+
+    fn forward_into(
+        &self,
+        out: SharedOut,
+        x: &[f32],
+        weight: &[f32],
+        bias: Option<&[f32]>,
+        plane: usize,
+        patch: usize,
+    ) {
+        self.items().into_par_iter().for_each(|item| {
+            PATCHES.with_borrow_mut(|buffer| {
+                let out = out;
+                let n = item.rows * self.width;
+                let (rhs, rhs_rs) = self.patch_matrix(x, item, buffer);
+                // SAFETY: each item writes only columns row0*w..row0*w+n of its image's c_out rows,
+                // which no other item touches; all pointers stay inside their slices.
+                unsafe {
+                    let dst = out
+                        .0
+                        .add(item.image * self.c_out * plane + item.row0 * self.width);
+                    gemm(
+                        self.c_out,
+                        n,
+                        patch,
+                        dst,
+                        1,
+                        plane as isize,
+                        false,
+                        weight.as_ptr(),
+                        1,
+                        patch as isize,
+                        rhs,
+                        1,
+                        rhs_rs as isize,
+                        0.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        Parallelism::None,
+                    );
+                    if let Some(bias) = bias {
+                        for (co, &b) in bias.iter().enumerate() {
+                            let row = std::slice::from_raw_parts_mut(dst.add(co * plane), n);
+                            row.iter_mut().for_each(|v| *v += b);
+                        }
                     }
                 }
-            }
+            })
         });
-        y
     }
 
     /// The gradients of `forward` for the output gradient `grad_y` ([batch, c_out, h, w]).
-    pub fn backward(&self, x: &[f32], weight: &[f32], grad_y: &[f32], want: [bool; 3]) -> ConvGradients {
+    pub fn backward(
+        &self,
+        x: &[f32],
+        weight: &[f32],
+        grad_y: &[f32],
+        want: [bool; 3],
+    ) -> ConvGradients {
         self.check(x, weight);
-        assert_eq!(grad_y.len(), self.output_len(), "output gradient length for {self:?}");
+        assert_eq!(
+            grad_y.len(),
+            self.output_len(),
+            "output gradient length for {self:?}"
+        );
         let [want_x, want_weight, want_bias] = want;
         ConvGradients {
             x: want_x.then(|| self.input_gradient(weight, grad_y)),
@@ -225,7 +294,11 @@ impl SameConv {
                 }
             }
         }
-        let transposed = SameConv { c_in: self.c_out, c_out: self.c_in, ..*self };
+        let transposed = SameConv {
+            c_in: self.c_out,
+            c_out: self.c_in,
+            ..*self
+        };
         transposed.forward(grad_y, &flipped, None)
     }
 
@@ -238,37 +311,39 @@ impl SameConv {
             .par_chunks(group_len)
             .map(|group| {
                 let mut partial = vec![0.0f32; self.weight_len()];
-                let mut buffer = Vec::new();
-                for &item in group {
-                    let n = item.rows * self.width;
-                    let (patches, patches_rs) = self.patch_matrix(x, item, &mut buffer);
-                    let dy = &grad_y[item.image * self.c_out * plane + item.row0 * self.width..];
-                    // SAFETY: dy covers c_out rows of stride `plane` from this offset, the patch
-                    // matrix covers `patch` rows of stride `patches_rs`, partial is c_out x patch.
-                    unsafe {
-                        gemm(
-                            self.c_out,
-                            patch,
-                            n,
-                            partial.as_mut_ptr(),
-                            1,
-                            patch as isize,
-                            true,
-                            dy.as_ptr(),
-                            1,
-                            plane as isize,
-                            patches,
-                            patches_rs as isize,
-                            1,
-                            1.0,
-                            1.0,
-                            false,
-                            false,
-                            false,
-                            Parallelism::None,
-                        );
+                PATCHES.with_borrow_mut(|buffer| {
+                    for &item in group {
+                        let n = item.rows * self.width;
+                        let (patches, patches_rs) = self.patch_matrix(x, item, buffer);
+                        let dy =
+                            &grad_y[item.image * self.c_out * plane + item.row0 * self.width..];
+                        // SAFETY: dy covers c_out rows of stride `plane` from this offset, the patch
+                        // matrix covers `patch` rows of stride `patches_rs`, partial is c_out x patch.
+                        unsafe {
+                            gemm(
+                                self.c_out,
+                                patch,
+                                n,
+                                partial.as_mut_ptr(),
+                                1,
+                                patch as isize,
+                                true,
+                                dy.as_ptr(),
+                                1,
+                                plane as isize,
+                                patches,
+                                patches_rs as isize,
+                                1,
+                                1.0,
+                                1.0,
+                                false,
+                                false,
+                                false,
+                                Parallelism::None,
+                            );
+                        }
                     }
-                }
+                });
                 partial
             })
             .collect();
@@ -298,7 +373,12 @@ mod tests {
 
     /// The definition, one output at a time.
     fn naive_forward(shape: &SameConv, x: &[f32], weight: &[f32], bias: &[f32]) -> Vec<f32> {
-        let (k, pad, h, w) = (shape.kernel as isize, shape.kernel as isize / 2, shape.height as isize, shape.width as isize);
+        let (k, pad, h, w) = (
+            shape.kernel as isize,
+            shape.kernel as isize / 2,
+            shape.height as isize,
+            shape.width as isize,
+        );
         let mut y = vec![0.0f32; shape.output_len()];
         for b in 0..shape.batch {
             for co in 0..shape.c_out {
@@ -312,13 +392,19 @@ mod tests {
                                     if iy < 0 || iy >= h || ix < 0 || ix >= w {
                                         continue;
                                     }
-                                    let xv = x[((b * shape.c_in + ci) * h as usize + iy as usize) * w as usize + ix as usize];
-                                    let wv = weight[((co * shape.c_in + ci) * k as usize + ky as usize) * k as usize + kx as usize];
+                                    let xv = x[((b * shape.c_in + ci) * h as usize + iy as usize)
+                                        * w as usize
+                                        + ix as usize];
+                                    let wv = weight[((co * shape.c_in + ci) * k as usize
+                                        + ky as usize)
+                                        * k as usize
+                                        + kx as usize];
                                     sum += xv as f64 * wv as f64;
                                 }
                             }
                         }
-                        y[((b * shape.c_out + co) * h as usize + oy as usize) * w as usize + ox as usize] = sum as f32;
+                        y[((b * shape.c_out + co) * h as usize + oy as usize) * w as usize
+                            + ox as usize] = sum as f32;
                     }
                 }
             }
@@ -341,15 +427,46 @@ mod tests {
     fn assert_close(got: &[f32], want: &[f32], what: &str) {
         assert_eq!(got.len(), want.len(), "{what}: length");
         for (i, (g, w)) in got.iter().zip(want).enumerate() {
-            assert!((g - w).abs() <= 1e-4 * (1.0 + w.abs()), "{what}[{i}]: {g} vs {w}");
+            assert!(
+                (g - w).abs() <= 1e-4 * (1.0 + w.abs()),
+                "{what}[{i}]: {g} vs {w}"
+            );
         }
     }
 
     const SHAPES: [SameConv; 4] = [
-        SameConv { batch: 2, c_in: 3, c_out: 5, height: 6, width: 7, kernel: 3 },
-        SameConv { batch: 1, c_in: 4, c_out: 2, height: 9, width: 5, kernel: 1 },
-        SameConv { batch: 3, c_in: 2, c_out: 4, height: 5, width: 5, kernel: 7 },
-        SameConv { batch: 1, c_in: 2, c_out: 3, height: 2, width: 2, kernel: 5 },
+        SameConv {
+            batch: 2,
+            c_in: 3,
+            c_out: 5,
+            height: 6,
+            width: 7,
+            kernel: 3,
+        },
+        SameConv {
+            batch: 1,
+            c_in: 4,
+            c_out: 2,
+            height: 9,
+            width: 5,
+            kernel: 1,
+        },
+        SameConv {
+            batch: 3,
+            c_in: 2,
+            c_out: 4,
+            height: 5,
+            width: 5,
+            kernel: 7,
+        },
+        SameConv {
+            batch: 1,
+            c_in: 2,
+            c_out: 3,
+            height: 2,
+            width: 2,
+            kernel: 5,
+        },
     ];
 
     #[test]
@@ -358,7 +475,11 @@ mod tests {
             let x = values(shape.input_len(), i as u32);
             let weight = values(shape.weight_len(), 100 + i as u32);
             let bias = values(shape.c_out, 200 + i as u32);
-            assert_close(&shape.forward(&x, &weight, Some(&bias)), &naive_forward(shape, &x, &weight, &bias), &format!("{shape:?}"));
+            assert_close(
+                &shape.forward(&x, &weight, Some(&bias)),
+                &naive_forward(shape, &x, &weight, &bias),
+                &format!("{shape:?}"),
+            );
         }
     }
 
@@ -371,7 +492,11 @@ mod tests {
             let bias = values(shape.c_out, 210 + i as u32);
             let g = values(shape.output_len(), 310 + i as u32);
             let objective = |x: &[f32], weight: &[f32], bias: &[f32]| -> f64 {
-                naive_forward(shape, x, weight, bias).iter().zip(&g).map(|(y, g)| *y as f64 * *g as f64).sum()
+                naive_forward(shape, x, weight, bias)
+                    .iter()
+                    .zip(&g)
+                    .map(|(y, g)| *y as f64 * *g as f64)
+                    .sum()
             };
             let grads = shape.backward(&x, &weight, &g, [true, true, true]);
             // The objective is linear in each argument, so a unit step gives the exact derivative.
@@ -387,29 +512,58 @@ mod tests {
             let numeric_x: Vec<f32> = (0..x.len()).map(|j| derivative(0, j)).collect();
             let numeric_w: Vec<f32> = (0..weight.len()).map(|j| derivative(1, j)).collect();
             let numeric_b: Vec<f32> = (0..bias.len()).map(|j| derivative(2, j)).collect();
-            assert_close(grads.x.as_ref().unwrap(), &numeric_x, &format!("dx {shape:?}"));
-            assert_close(grads.weight.as_ref().unwrap(), &numeric_w, &format!("dW {shape:?}"));
-            assert_close(grads.bias.as_ref().unwrap(), &numeric_b, &format!("db {shape:?}"));
+            assert_close(
+                grads.x.as_ref().unwrap(),
+                &numeric_x,
+                &format!("dx {shape:?}"),
+            );
+            assert_close(
+                grads.weight.as_ref().unwrap(),
+                &numeric_w,
+                &format!("dW {shape:?}"),
+            );
+            assert_close(
+                grads.bias.as_ref().unwrap(),
+                &numeric_b,
+                &format!("db {shape:?}"),
+            );
         }
     }
 
     #[test]
     fn results_do_not_depend_on_the_thread_count() {
-        let shape = SameConv { batch: 3, c_in: 6, c_out: 4, height: 11, width: 9, kernel: 3 };
+        let shape = SameConv {
+            batch: 3,
+            c_in: 6,
+            c_out: 4,
+            height: 11,
+            width: 9,
+            kernel: 3,
+        };
         let x = values(shape.input_len(), 1);
         let weight = values(shape.weight_len(), 2);
         let g = values(shape.output_len(), 3);
         let run = |threads: usize| {
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
             pool.install(|| {
                 let grads = shape.backward(&x, &weight, &g, [true, true, true]);
-                (shape.forward(&x, &weight, None), grads.x.unwrap(), grads.weight.unwrap())
+                (
+                    shape.forward(&x, &weight, None),
+                    grads.x.unwrap(),
+                    grads.weight.unwrap(),
+                )
             })
         };
         let one = run(1);
         for threads in [2, 3] {
             let other = run(threads);
-            assert!(one.0 == other.0 && one.1 == other.1 && one.2 == other.2, "{threads} threads differ from 1");
+            assert!(
+                one.0 == other.0 && one.1 == other.1 && one.2 == other.2,
+                "{threads} threads differ from 1"
+            );
         }
     }
 }

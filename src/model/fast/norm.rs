@@ -9,6 +9,8 @@
 
 use rayon::prelude::*;
 
+use super::conv::written_by;
+
 /// An activation [batch, channels, plane] (plane = h * w).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ChannelLayout {
@@ -79,7 +81,11 @@ fn lane_sum2(xs: &[f32], ys: &[f32], f: impl Fn(f32, f32) -> f32) -> f64 {
 #[inline(always)]
 fn lane_sum3(xs: &[f32], ys: &[f32], zs: &[f32], f: impl Fn(f32, f32, f32) -> f32) -> f64 {
     let mut lanes = [0.0f32; LANES];
-    let (cx, cy, cz) = (xs.chunks_exact(LANES), ys.chunks_exact(LANES), zs.chunks_exact(LANES));
+    let (cx, cy, cz) = (
+        xs.chunks_exact(LANES),
+        ys.chunks_exact(LANES),
+        zs.chunks_exact(LANES),
+    );
     let (tx, ty, tz) = (cx.remainder(), cy.remainder(), cz.remainder());
     for ((a, b), c) in cx.zip(cy).zip(cz) {
         for (((acc, &u), &v), &w) in lanes.iter_mut().zip(a).zip(b).zip(c) {
@@ -118,12 +124,40 @@ impl ChannelLayout {
         start..start + self.plane
     }
 
-    pub fn forward(&self, x: &[f32], gamma: &[f32], beta: &[f32], epsilon: f64, relu: bool) -> NormForward {
+    pub fn forward(
+        &self,
+        x: &[f32],
+        gamma: &[f32],
+        beta: &[f32],
+        epsilon: f64,
+        relu: bool,
+    ) -> NormForward {
         assert_eq!(x.len(), self.len(), "batch norm input length for {self:?}");
-        assert!(gamma.len() == self.channels && beta.len() == self.channels, "batch norm parameters for {self:?}");
-        let mut y = vec![0.0f32; self.len()];
-        let out = SharedOut(y.as_mut_ptr());
-        let stats: Vec<(f32, f32)> = (0..self.channels)
+        assert!(
+            gamma.len() == self.channels && beta.len() == self.channels,
+            "batch norm parameters for {self:?}"
+        );
+        let mut stats = Vec::new();
+        // SAFETY: every channel task writes all of its segments, which tile the output.
+        let y = unsafe {
+            written_by(self.len(), |y| {
+                stats = self.forward_into(SharedOut(y), x, gamma, beta, epsilon, relu)
+            })
+        };
+        let (mean, variance) = stats.into_iter().unzip();
+        NormForward { y, mean, variance }
+    }
+
+    fn forward_into(
+        &self,
+        out: SharedOut,
+        x: &[f32],
+        gamma: &[f32],
+        beta: &[f32],
+        epsilon: f64,
+        relu: bool,
+    ) -> Vec<(f32, f32)> {
+        (0..self.channels)
             .into_par_iter()
             .map(|c| {
                 let out = out;
@@ -143,18 +177,22 @@ impl ChannelLayout {
                     let range = self.segment(b, c);
                     let seg = &x[range.clone()];
                     // SAFETY: channel c's segments are written by this task only.
-                    let dst = unsafe { std::slice::from_raw_parts_mut(out.0.add(range.start), range.len()) };
+                    let dst = unsafe {
+                        std::slice::from_raw_parts_mut(out.0.add(range.start), range.len())
+                    };
                     if relu {
-                        dst.iter_mut().zip(seg).for_each(|(d, &v)| *d = (v * scale + shift).max(0.0));
+                        dst.iter_mut()
+                            .zip(seg)
+                            .for_each(|(d, &v)| *d = (v * scale + shift).max(0.0));
                     } else {
-                        dst.iter_mut().zip(seg).for_each(|(d, &v)| *d = v * scale + shift);
+                        dst.iter_mut()
+                            .zip(seg)
+                            .for_each(|(d, &v)| *d = v * scale + shift);
                     }
                 }
                 (mean, variance)
             })
-            .collect();
-        let (mean, variance) = stats.into_iter().unzip();
-        NormForward { y, mean, variance }
+            .collect()
     }
 
     /// Gradients for the output gradient `grad_y`; `y` is the forward output (its sign is the
@@ -171,11 +209,50 @@ impl ChannelLayout {
         relu: bool,
         grad_y: &[f32],
     ) -> NormGradients {
-        assert!(x.len() == self.len() && y.len() == self.len() && grad_y.len() == self.len(), "batch norm backward lengths for {self:?}");
-        let mut dx = vec![0.0f32; self.len()];
-        let out = SharedOut(dx.as_mut_ptr());
+        assert!(
+            x.len() == self.len() && y.len() == self.len() && grad_y.len() == self.len(),
+            "batch norm backward lengths for {self:?}"
+        );
+        let mut sums = Vec::new();
+        // SAFETY: every channel task writes all of its segments, which tile the gradient.
+        let dx = unsafe {
+            written_by(self.len(), |dx| {
+                sums = self.backward_into(
+                    SharedOut(dx),
+                    x,
+                    y,
+                    gamma,
+                    mean,
+                    variance,
+                    epsilon,
+                    relu,
+                    grad_y,
+                )
+            })
+        };
+        let (gamma_grad, beta_grad) = sums.into_iter().unzip();
+        NormGradients {
+            x: dx,
+            gamma: gamma_grad,
+            beta: beta_grad,
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn backward_into(
+        &self,
+        out: SharedOut,
+        x: &[f32],
+        y: &[f32],
+        gamma: &[f32],
+        mean: &[f32],
+        variance: &[f32],
+        epsilon: f64,
+        relu: bool,
+        grad_y: &[f32],
+    ) -> Vec<(f32, f32)> {
         let n = self.count();
-        let sums: Vec<(f32, f32)> = (0..self.channels)
+        (0..self.channels)
             .into_par_iter()
             .map(|c| {
                 let out = out;
@@ -186,15 +263,19 @@ impl ChannelLayout {
                     let range = self.segment(b, c);
                     let (xs, ys, gs) = (&x[range.clone()], &y[range.clone()], &grad_y[range]);
                     sum_g += lane_sum2(ys, gs, |yv, gv| masked(relu, yv, gv));
-                    sum_gx += lane_sum3(xs, ys, gs, |xv, yv, gv| masked(relu, yv, gv) * (xv - m)) * inv_std as f64;
+                    sum_gx += lane_sum3(xs, ys, gs, |xv, yv, gv| masked(relu, yv, gv) * (xv - m))
+                        * inv_std as f64;
                 }
                 let (mean_g, mean_gx) = ((sum_g / n) as f32, (sum_gx / n) as f32);
                 let scale = gamma[c] * inv_std;
                 for b in 0..self.batch {
                     let range = self.segment(b, c);
-                    let (xs, ys, gs) = (&x[range.clone()], &y[range.clone()], &grad_y[range.clone()]);
+                    let (xs, ys, gs) =
+                        (&x[range.clone()], &y[range.clone()], &grad_y[range.clone()]);
                     // SAFETY: channel c's segments are written by this task only.
-                    let dst = unsafe { std::slice::from_raw_parts_mut(out.0.add(range.start), range.len()) };
+                    let dst = unsafe {
+                        std::slice::from_raw_parts_mut(out.0.add(range.start), range.len())
+                    };
                     for (((d, &xv), &yv), &gv) in dst.iter_mut().zip(xs).zip(ys).zip(gs) {
                         let xhat = (xv - m) * inv_std;
                         *d = scale * (masked(relu, yv, gv) - mean_g - xhat * mean_gx);
@@ -202,9 +283,7 @@ impl ChannelLayout {
                 }
                 (sum_gx as f32, sum_g as f32)
             })
-            .collect();
-        let (gamma_grad, beta_grad) = sums.into_iter().unzip();
-        NormGradients { x: dx, gamma: gamma_grad, beta: beta_grad }
+            .collect()
     }
 }
 
@@ -213,26 +292,40 @@ mod tests {
     use super::*;
 
     fn values(len: usize, seed: u64) -> Vec<f32> {
-        let mut state = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        let mut state = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         (0..len)
             .map(|_| {
-                state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                state = state
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
                 ((state >> 40) as f32 / (1u64 << 24) as f32) * 4.0 - 2.0
             })
             .collect()
     }
 
     /// The objective sum(y * w) in f64 from the definition.
-    fn objective(layout: &ChannelLayout, x: &[f32], gamma: &[f32], beta: &[f32], relu: bool, w: &[f32]) -> f64 {
+    fn objective(
+        layout: &ChannelLayout,
+        x: &[f32],
+        gamma: &[f32],
+        beta: &[f32],
+        relu: bool,
+        w: &[f32],
+    ) -> f64 {
         let eps = 1e-5f64;
         let mut total = 0.0;
         for c in 0..layout.channels {
-            let values: Vec<f64> = (0..layout.batch).flat_map(|b| x[layout.segment(b, c)].iter().map(|&v| v as f64)).collect();
+            let values: Vec<f64> = (0..layout.batch)
+                .flat_map(|b| x[layout.segment(b, c)].iter().map(|&v| v as f64))
+                .collect();
             let mean = values.iter().sum::<f64>() / values.len() as f64;
             let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / values.len() as f64;
             for b in 0..layout.batch {
                 for i in layout.segment(b, c) {
-                    let mut y = (x[i] as f64 - mean) / (var + eps).sqrt() * gamma[c] as f64 + beta[c] as f64;
+                    let mut y = (x[i] as f64 - mean) / (var + eps).sqrt() * gamma[c] as f64
+                        + beta[c] as f64;
                     if relu {
                         y = y.max(0.0);
                     }
@@ -245,14 +338,27 @@ mod tests {
 
     #[test]
     fn gradients_match_central_differences() {
-        let layout = ChannelLayout { batch: 3, channels: 4, plane: 37 };
+        let layout = ChannelLayout {
+            batch: 3,
+            channels: 4,
+            plane: 37,
+        };
         for relu in [false, true] {
             let x = values(layout.len(), 1);
             let gamma = values(layout.channels, 2);
             let beta = values(layout.channels, 3);
             let w = values(layout.len(), 4);
             let forward = layout.forward(&x, &gamma, &beta, 1e-5, relu);
-            let grads = layout.backward(&x, &forward.y, &gamma, &forward.mean, &forward.variance, 1e-5, relu, &w);
+            let grads = layout.backward(
+                &x,
+                &forward.y,
+                &gamma,
+                &forward.mean,
+                &forward.variance,
+                1e-5,
+                relu,
+                &w,
+            );
             let h = 1e-3f32;
             let numeric = |which: usize, i: usize| -> f32 {
                 let (mut xp, mut gp, mut bp) = (x.clone(), gamma.clone(), beta.clone());
@@ -262,16 +368,30 @@ mod tests {
                     1 => (gp[i] += h, gm[i] -= h),
                     _ => (bp[i] += h, bm[i] -= h),
                 };
-                ((objective(&layout, &xp, &gp, &bp, relu, &w) - objective(&layout, &xm, &gm, &bm, relu, &w)) / (2.0 * h as f64)) as f32
+                ((objective(&layout, &xp, &gp, &bp, relu, &w)
+                    - objective(&layout, &xm, &gm, &bm, relu, &w))
+                    / (2.0 * h as f64)) as f32
             };
             for i in (0..x.len()).step_by(7) {
                 let want = numeric(0, i);
-                assert!((grads.x[i] - want).abs() < 2e-2 * (1.0 + want.abs()), "relu {relu} dx[{i}] {} vs {want}", grads.x[i]);
+                assert!(
+                    (grads.x[i] - want).abs() < 2e-2 * (1.0 + want.abs()),
+                    "relu {relu} dx[{i}] {} vs {want}",
+                    grads.x[i]
+                );
             }
             for c in 0..layout.channels {
                 let (dg, db) = (numeric(1, c), numeric(2, c));
-                assert!((grads.gamma[c] - dg).abs() < 2e-2 * (1.0 + dg.abs()), "relu {relu} dgamma[{c}] {} vs {dg}", grads.gamma[c]);
-                assert!((grads.beta[c] - db).abs() < 2e-2 * (1.0 + db.abs()), "relu {relu} dbeta[{c}] {} vs {db}", grads.beta[c]);
+                assert!(
+                    (grads.gamma[c] - dg).abs() < 2e-2 * (1.0 + dg.abs()),
+                    "relu {relu} dgamma[{c}] {} vs {dg}",
+                    grads.gamma[c]
+                );
+                assert!(
+                    (grads.beta[c] - db).abs() < 2e-2 * (1.0 + db.abs()),
+                    "relu {relu} dbeta[{c}] {} vs {db}",
+                    grads.beta[c]
+                );
             }
         }
     }
