@@ -334,6 +334,13 @@ impl<C: CheckpointStrategy> FastOps for Autodiff<Flex, C> {
     }
 }
 
+/// Whether the fast path can take `x`: the kernels exist for Flex (and autodiff over it) only, so
+/// on any other device burn's own ops run.
+fn fast_on(kernels: Kernels, x: &Tensor<4>) -> bool {
+    // Device equality ignores autodiff.
+    kernels == Kernels::Fast && x.device() == burn::tensor::Device::flex()
+}
+
 /// Whether `conv` has the form the fast kernel computes.
 fn is_same_conv(conv: &Conv2d) -> bool {
     let [kh, kw] = conv.kernel_size;
@@ -350,7 +357,7 @@ fn is_same_conv(conv: &Conv2d) -> bool {
 /// `conv.forward(x)` through the chosen kernels (burn's own when the layer is not a same
 /// convolution).
 pub fn conv2d(conv: &Conv2d, x: Tensor<4>, kernels: Kernels) -> Tensor<4> {
-    if kernels == Kernels::Burn || !is_same_conv(conv) {
+    if !fast_on(kernels, &x) || !is_same_conv(conv) {
         return conv.forward(x);
     }
     let bias = conv.bias.as_ref().expect("checked by is_same_conv").val();
@@ -366,7 +373,7 @@ pub fn conv2d(conv: &Conv2d, x: Tensor<4>, kernels: Kernels) -> Tensor<4> {
 /// burn's `BatchNorm` does; otherwise (inference) burn's own normalization runs.
 pub fn batch_norm(bn: &BatchNorm, x: Tensor<4>, relu: bool, kernels: Kernels) -> Tensor<4> {
     let training = x.device().is_autodiff() && bn.training.is_enabled();
-    if kernels == Kernels::Burn || !training {
+    if !fast_on(kernels, &x) || !training {
         let y = bn.forward(x);
         return if relu { burn_relu(y) } else { y };
     }
@@ -398,19 +405,19 @@ pub fn batch_norm(bn: &BatchNorm, x: Tensor<4>, relu: bool, kernels: Kernels) ->
 
 /// `pool.forward(x)` through the chosen kernels; `pool` must be the network's 2x2, stride-2 pool.
 pub fn max_pool2x2(pool: &MaxPool2d, x: Tensor<4>, kernels: Kernels) -> Tensor<4> {
-    match kernels {
-        Kernels::Burn => pool.forward(x),
-        Kernels::Fast => Tensor::from_dispatch(<Dispatch as FastOps>::max_pool2x2(x.into_dispatch())),
+    if !fast_on(kernels, &x) {
+        return pool.forward(x);
     }
+    Tensor::from_dispatch(<Dispatch as FastOps>::max_pool2x2(x.into_dispatch()))
 }
 
 /// `up.forward(x)` through the chosen kernels; `up` must be the network's x2 bilinear,
 /// aligned-corner upsampling.
 pub fn upsample2x(up: &Interpolate2d, x: Tensor<4>, kernels: Kernels) -> Tensor<4> {
-    match kernels {
-        Kernels::Burn => up.forward(x),
-        Kernels::Fast => Tensor::from_dispatch(<Dispatch as FastOps>::upsample2x(x.into_dispatch())),
+    if !fast_on(kernels, &x) {
+        return up.forward(x);
     }
+    Tensor::from_dispatch(<Dispatch as FastOps>::upsample2x(x.into_dispatch()))
 }
 
 #[cfg(test)]
@@ -526,6 +533,14 @@ mod tests {
                 assert!(max_difference(dx_fast, dx_burn) < 1e-4, "{name} {what}: input gradients differ");
             }
         }
+    }
+
+    #[test]
+    fn the_fast_path_is_taken_on_flex_with_and_without_autodiff() {
+        let x = Tensor::<4>::zeros([1, 1, 2, 2], &Device::flex());
+        assert!(fast_on(Kernels::Fast, &x));
+        assert!(fast_on(Kernels::Fast, &Tensor::<4>::zeros([1, 1, 2, 2], &Device::flex().autodiff())));
+        assert!(!fast_on(Kernels::Burn, &x));
     }
 
     #[test]
