@@ -472,16 +472,17 @@ mod tests {
         let device = Device::flex().autodiff();
         device.seed(11);
         for (batch, channels, size, relu) in [(2, 3, 8, false), (4, 16, 5, true), (1, 2, 33, true)] {
+            // Inputs are drawn once and shared: the device RNG is shared with tests running in
+            // parallel, so reseeding it between the two runs would not give them the same draws.
+            let gamma_init = Tensor::<1>::random([channels], Distribution::Default, &device);
+            let x = (Tensor::<4>::random([batch, channels, size, size], Distribution::Default, &device) * 3.0 - 1.0).require_grad();
+            let target = Tensor::<4>::random([batch, channels, size, size], Distribution::Default, &device);
             let run = |kernels: Kernels| {
                 // Two identical layers, each trained one step on the same input.
-                device.seed(5);
                 let bn = BatchNormConfig::new(channels).init(&device);
-                let gamma_init = Tensor::<1>::random([channels], Distribution::Default, &device);
-                let bn = BatchNorm { gamma: burn::module::Param::from_tensor(gamma_init), ..bn };
-                let x = (Tensor::<4>::random([batch, channels, size, size], Distribution::Default, &device) * 3.0 - 1.0).require_grad();
-                let target = Tensor::<4>::random([batch, channels, size, size], Distribution::Default, &device);
+                let bn = BatchNorm { gamma: burn::module::Param::from_tensor(gamma_init.clone()), ..bn };
                 let y = batch_norm(&bn, x.clone(), relu, kernels);
-                let grads = (y.clone() * target).sum().backward();
+                let grads = (y.clone() * target.clone()).sum().backward();
                 let dx = x.grad(&grads).expect("dx");
                 let dgamma = bn.gamma.val().grad(&grads).expect("dgamma");
                 let dbeta = bn.beta.val().grad(&grads).expect("dbeta");
@@ -517,16 +518,15 @@ mod tests {
             let x = Tensor::<4>::random([batch, channels, size, size], Distribution::Default, &device).require_grad();
             let what = format!("b{batch} c{channels} {size}px");
             for (name, op) in [("max pool", 0), ("upsample", 1)] {
+                let out_size = if op == 0 { size / 2 } else { size * 2 };
+                // Drawn once and shared by both runs (the device RNG is shared between tests).
+                let target = Tensor::<4>::random([batch, channels, out_size, out_size], Distribution::Default, &device);
                 let run = |kernels: Kernels| {
                     let y = if op == 0 { max_pool2x2(&pool, x.clone(), kernels) } else { upsample2x(&up, x.clone(), kernels) };
-                    let target = Tensor::<4>::random(y.dims(), Distribution::Default, &device);
-                    device.seed(1);
-                    let grads = (y.clone() * target).sum().backward();
+                    let grads = (y.clone() * target.clone()).sum().backward();
                     (y.inner(), x.grad(&grads).expect("dx"))
                 };
-                device.seed(1);
                 let (y_fast, dx_fast) = run(Kernels::Fast);
-                device.seed(1);
                 let (y_burn, dx_burn) = run(Kernels::Burn);
                 assert_eq!(y_fast.dims(), y_burn.dims(), "{name} {what}: shapes differ");
                 assert!(max_difference(y_fast, y_burn) < 1e-5, "{name} {what}: outputs differ");
