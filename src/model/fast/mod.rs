@@ -91,7 +91,7 @@ pub trait FastOps: Backend {
 fn contiguous_values(tensor: &FlexTensor) -> std::borrow::Cow<'_, [f32]> {
     match tensor.as_slice::<f32>() {
         Some(values) => std::borrow::Cow::Borrowed(values),
-        None => std::borrow::Cow::Owned(tensor.to_contiguous().as_slice::<f32>().expect("contiguous f32").to_vec()),
+        None => std::borrow::Cow::Owned(tensor.to_contiguous().as_slice::<f32>().expect("fast kernels run on f32 tensors only").to_vec()),
     }
 }
 
@@ -101,7 +101,7 @@ fn flex_tensor(values: Vec<f32>, shape: Vec<usize>) -> FlexTensor {
 
 fn dims4(tensor: &FlexTensor) -> [usize; 4] {
     let shape = tensor.layout().shape();
-    assert_eq!(shape.len(), 4, "same_conv2d: expected a rank-4 tensor, got shape {shape:?}");
+    assert_eq!(shape.len(), 4, "fast kernels: expected a rank-4 tensor, got shape {shape:?}");
     [shape[0], shape[1], shape[2], shape[3]]
 }
 
