@@ -160,6 +160,13 @@ pub struct TrainConfig {
     pub losses: Option<Vec<LossTerm>>,
     /// (w1, w2, w3) of Eq. 8 for L_Q, L_Qm, L_M.
     pub loss_weights: [f64; 3],
+    /// pushbox's addition (0 = the paper): each trained term also gets, with this weight, its
+    /// loss toward the exact label of every free-space push of the state (one whose stroke
+    /// provably touches no object: Q = Q_m = 0, M = 0; see `model::free_space`).
+    pub free_space_weight: f64,
+    /// pushbox's addition (false = the paper): each training sample is one of the tabletop's
+    /// eight exact symmetries of its experience, drawn from the seed (see `model::symmetry`).
+    pub symmetry_augmentation: bool,
     /// Discount factor; 0 is the paper's offline setting.
     pub gamma: f64,
     /// With gamma > 0: optimizer steps between copies of the online network into the target network.
@@ -201,6 +208,8 @@ impl Default for TrainConfig {
             kernel_terms: LossTerm::ALL.to_vec(),
             losses: None,
             loss_weights: [1.0, 1.0, 100.0],
+            free_space_weight: 0.0,
+            symmetry_augmentation: false,
             gamma: 0.0,
             target_update_steps: 500,
             epochs: 30,
@@ -252,6 +261,9 @@ impl TrainConfig {
             if !(sigma.is_finite() && sigma > 0.0) {
                 return field("kernel_sigma_px_224", format!("is {sigma}; expected a positive number or \"none\""));
             }
+        }
+        if !(self.free_space_weight.is_finite() && self.free_space_weight >= 0.0) {
+            return field("free_space_weight", format!("is {}; expected a number >= 0 (0 = the paper's loss)", self.free_space_weight));
         }
         if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
             return field("learning_rate", format!("is {}; expected a positive number", self.learning_rate));

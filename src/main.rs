@@ -131,6 +131,13 @@ struct TrainArgs {
     /// Loss terms, comma-separated from q, qm, m (default: the variant's own).
     #[arg(long, value_delimiter = ',')]
     losses: Option<Vec<String>>,
+    /// Weight of the free-space term, 0 for the paper's loss (default: train.free_space_weight).
+    #[arg(long)]
+    free_space_weight: Option<f64>,
+    /// Train on the tabletop's eight symmetries of each experience (default:
+    /// train.symmetry_augmentation).
+    #[arg(long, value_parser = clap::builder::BoolishValueParser::new())]
+    symmetry_augmentation: Option<bool>,
     /// Maximum epochs (default: train.epochs).
     #[arg(long)]
     epochs: Option<u32>,
@@ -347,6 +354,12 @@ fn train_config(args: &TrainArgs) -> Result<pushbox::config::LoadedConfig> {
         train.losses = Some(terms.with_context(|| {
             format!("--losses {}: expected a comma-separated list of q, qm, m", losses.join(","))
         })?);
+    }
+    if let Some(weight) = args.free_space_weight {
+        train.free_space_weight = weight;
+    }
+    if let Some(on) = args.symmetry_augmentation {
+        train.symmetry_augmentation = on;
     }
     if let Some(epochs) = args.epochs {
         train.epochs = epochs;

@@ -22,7 +22,9 @@ use serde::{Deserialize, Serialize};
 use crate::config::{LoadedConfig, LossTerm, TrainConfig};
 use crate::error::{Error, Result};
 use crate::model::data::{split_by_episode, ExperienceTable, Experiences};
-use crate::model::input::InputEncoder;
+use crate::model::free_space::FreeSpace;
+use crate::model::input::{BoxInfo, InputEncoder};
+use crate::model::symmetry::Symmetry;
 use crate::model::loss::{action_weights, weighted_bce_with_logits, weighted_mse};
 use crate::model::network::Outputs;
 use crate::model::saved::{
@@ -40,6 +42,8 @@ const MODEL_CHECKPOINT: &str = "model.bpk";
 const BEST_CHECKPOINT: &str = "best.bpk";
 const TARGET_CHECKPOINT: &str = "target.bpk";
 const OPTIMIZER_CHECKPOINT: &str = "optimizer.bpk";
+/// Mixed into the epoch seed for the augmentation stream.
+const AUGMENT_STREAM: u64 = 0x5379_6D6D_6574_7279;
 
 /// What `pushbox train` was asked to do.
 #[derive(Debug, Clone)]
@@ -149,32 +153,57 @@ struct Batch {
     reward_push: Vec<f32>,
     reward_change: Vec<f32>,
     bootstrap: Vec<f32>,
+    /// [batch, 16, res, res]: each experience's free-space pushes, weighted 1 / their count.
+    free_weights: Option<Vec<f32>>,
 }
 
 impl Batch {
-    fn new(rows: &Experiences, encoder: &InputEncoder, with_next: bool) -> Self {
+    /// `symmetries`: one per row, applied to everything the row contributes (training's
+    /// augmentation); None leaves the rows as recorded.
+    fn new(
+        rows: &Experiences,
+        encoder: &InputEncoder,
+        with_next: bool,
+        free_space: Option<&FreeSpace>,
+        symmetries: Option<&[Symmetry]>,
+    ) -> Self {
         let n = rows.len();
-        let plane = rows.resolution * rows.resolution;
+        let res = rows.resolution;
+        let plane = res * res;
+        let symmetry = |row: usize| symmetries.map_or(Symmetry::IDENTITY, |s| s[row]);
         let mut input = Vec::with_capacity(n * plane);
         let mut next_input = with_next.then(|| Vec::with_capacity(n * plane));
         let mut p_box = Vec::with_capacity(2 * n);
+        let mut scratch = vec![0.0f32; plane];
+        let transform_last = |data: &mut Vec<f32>, g: Symmetry, scratch: &mut Vec<f32>| {
+            if g != Symmetry::IDENTITY {
+                let start = data.len() - plane;
+                g.plane_into(&data[start..], res, scratch);
+                data[start..].copy_from_slice(scratch);
+            }
+        };
         for row in 0..n {
+            let g = symmetry(row);
             let info = rows.box_info(row);
             encoder.push_input(&mut input, rows.heightmap(row), &info);
+            transform_last(&mut input, g, &mut scratch);
             if let Some(next) = next_input.as_mut() {
                 encoder.push_input(next, rows.next_heightmap(row), &info);
+                transform_last(next, g, &mut scratch);
             }
-            p_box.extend(encoder.normalized_p_box(&info));
+            let (u, v) = g.uv(info.uv[0], info.uv[1], res);
+            p_box.extend(encoder.normalized_p_box(&BoxInfo { uv: [u, v], ..info }));
         }
         Self {
             size: n,
             input,
             next_input,
             p_box,
-            actions: rows.action.clone(),
+            actions: (0..n).map(|row| symmetry(row).action(rows.action[row], res)).collect(),
             reward_push: rows.reward_push.clone(),
             reward_change: rows.reward_change.clone(),
             bootstrap: rows.terminated.iter().map(|&t| if t { 0.0 } else { 1.0 }).collect(),
+            free_weights: free_space.map(|space| free_space_weights(space, rows, &symmetry)),
         }
     }
 
@@ -185,6 +214,28 @@ impl Batch {
     fn p_box(&self, device: &Device) -> Tensor<2> {
         Tensor::from_data(TensorData::new(self.p_box.clone(), [self.size, 2]), device)
     }
+}
+
+/// Each row's free-space map, normalized so that an experience's weights sum to one (all zero
+/// when no push of its state is free). Rows are independent, so the parallel fill is exact.
+fn free_space_weights(space: &FreeSpace, rows: &Experiences, symmetry: &(dyn Fn(usize) -> Symmetry + Sync)) -> Vec<f32> {
+    use rayon::prelude::*;
+    let per_row = crate::sim::ROTATIONS as usize * rows.resolution * rows.resolution;
+    let mut weights = vec![0.0f32; rows.len() * per_row];
+    weights.par_chunks_mut(per_row).enumerate().for_each(|(row, out)| {
+        let g = symmetry(row);
+        if g == Symmetry::IDENTITY {
+            space.map_into(rows.heightmap(row), out);
+        } else {
+            g.action_map_into(&space.map(rows.heightmap(row)), rows.resolution, out);
+        }
+        let free = out.iter().filter(|&&v| v > 0.0).count();
+        if free > 0 {
+            let w = 1.0 / free as f32;
+            out.iter_mut().for_each(|v| *v *= w);
+        }
+    });
+    weights
 }
 
 /// Where batches come from: the whole table in memory, or its row groups streamed through a
@@ -306,6 +357,8 @@ struct Trainer<'o> {
     encoder: InputEncoder,
     resolution: usize,
     sigma_px: Option<f64>,
+    /// Set when train.free_space_weight > 0.
+    free_space: Option<FreeSpace>,
     table: ExperienceTable,
     source: Source,
     train_rows: Vec<usize>,
@@ -464,6 +517,7 @@ impl<'o> Trainer<'o> {
             encoder: InputEncoder::new(&config.world, &train_config, train_config.encoding),
             resolution,
             sigma_px,
+            free_space: (train_config.free_space_weight > 0.0).then(|| FreeSpace::new(&config.world)),
             train_config,
             table,
             source,
@@ -622,18 +676,24 @@ impl<'o> Trainer<'o> {
         };
         let y = Tensor::<1>::from_data(TensorData::new(y, [batch.size]), device);
         let change = Tensor::<1>::from_data(TensorData::new(batch.reward_change.clone(), [batch.size]), device);
+        let term_loss = |term: LossTerm, target: Tensor<1>, label: Tensor<1>, weights: Tensor<4>| match term {
+            LossTerm::Q => weighted_mse(outputs.q.clone().expect("Q head"), target, weights),
+            LossTerm::Qm => weighted_mse(outputs.q_masked().expect("both heads"), target, weights),
+            LossTerm::M => weighted_bce_with_logits(outputs.mask_logits.clone().expect("mask head"), label, weights),
+        };
+        // Free-space pushes have the exact labels y = 0 and R^c = 0.
+        let free = batch.free_weights.as_ref().map(|w| {
+            let shape = [batch.size, crate::sim::ROTATIONS as usize, self.resolution, self.resolution];
+            (Tensor::<4>::from_data(TensorData::new(w.clone(), shape), device), Tensor::<1>::zeros([batch.size], device))
+        });
+        let free_weight = self.train_config.free_space_weight as f32;
         self.losses
             .iter()
             .map(|&term| {
-                let value = match term {
-                    LossTerm::Q => weighted_mse(outputs.q.clone().expect("Q head"), y.clone(), weights_for(term)),
-                    LossTerm::Qm => weighted_mse(outputs.q_masked().expect("both heads"), y.clone(), weights_for(term)),
-                    LossTerm::M => weighted_bce_with_logits(
-                        outputs.mask_logits.clone().expect("mask head"),
-                        change.clone(),
-                        weights_for(term),
-                    ),
-                };
+                let mut value = term_loss(term, y.clone(), change.clone(), weights_for(term));
+                if let Some((weights, zeros)) = &free {
+                    value = value + term_loss(term, zeros.clone(), zeros.clone(), weights.clone()).mul_scalar(free_weight);
+                }
                 (term, value)
             })
             .collect()
@@ -643,6 +703,8 @@ impl<'o> Trainer<'o> {
         let total_batches = self.batches_per_epoch();
         let bar = crate::progress::progress_bar("train", "batches", total_batches, self.options.progress);
         let rng = self.epoch_rng(epoch);
+        // Its own stream, so that turning augmentation on leaves the batch order as it was.
+        let mut augment_rng = ChaCha8Rng::seed_from_u64(splitmix64(self.epoch_rng(epoch).random::<u64>() ^ AUGMENT_STREAM));
         let with_next = self.target.is_some();
         let mut sums = TermLosses::default();
         let (mut batches_done, mut samples) = (0u64, 0u64);
@@ -660,7 +722,11 @@ impl<'o> Trainer<'o> {
             );
             while batches_done < total_batches {
                 let Some(rows) = batches.next_batch()? else { break };
-                let batch = Batch::new(&rows, &self.encoder, with_next);
+                let symmetries: Option<Vec<Symmetry>> = self
+                    .train_config
+                    .symmetry_augmentation
+                    .then(|| (0..rows.len()).map(|_| Symmetry::from_index(augment_rng.random_range(0..8))).collect());
+                let batch = Batch::new(&rows, &self.encoder, with_next, self.free_space.as_ref(), symmetries.as_deref());
                 let y = self.targets(&batch);
                 let device = self.device.clone();
                 let outputs = self.model.forward(
@@ -752,7 +818,7 @@ impl<'o> Trainer<'o> {
                 ChaCha8Rng::seed_from_u64(0),
             );
             while let Some(rows) = batches.next_batch()? {
-                let batch = Batch::new(&rows, &self.encoder, self.target.is_some());
+                let batch = Batch::new(&rows, &self.encoder, self.target.is_some(), None, None);
                 let y = self.targets(&batch);
                 let outputs = model.forward(batch.heightmaps(&batch.input, self.resolution, &device), batch.p_box(&device));
                 for (term, value) in self.loss_terms(&outputs, &batch, y, false, &device) {

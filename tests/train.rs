@@ -229,6 +229,27 @@ fn one_seed_gives_identical_weights_and_metrics_and_another_seed_does_not() {
     assert_ne!(weights(&a), weights(&c), "another seed gave the same weights");
 }
 
+/// pushbox's two additions to the paper's training, the free-space term and the symmetry
+/// augmentation: recorded in the card, bit for bit reproducible from the seed whatever the thread
+/// count, and they change what is learned.
+#[test]
+fn free_space_term_and_symmetry_augmentation_train_reproducibly() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b, plain) = (dir.path().join("a"), dir.path().join("b"), dir.path().join("plain"));
+    let additions = ["--epochs", "2", "--free-space-weight", "0.5", "--symmetry-augmentation", "true"];
+    train_ok(&a, &[&additions[..], &["--jobs", "1"]].concat());
+    train_ok(&b, &[&additions[..], &["--jobs", "2"]].concat());
+    train_ok(&plain, &["--epochs", "2"]);
+    let train_card = card(&a)["train"].clone();
+    assert_eq!(train_card["free_space_weight"], 0.5);
+    assert_eq!(train_card["symmetry_augmentation"], true);
+    assert_eq!(card(&plain)["train"]["free_space_weight"], 0.0);
+    let weights = |m: &Path| std::fs::read(m.join("weights.safetensors")).unwrap();
+    assert_eq!(weights(&a), weights(&b), "same seed and settings, different weights");
+    assert_eq!(losses(&python_view(&a)), losses(&python_view(&b)));
+    assert_ne!(weights(&a), weights(&plain), "the additions changed nothing");
+}
+
 /// The fast kernels and burn's own ops compute the same training losses, batch statistics and
 /// running statistics: with a learning rate too small to move the weights, every loss of every
 /// epoch agrees to float tolerance (not bit for bit: sums run in another order), and the card
@@ -389,6 +410,7 @@ fn bad_input_is_refused_with_a_clear_error_and_no_output() {
     assert_refused(&train(&out, &["--losses", "q,x"]), &["--losses", "q, qm, m"]);
     assert_refused(&train(&out, &["--kernel-sigma=-3"]), &["--kernel-sigma"]);
     assert_refused(&train(&out, &["--model", "dqn"]), &["dqn"]);
+    assert_refused(&train(&out, &["--free-space-weight=-1"]), &["train.free_space_weight", ">= 0"]);
     assert!(!out.exists());
 
     // A diverging run stops with a clear error and leaves no model.

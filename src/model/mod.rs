@@ -4,8 +4,10 @@
 
 pub mod data;
 pub mod fast;
+pub mod free_space;
 pub mod input;
 pub mod loss;
 pub mod network;
 pub mod policy;
 pub mod saved;
+pub mod symmetry;

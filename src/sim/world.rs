@@ -22,7 +22,7 @@ const LIFT_HEIGHT_M: f64 = 0.1;
 /// Seconds a block must stay still before rapier puts it to sleep.
 const SLEEP_AFTER_S: f32 = 0.25;
 /// Extra clearance in the untouched-push test, well above rapier's contact prediction distance.
-const CONTACT_MARGIN_M: f64 = 0.01;
+pub(crate) const CONTACT_MARGIN_M: f64 = 0.01;
 
 /// The table side a box touches: +x, +y, -x, -y.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -341,7 +341,7 @@ impl World {
     /// The scene has settled when every block in play sleeps or has dropped below the box rim:
     /// such a block is in the box or on the floor for good (the walls keep it from crossing), so
     /// its rolling on the floor need not be waited for.
-    fn all_blocks_asleep(&self) -> bool {
+    pub(crate) fn all_blocks_asleep(&self) -> bool {
         let rim = self.world.box_wall_height_m as f32;
         self.blocks.iter().filter_map(|b| b.handle).all(|h| {
             let body = &self.physics.bodies[h];
