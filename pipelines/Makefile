@@ -60,7 +60,9 @@ $(RUN)/episodes/simulate.json: $(STAMPS)/simulate.sha
 $(RUN)/experiences.parquet $(RUN)/episodes.parquet $(RUN)/dataset.json &: $(RUN)/episodes/simulate.json $(STAMPS)/extract.sha
 	$(BIN) extract --episodes $(RUN)/episodes --out $(RUN) --config $(CONFIG) --force $(JOBS)
 
-# Model names and their flags: Table II (variant x encoding) and Table III (kernel, losses).
+# Model names and their flags: Table II (variant x encoding) and Table III (kernel, losses). The
+# Table II models use the profile's own kernel sigma (quick: 10, tiny and paper: 5), so the grid
+# lists the other sigmas of Table III.
 FLAGS_shead-botenc      := --model shead --encoding botenc
 FLAGS_shead-visenc      := --model shead --encoding visenc
 FLAGS_tnets-botenc      := --model tnets --encoding botenc
@@ -70,8 +72,8 @@ FLAGS_mhead-visenc      := --model mhead --encoding visenc
 FLAGS_mhead-combined    := --model mhead --encoding combined
 FLAGS_mhead-botenc-sigma-none := --model mhead --encoding botenc --kernel-sigma none
 FLAGS_mhead-visenc-sigma-none := --model mhead --encoding visenc --kernel-sigma none
-FLAGS_mhead-botenc-sigma-10   := --model mhead --encoding botenc --kernel-sigma 10
-FLAGS_mhead-visenc-sigma-10   := --model mhead --encoding visenc --kernel-sigma 10
+FLAGS_mhead-botenc-sigma-5    := --model mhead --encoding botenc --kernel-sigma 5
+FLAGS_mhead-visenc-sigma-5    := --model mhead --encoding visenc --kernel-sigma 5
 FLAGS_mhead-botenc-sigma-20   := --model mhead --encoding botenc --kernel-sigma 20
 FLAGS_mhead-visenc-sigma-20   := --model mhead --encoding visenc --kernel-sigma 20
 FLAGS_mhead-botenc-losses-qm  := --model mhead --encoding botenc --losses qm
@@ -79,7 +81,7 @@ FLAGS_mhead-visenc-losses-qm  := --model mhead --encoding visenc --losses qm
 FLAGS_mhead-botenc-losses-q-m := --model mhead --encoding botenc --losses q,m
 FLAGS_mhead-visenc-losses-q-m := --model mhead --encoding visenc --losses q,m
 ABLATION := shead-botenc shead-visenc tnets-botenc tnets-visenc mhead-botenc mhead-visenc mhead-combined \
-            mhead-botenc-sigma-none mhead-visenc-sigma-none mhead-botenc-sigma-10 mhead-visenc-sigma-10 \
+            mhead-botenc-sigma-none mhead-visenc-sigma-none mhead-botenc-sigma-5 mhead-visenc-sigma-5 \
             mhead-botenc-sigma-20 mhead-visenc-sigma-20 mhead-botenc-losses-qm mhead-visenc-losses-qm \
             mhead-botenc-losses-q-m mhead-visenc-losses-q-m
 

@@ -180,6 +180,9 @@ pub struct TrainConfig {
     pub validation_fraction: f64,
     /// Cap on optimizer steps per epoch (unset: the whole training split).
     pub max_batches_per_epoch: Option<u64>,
+    /// Validate on the first this many batches of the validation split, in table order (unset:
+    /// the whole split). The same rows every epoch, so epochs stay comparable.
+    pub max_validation_batches: Option<u64>,
     /// Seed of the weight initialization, the split and the batch order.
     pub seed: u64,
     /// Heightmap normalization: input = (h - offset) / scale (table top 0, floor -2 with the
@@ -218,6 +221,7 @@ impl Default for TrainConfig {
             learning_rate: 1e-4,
             validation_fraction: 0.15,
             max_batches_per_epoch: None,
+            max_validation_batches: None,
             seed: 1,
             heightmap_offset_m: 0.2,
             heightmap_scale_m: 0.1,
@@ -279,6 +283,9 @@ impl TrainConfig {
         }
         if self.max_batches_per_epoch == Some(0) {
             return field("max_batches_per_epoch", "is 0; expected a positive count or no value".into());
+        }
+        if self.max_validation_batches == Some(0) {
+            return field("max_validation_batches", "is 0; expected a positive count or no value".into());
         }
         if !(self.heightmap_scale_m.is_finite() && self.heightmap_scale_m > 0.0) {
             return field("heightmap_scale_m", format!("is {}; expected a positive number", self.heightmap_scale_m));

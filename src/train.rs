@@ -817,7 +817,11 @@ impl<'o> Trainer<'o> {
                 false,
                 ChaCha8Rng::seed_from_u64(0),
             );
-            while let Some(rows) = batches.next_batch()? {
+            let limit = self.train_config.max_validation_batches.unwrap_or(u64::MAX);
+            let mut done = 0u64;
+            while done < limit {
+                let Some(rows) = batches.next_batch()? else { break };
+                done += 1;
                 let batch = Batch::new(&rows, &self.encoder, self.target.is_some(), None, None);
                 let y = self.targets(&batch);
                 let outputs = model.forward(batch.heightmaps(&batch.input, self.resolution, &device), batch.p_box(&device));

@@ -23,10 +23,11 @@ fn tiny_run(dir: &Path) -> Vec<PathBuf> {
             .arg(dir.join("experiences.parquet"))
             .arg("--out")
             .arg(&model)
-            .args(["--epochs", "2"]),
+            .args(["--epochs", "2", "--free-space-weight", "1"]),
     );
     let mut evals = Vec::new();
-    for (name, who) in [("mhead-visenc", vec!["--model", model.to_str().unwrap()]), ("random", vec!["--policy", "random"]), ("toward-box", vec!["--policy", "toward-box"])] {
+    let with_model = vec!["--model", model.to_str().unwrap(), "--avoid-failed-repeats"];
+    for (name, who) in [("mhead-visenc", with_model), ("random", vec!["--policy", "random"]), ("toward-box", vec!["--policy", "toward-box"])] {
         let out = dir.join("eval").join(name);
         run_ok(pushbox().args(["evaluate", "--config"]).arg(tiny_config()).arg("--out").arg(&out).args(&who));
         evals.push(out);
@@ -57,6 +58,11 @@ fn a_tiny_run_gives_a_complete_self_contained_report_that_a_browser_renders() {
     for text in ["Total number of pushes", "82458", "N_ObjB", "4.50 / 0.47 / 0.03 / 16.8", "toward-box", "mhead-visenc - random"] {
         assert!(html.contains(text), "the page lacks {text:?}");
     }
+    // The model's departures from the paper's method are stated, and only for the model.
+    for text in ["differ from the paper", "free-space term, weight 1", "is not repeated until the scene changes"] {
+        assert!(html.contains(text), "the page lacks {text:?}");
+    }
+    assert!(!html.contains("random: a push that changed nothing"), "random ran with the paper's rules");
 
     // It parses, and everything it shows is inside it.
     let dom = tl::parse(&html, tl::ParserOptions::default()).expect("index.html parses");

@@ -511,6 +511,28 @@ pub fn run(options: &ReportOptions) -> Result<ReportSummary> {
             .collect(),
         rows,
     });
+    let mut deviations = Vec::new();
+    for e in &evaluations {
+        let mut what = Vec::new();
+        if e.summary["rules"]["avoid_failed_repeats"].as_bool() == Some(true) {
+            what.push("a push that changed nothing is not repeated until the scene changes (evaluate.avoid_failed_repeats)".to_string());
+        }
+        if let Some(m) = &e.model {
+            let t = &m.loaded.card.train;
+            if t.free_space_weight > 0.0 {
+                what.push(format!("trained with the free-space term, weight {} (train.free_space_weight)", t.free_space_weight));
+            }
+            if t.symmetry_augmentation {
+                what.push("trained on the table's eight symmetries (train.symmetry_augmentation)".to_string());
+            }
+        }
+        if !what.is_empty() {
+            deviations.push(format!("{}: {}", e.name, what.join("; ")));
+        }
+    }
+    if !deviations.is_empty() {
+        page.paragraph(&format!("Settings that differ from the paper's method: {}.", deviations.join(". ")));
+    }
     let mut rng = ChaCha8Rng::seed_from_u64(0x5EED);
     let mut pairs = Vec::new();
     for (i, a) in evaluations.iter().enumerate() {
