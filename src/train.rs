@@ -192,7 +192,8 @@ impl Batch {
                 transform_last(next, g, &mut scratch);
             }
             let (u, v) = g.uv(info.uv[0], info.uv[1], res);
-            p_box.extend(encoder.normalized_p_box(&BoxInfo { uv: [u, v], ..info }));
+            let moved = BoxInfo { uv: [u, v], side: g.side(info.side), ..info };
+            p_box.extend(encoder.normalized_p_box(&moved));
         }
         Self {
             size: n,
