@@ -13,6 +13,8 @@
 //! number of threads and any scheduling.
 
 use gemm::{gemm, Parallelism};
+
+use super::direct;
 use rayon::prelude::*;
 
 /// Most f32 values in one tile's patch matrix (4 MiB): bounds memory and keeps a tile in cache.
@@ -58,7 +60,7 @@ thread_local! {
 
 /// A raw pointer that rayon tasks may share because each writes a disjoint region.
 #[derive(Clone, Copy)]
-struct SharedOut(*mut f32);
+pub(crate) struct SharedOut(pub(crate) *mut f32);
 unsafe impl Send for SharedOut {}
 unsafe impl Sync for SharedOut {}
 
@@ -196,6 +198,14 @@ impl SameConv {
         if let Some(bias) = bias {
             assert_eq!(bias.len(), self.c_out, "bias length for {self:?}");
         }
+        if direct::handles_forward(self) {
+            return direct::forward(self, x, weight, bias);
+        }
+        self.forward_gemm(x, weight, bias)
+    }
+
+    /// `forward` through im2col + GEMM, for every shape.
+    pub(crate) fn forward_gemm(&self, x: &[f32], weight: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
         let (plane, patch) = (self.plane(), self.patch());
         // SAFETY: the items tile every (image, row) once, and each item's GEMM writes all c_out
         // rows of its columns (read_dst = false) before the bias is added to them.
@@ -302,8 +312,15 @@ impl SameConv {
         transposed.forward(grad_y, &flipped, None)
     }
 
-    /// dW = sum over items of dy[:, tile] * patches(tile)^T.
     fn weight_gradient(&self, x: &[f32], grad_y: &[f32]) -> Vec<f32> {
+        if direct::handles_weight_gradient(self) {
+            return direct::weight_gradient(self, x, grad_y);
+        }
+        self.weight_gradient_gemm(x, grad_y)
+    }
+
+    /// dW = sum over items of dy[:, tile] * patches(tile)^T, for every shape.
+    pub(crate) fn weight_gradient_gemm(&self, x: &[f32], grad_y: &[f32]) -> Vec<f32> {
         let items = self.items();
         let (plane, patch) = (self.plane(), self.patch());
         let group_len = items.len().div_ceil(GRADIENT_GROUPS).max(1);
@@ -530,16 +547,101 @@ mod tests {
         }
     }
 
+    /// Shapes the direct kernels take on an AVX-512 machine (c_out a multiple of 8, k > 1):
+    /// partial 16-pixel vectors, a kernel wider than the image, several row tiles and channel
+    /// blocks, and (c_in a multiple of 8) the input gradient through the direct path too.
+    const DIRECT_SHAPES: [SameConv; 6] = [
+        SameConv { batch: 2, c_in: 3, c_out: 8, height: 6, width: 7, kernel: 3 },
+        SameConv { batch: 1, c_in: 5, c_out: 16, height: 9, width: 21, kernel: 5 },
+        SameConv { batch: 3, c_in: 2, c_out: 8, height: 5, width: 5, kernel: 7 },
+        SameConv { batch: 1, c_in: 4, c_out: 16, height: 3, width: 33, kernel: 7 },
+        SameConv { batch: 2, c_in: 2, c_out: 24, height: 18, width: 16, kernel: 3 },
+        SameConv { batch: 1, c_in: 8, c_out: 8, height: 5, width: 17, kernel: 3 },
+    ];
+
+    #[test]
+    fn direct_shapes_match_the_definition_and_finite_differences() {
+        for (i, shape) in DIRECT_SHAPES.iter().enumerate() {
+            let x = values(shape.input_len(), 20 + i as u32);
+            let weight = values(shape.weight_len(), 120 + i as u32);
+            let bias = values(shape.c_out, 220 + i as u32);
+            let g = values(shape.output_len(), 320 + i as u32);
+            assert_close(
+                &shape.forward(&x, &weight, Some(&bias)),
+                &naive_forward(shape, &x, &weight, &bias),
+                &format!("y {shape:?}"),
+            );
+            let grads = shape.backward(&x, &weight, &g, [true, true, false]);
+            let objective = |x: &[f32], weight: &[f32]| -> f64 {
+                naive_forward(shape, x, weight, &bias)
+                    .iter()
+                    .zip(&g)
+                    .map(|(y, g)| *y as f64 * *g as f64)
+                    .sum()
+            };
+            let base = objective(&x, &weight);
+            let numeric_x: Vec<f32> = (0..x.len())
+                .map(|j| {
+                    let mut x2 = x.clone();
+                    x2[j] += 1.0;
+                    (objective(&x2, &weight) - base) as f32
+                })
+                .collect();
+            let numeric_w: Vec<f32> = (0..weight.len())
+                .map(|j| {
+                    let mut w2 = weight.clone();
+                    w2[j] += 1.0;
+                    (objective(&x, &w2) - base) as f32
+                })
+                .collect();
+            assert_close(grads.x.as_ref().unwrap(), &numeric_x, &format!("dx {shape:?}"));
+            assert_close(grads.weight.as_ref().unwrap(), &numeric_w, &format!("dW {shape:?}"));
+        }
+    }
+
+    /// The push network's head shape (C 64 -> 16, 7x7) at a small size: the direct kernels
+    /// agree with im2col + GEMM.
+    #[test]
+    fn direct_and_gemm_paths_agree_on_a_head_shape() {
+        let shape = SameConv { batch: 2, c_in: 64, c_out: 16, height: 20, width: 20, kernel: 7 };
+        let x = values(shape.input_len(), 7);
+        let weight = values(shape.weight_len(), 8);
+        let bias = values(shape.c_out, 9);
+        let g = values(shape.output_len(), 10);
+        let scale = |v: &[f32]| v.iter().fold(0.0f32, |m, a| m.max(a.abs()));
+        let close = |got: &[f32], want: &[f32], what: &str| {
+            let tolerance = 1e-5 * scale(want);
+            for (i, (a, b)) in got.iter().zip(want).enumerate() {
+                assert!((a - b).abs() <= tolerance, "{what}[{i}]: {a} vs {b}");
+            }
+        };
+        close(
+            &shape.forward(&x, &weight, Some(&bias)),
+            &shape.forward_gemm(&x, &weight, Some(&bias)),
+            "y",
+        );
+        close(
+            &shape.backward(&x, &weight, &g, [false, true, false]).weight.unwrap(),
+            &shape.weight_gradient_gemm(&x, &g),
+            "dW",
+        );
+        let transposed = SameConv { c_in: 16, c_out: 64, ..shape };
+        let w2 = values(transposed.weight_len(), 11);
+        let x2 = values(transposed.input_len(), 12);
+        close(&transposed.forward(&x2, &w2, None), &transposed.forward_gemm(&x2, &w2, None), "dx path");
+    }
+
     #[test]
     fn results_do_not_depend_on_the_thread_count() {
-        let shape = SameConv {
-            batch: 3,
-            c_in: 6,
-            c_out: 4,
-            height: 11,
-            width: 9,
-            kernel: 3,
-        };
+        for shape in [
+            SameConv { batch: 3, c_in: 6, c_out: 4, height: 11, width: 9, kernel: 3 },
+            SameConv { batch: 3, c_in: 8, c_out: 16, height: 37, width: 19, kernel: 7 },
+        ] {
+            same_results_for_any_thread_count(shape);
+        }
+    }
+
+    fn same_results_for_any_thread_count(shape: SameConv) {
         let x = values(shape.input_len(), 1);
         let weight = values(shape.weight_len(), 2);
         let g = values(shape.output_len(), 3);

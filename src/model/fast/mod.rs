@@ -8,6 +8,7 @@
 //! compute the same function; tests check values and gradients agree within float tolerance.
 
 pub mod conv;
+pub mod direct;
 pub mod norm;
 pub mod resample;
 
@@ -440,7 +441,7 @@ mod tests {
     fn fast_convolution_matches_burn_in_values_and_gradients() {
         let device = Device::flex().autodiff();
         device.seed(7);
-        for (batch, c_in, c_out, size, kernel) in [(2, 3, 5, 8, 3), (1, 8, 4, 16, 1), (3, 2, 16, 12, 7), (2, 16, 16, 4, 3)] {
+        for (batch, c_in, c_out, size, kernel) in [(2, 3, 5, 8, 3), (1, 8, 4, 16, 1), (3, 2, 16, 12, 7), (2, 16, 16, 4, 3), (2, 8, 16, 21, 7)] {
             let conv = layer(c_in, c_out, kernel, &device);
             assert!(is_same_conv(&conv), "the test layer must take the fast path");
             let x = Tensor::<4>::random([batch, c_in, size, size], Distribution::Default, &device).require_grad();
