@@ -167,6 +167,10 @@ pub struct TrainConfig {
     /// pushbox's addition (false = the paper): each training sample is one of the tabletop's
     /// eight exact symmetries of its experience, drawn from the seed (see `model::symmetry`).
     pub symmetry_augmentation: bool,
+    /// pushbox's addition (0 = off, the paper): validate, keep and save an exponential moving
+    /// average of the weights, updated after every optimizer step with this decay (see
+    /// `model::averaging`).
+    pub ema_decay: f64,
     /// Discount factor; 0 is the paper's offline setting.
     pub gamma: f64,
     /// With gamma > 0: optimizer steps between copies of the online network into the target network.
@@ -212,6 +216,7 @@ impl Default for TrainConfig {
             losses: None,
             loss_weights: [1.0, 1.0, 100.0],
             free_space_weight: 0.0,
+            ema_decay: 0.0,
             symmetry_augmentation: false,
             gamma: 0.0,
             target_update_steps: 500,
@@ -268,6 +273,9 @@ impl TrainConfig {
         }
         if !(self.free_space_weight.is_finite() && self.free_space_weight >= 0.0) {
             return field("free_space_weight", format!("is {}; expected a number >= 0 (0 = the paper's loss)", self.free_space_weight));
+        }
+        if !(self.ema_decay >= 0.0 && self.ema_decay < 1.0) {
+            return field("ema_decay", format!("is {}; expected a decay in [0, 1) (0 = no averaging)", self.ema_decay));
         }
         if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
             return field("learning_rate", format!("is {}; expected a positive number", self.learning_rate));

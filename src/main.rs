@@ -138,6 +138,10 @@ struct TrainArgs {
     /// train.symmetry_augmentation).
     #[arg(long, value_parser = clap::builder::BoolishValueParser::new())]
     symmetry_augmentation: Option<bool>,
+    /// Keep an exponential moving average of the weights with this decay, 0 for none (default:
+    /// train.ema_decay).
+    #[arg(long)]
+    ema_decay: Option<f64>,
     /// Maximum epochs (default: train.epochs).
     #[arg(long)]
     epochs: Option<u32>,
@@ -360,6 +364,9 @@ fn train_config(args: &TrainArgs) -> Result<pushbox::config::LoadedConfig> {
     }
     if let Some(on) = args.symmetry_augmentation {
         train.symmetry_augmentation = on;
+    }
+    if let Some(decay) = args.ema_decay {
+        train.ema_decay = decay;
     }
     if let Some(epochs) = args.epochs {
         train.epochs = epochs;

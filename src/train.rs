@@ -40,6 +40,7 @@ const CHECKPOINT_DIR: &str = "checkpoint";
 const STATE_FILE: &str = "state.json";
 const MODEL_CHECKPOINT: &str = "model.bpk";
 const BEST_CHECKPOINT: &str = "best.bpk";
+const AVERAGE_CHECKPOINT: &str = "average.bpk";
 const TARGET_CHECKPOINT: &str = "target.bpk";
 const OPTIMIZER_CHECKPOINT: &str = "optimizer.bpk";
 /// Mixed into the epoch seed for the augmentation stream.
@@ -372,6 +373,8 @@ struct Trainer<'o> {
     inference_device: Device,
     model: PushModel,
     best: PushModel,
+    /// With train.ema_decay > 0: the moving average of the weights, which is validated and kept.
+    average: Option<PushModel>,
     target: Option<PushModel>,
     optimizer: ModuleOptimizer,
     state: CheckpointState,
@@ -483,6 +486,7 @@ impl<'o> Trainer<'o> {
         let mut model = PushModel::new(&net_config, mask_config.as_ref(), &device).with_kernels(train_config.kernels);
         let mut best = model.valid();
         let mut target = (train_config.gamma > 0.0).then(|| model.valid());
+        let mut average = (train_config.ema_decay > 0.0).then(|| model.valid());
         let mut optimizer = AdamConfig::new().init();
         let state = match resume_from {
             Some((dir, state)) => {
@@ -490,6 +494,9 @@ impl<'o> Trainer<'o> {
                 load_burnpack(&mut best, &dir.join(BEST_CHECKPOINT))?;
                 if let Some(target) = target.as_mut() {
                     load_burnpack(target, &dir.join(TARGET_CHECKPOINT))?;
+                }
+                if let Some(average) = average.as_mut() {
+                    load_burnpack(average, &dir.join(AVERAGE_CHECKPOINT))?;
                 }
                 let path = dir.join(OPTIMIZER_CHECKPOINT);
                 optimizer = optimizer.load(&path).map_err(|e| Error::Input {
@@ -532,6 +539,7 @@ impl<'o> Trainer<'o> {
             inference_device: Device::flex(),
             model,
             best,
+            average,
             target,
             optimizer,
             state,
@@ -581,7 +589,7 @@ impl<'o> Trainer<'o> {
             let seconds = started.elapsed().as_secs_f64();
             let improved = validation.total < self.state.best_validation_loss;
             if improved {
-                self.best = self.model.valid();
+                self.best = self.validated_model();
                 self.state.best_epoch = epoch;
                 self.state.best_validation_loss = validation.total;
                 self.state.epochs_without_improvement = 0;
@@ -764,6 +772,9 @@ impl<'o> Trainer<'o> {
                 let grads = GradientsParams::from_grads(loss.backward(), &self.model);
                 let model = std::mem::replace(&mut self.model, self.best.clone());
                 self.model = self.optimizer.step(self.train_config.learning_rate, model, grads);
+                if let Some(average) = self.average.take() {
+                    self.average = Some(crate::model::averaging::blend(average, &self.model.valid(), self.train_config.ema_decay));
+                }
                 self.state.optimizer_steps += 1;
                 if self.target.is_some() && self.state.optimizer_steps % self.train_config.target_update_steps == 0 {
                     self.target = Some(self.model.valid());
@@ -801,8 +812,18 @@ impl<'o> Trainer<'o> {
     }
 
     /// Validation loss at the performed action only (paper footnote 1), inference mode.
+    /// The weights that are validated and kept: the moving average when there is one. A copy
+    /// that shares nothing: `clone` would share the batch-norm running statistics, which
+    /// `averaging::blend` updates in place.
+    fn validated_model(&self) -> PushModel {
+        match &self.average {
+            Some(average) => average.valid(),
+            None => self.model.valid(),
+        }
+    }
+
     fn validate(&mut self) -> Result<TermLosses> {
-        let model = self.model.valid();
+        let model = self.validated_model();
         let device = self.inference_device.clone();
         let source = std::mem::replace(&mut self.source, Source::Memory(Experiences::default()));
         let validation_episodes = self.validation_episodes.clone();
@@ -875,6 +896,9 @@ impl<'o> Trainer<'o> {
         write(BEST_CHECKPOINT, &burnpack_bytes(&self.best)?)?;
         if let Some(target) = &self.target {
             write(TARGET_CHECKPOINT, &burnpack_bytes(target)?)?;
+        }
+        if let Some(average) = &self.average {
+            write(AVERAGE_CHECKPOINT, &burnpack_bytes(average)?)?;
         }
         let optimizer = self
             .optimizer

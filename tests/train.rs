@@ -229,21 +229,25 @@ fn one_seed_gives_identical_weights_and_metrics_and_another_seed_does_not() {
     assert_ne!(weights(&a), weights(&c), "another seed gave the same weights");
 }
 
-/// pushbox's two additions to the paper's training, the free-space term and the symmetry
-/// augmentation: recorded in the card, bit for bit reproducible from the seed whatever the thread
-/// count, and they change what is learned.
+/// pushbox's three additions to the paper's training, the free-space term, the symmetry
+/// augmentation and the weight average: recorded in the card, bit for bit reproducible from the
+/// seed whatever the thread count, and they change what is learned.
 #[test]
-fn free_space_term_and_symmetry_augmentation_train_reproducibly() {
+fn free_space_term_symmetry_augmentation_and_weight_average_train_reproducibly() {
     let dir = tempfile::tempdir().unwrap();
     let (a, b, plain) = (dir.path().join("a"), dir.path().join("b"), dir.path().join("plain"));
-    let additions = ["--epochs", "2", "--free-space-weight", "0.5", "--symmetry-augmentation", "true"];
+    let additions = [
+        "--epochs", "2", "--free-space-weight", "0.5", "--symmetry-augmentation", "true", "--ema-decay", "0.9",
+    ];
     train_ok(&a, &[&additions[..], &["--jobs", "1"]].concat());
     train_ok(&b, &[&additions[..], &["--jobs", "2"]].concat());
     train_ok(&plain, &["--epochs", "2"]);
     let train_card = card(&a)["train"].clone();
     assert_eq!(train_card["free_space_weight"], 0.5);
     assert_eq!(train_card["symmetry_augmentation"], true);
+    assert_eq!(train_card["ema_decay"], 0.9);
     assert_eq!(card(&plain)["train"]["free_space_weight"], 0.0);
+    assert_eq!(card(&plain)["train"]["ema_decay"], 0.0);
     let weights = |m: &Path| std::fs::read(m.join("weights.safetensors")).unwrap();
     assert_eq!(weights(&a), weights(&b), "same seed and settings, different weights");
     assert_eq!(losses(&python_view(&a)), losses(&python_view(&b)));
@@ -277,8 +281,14 @@ fn fast_kernels_and_burn_ops_train_to_the_same_losses() {
     assert!(compared >= 8, "only {compared} numbers compared");
 }
 
+/// With and without the weight average, whose state is part of the checkpoint.
 #[test]
 fn resume_after_an_interruption_reaches_the_same_result() {
+    resume_reaches_the_same_result(&[]);
+    resume_reaches_the_same_result(&["--ema-decay", "0.8"]);
+}
+
+fn resume_reaches_the_same_result(settings: &[&str]) {
     let dir = tempfile::tempdir().unwrap();
     let (whole, paused) = (dir.path().join("whole"), dir.path().join("paused"));
     // Patience above the epoch count, so every epoch runs and later ones depend on the restored
@@ -296,6 +306,7 @@ fn resume_after_an_interruption_reaches_the_same_result() {
                 .arg("--out")
                 .arg(out)
                 .args(["--epochs", "3"])
+                .args(settings)
                 .args(extra),
         )
     };
@@ -305,9 +316,9 @@ fn resume_after_an_interruption_reaches_the_same_result() {
     assert!(paused.join("checkpoint/state.json").is_file());
     assert!(!paused.join("config.json").exists(), "a paused run is not a finished model");
     // A paused run is not overwritten by accident, and not resumed with other settings.
-    let again = train(&paused, &["--epochs", "3"]);
+    let again = train(&paused, &[&["--epochs", "3"], settings].concat());
     assert_refused(&again, &["is not empty", "--force"]);
-    let other = train(&paused, &["--epochs", "3", "--seed", "4", "--resume"]);
+    let other = train(&paused, &[&["--epochs", "3", "--seed", "4", "--resume"], settings].concat());
     assert_refused(&other, &["other data or [train]/[world] settings"]);
     run(&paused, &["--resume"]);
     assert_eq!(
@@ -411,6 +422,7 @@ fn bad_input_is_refused_with_a_clear_error_and_no_output() {
     assert_refused(&train(&out, &["--kernel-sigma=-3"]), &["--kernel-sigma"]);
     assert_refused(&train(&out, &["--model", "dqn"]), &["dqn"]);
     assert_refused(&train(&out, &["--free-space-weight=-1"]), &["train.free_space_weight", ">= 0"]);
+    assert_refused(&train(&out, &["--ema-decay", "1"]), &["train.ema_decay", "[0, 1)"]);
     assert!(!out.exists());
 
     // A diverging run stops with a clear error and leaves no model.

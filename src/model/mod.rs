@@ -2,6 +2,7 @@
 //! target encodings, the network inputs, the paper's losses including the Gaussian kernel loss,
 //! the training data, and a trained model as saved on disk.
 
+pub mod averaging;
 pub mod data;
 pub mod fast;
 pub mod free_space;

@@ -522,6 +522,9 @@ pub fn run(options: &ReportOptions) -> Result<ReportSummary> {
             if t.free_space_weight > 0.0 {
                 what.push(format!("trained with the free-space term, weight {} (train.free_space_weight)", t.free_space_weight));
             }
+            if t.ema_decay > 0.0 {
+                what.push(format!("validated and kept an exponential moving average of the weights, decay {} (train.ema_decay)", t.ema_decay));
+            }
             if t.symmetry_augmentation {
                 what.push("trained on the table's eight symmetries (train.symmetry_augmentation)".to_string());
             }

@@ -2,7 +2,8 @@
 //! own backward pass (burn's `extension` feature), beside burn's plain ops as the reference.
 //!
 //! [`Kernels::Fast`] (the default) routes every convolution of the network through
-//! [`conv::SameConv`] and every training-mode batch norm (with the ReLU after it) through
+//! [`conv::SameConv`] (direct AVX-512 kernels from [`direct`] for k x k layers, im2col + GEMM
+//! otherwise) and every training-mode batch norm (with the ReLU after it) through
 //! [`norm::ChannelLayout`], and the pooling and upsampling through [`resample::Planes`];
 //! [`Kernels::Burn`] keeps burn's own `Conv2d`, `BatchNorm`, `MaxPool2d`, `Interpolate2d`. Both
 //! compute the same function; tests check values and gradients agree within float tolerance.
