@@ -77,6 +77,31 @@ pub(crate) unsafe fn written_by(len: usize, write: impl FnOnce(*mut f32)) -> Vec
     values
 }
 
+/// The sum of `len`-value partial results over `items`, split into [`GRADIENT_GROUPS`] groups of
+/// consecutive items that rayon runs in parallel: `add` accumulates one group into its zeroed
+/// partial, and the partials are summed in group order, so the result never depends on the
+/// thread count or on scheduling.
+pub(crate) fn sum_in_fixed_groups<T: Sync>(
+    items: &[T],
+    len: usize,
+    add: impl Fn(&[T], &mut [f32]) + Sync,
+) -> Vec<f32> {
+    let group_len = items.len().div_ceil(GRADIENT_GROUPS).max(1);
+    let partials: Vec<Vec<f32>> = items
+        .par_chunks(group_len)
+        .map(|group| {
+            let mut partial = vec![0.0f32; len];
+            add(group, &mut partial);
+            partial
+        })
+        .collect();
+    let mut total = vec![0.0f32; len];
+    for partial in &partials {
+        total.iter_mut().zip(partial).for_each(|(t, p)| *t += p);
+    }
+    total
+}
+
 impl SameConv {
     fn plane(&self) -> usize {
         self.height * self.width
@@ -323,52 +348,41 @@ impl SameConv {
     pub(crate) fn weight_gradient_gemm(&self, x: &[f32], grad_y: &[f32]) -> Vec<f32> {
         let items = self.items();
         let (plane, patch) = (self.plane(), self.patch());
-        let group_len = items.len().div_ceil(GRADIENT_GROUPS).max(1);
-        let partials: Vec<Vec<f32>> = items
-            .par_chunks(group_len)
-            .map(|group| {
-                let mut partial = vec![0.0f32; self.weight_len()];
-                PATCHES.with_borrow_mut(|buffer| {
-                    for &item in group {
-                        let n = item.rows * self.width;
-                        let (patches, patches_rs) = self.patch_matrix(x, item, buffer);
-                        let dy =
-                            &grad_y[item.image * self.c_out * plane + item.row0 * self.width..];
-                        // SAFETY: dy covers c_out rows of stride `plane` from this offset, the patch
-                        // matrix covers `patch` rows of stride `patches_rs`, partial is c_out x patch.
-                        unsafe {
-                            gemm(
-                                self.c_out,
-                                patch,
-                                n,
-                                partial.as_mut_ptr(),
-                                1,
-                                patch as isize,
-                                true,
-                                dy.as_ptr(),
-                                1,
-                                plane as isize,
-                                patches,
-                                patches_rs as isize,
-                                1,
-                                1.0,
-                                1.0,
-                                false,
-                                false,
-                                false,
-                                Parallelism::None,
-                            );
-                        }
+        sum_in_fixed_groups(&items, self.weight_len(), |group, partial| {
+            PATCHES.with_borrow_mut(|buffer| {
+                for &item in group {
+                    let n = item.rows * self.width;
+                    let (patches, patches_rs) = self.patch_matrix(x, item, buffer);
+                    let dy =
+                        &grad_y[item.image * self.c_out * plane + item.row0 * self.width..];
+                    // SAFETY: dy covers c_out rows of stride `plane` from this offset, the patch
+                    // matrix covers `patch` rows of stride `patches_rs`, partial is c_out x patch.
+                    unsafe {
+                        gemm(
+                            self.c_out,
+                            patch,
+                            n,
+                            partial.as_mut_ptr(),
+                            1,
+                            patch as isize,
+                            true,
+                            dy.as_ptr(),
+                            1,
+                            plane as isize,
+                            patches,
+                            patches_rs as isize,
+                            1,
+                            1.0,
+                            1.0,
+                            false,
+                            false,
+                            false,
+                            Parallelism::None,
+                        );
                     }
-                });
-                partial
+                }
             })
-            .collect();
-        let mut total = vec![0.0f32; self.weight_len()];
-        for partial in &partials {
-            total.iter_mut().zip(partial).for_each(|(t, p)| *t += p);
-        }
-        total
+        })
     }
 
     fn bias_gradient(&self, grad_y: &[f32]) -> Vec<f32> {

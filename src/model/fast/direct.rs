@@ -15,7 +15,7 @@
 
 use rayon::prelude::*;
 
-use super::conv::{written_by, SameConv, SharedOut};
+use super::conv::{sum_in_fixed_groups, written_by, SameConv, SharedOut};
 
 /// Output channels per forward block (the `c_out % BLOCK == 0` requirement).
 const BLOCK: usize = 8;
@@ -29,8 +29,6 @@ const FORWARD_ROWS: usize = 16;
 const GRADIENT_ROWS: usize = 16;
 /// Items per call the forward tiling aims for.
 const TARGET_ITEMS: usize = 16;
-/// Groups the weight-gradient reduction is split into (fixed, for determinism).
-const GRADIENT_GROUPS: usize = 8;
 
 thread_local! {
     /// Each worker's padded input tile, kept across calls.
@@ -299,29 +297,18 @@ pub fn weight_gradient(shape: &SameConv, x: &[f32], grad_y: &[f32]) -> Vec<f32> 
     let plane = shape.height * shape.width;
     let image_len = shape.c_in * plane;
     let work = items(shape, GRADIENT_ROWS, 1);
-    let group_len = work.len().div_ceil(GRADIENT_GROUPS).max(1);
-    let partials: Vec<Vec<f32>> = work
-        .par_chunks(group_len)
-        .map(|group| {
-            let mut partial = vec![0.0f32; shape.weight_len()];
-            TILE.with_borrow_mut(|buffer| {
-                for &(image, row0, rows) in group {
-                    let tile = Tile::new(shape, rows);
-                    tile.fill(shape, &x[image * image_len..][..image_len], row0, buffer);
-                    let list = vectors(shape.width, rows);
-                    let dy = &grad_y[image * shape.c_out * plane + row0 * shape.width..];
-                    // SAFETY: dy holds all c_out channels of the item's rows from this offset.
-                    unsafe { weight_item(shape, &tile, buffer, dy, &list, &mut partial) };
-                }
-            });
-            partial
+    sum_in_fixed_groups(&work, shape.weight_len(), |group, partial| {
+        TILE.with_borrow_mut(|buffer| {
+            for &(image, row0, rows) in group {
+                let tile = Tile::new(shape, rows);
+                tile.fill(shape, &x[image * image_len..][..image_len], row0, buffer);
+                let list = vectors(shape.width, rows);
+                let dy = &grad_y[image * shape.c_out * plane + row0 * shape.width..];
+                // SAFETY: dy holds all c_out channels of the item's rows from this offset.
+                unsafe { weight_item(shape, &tile, buffer, dy, &list, partial) };
+            }
         })
-        .collect();
-    let mut total = vec![0.0f32; shape.weight_len()];
-    for partial in &partials {
-        total.iter_mut().zip(partial).for_each(|(t, p)| *t += p);
-    }
-    total
+    })
 }
 
 /// # Safety
