@@ -13,6 +13,19 @@ use pushbox::config::Config;
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
+/// `mi_option_purge_delay` in the mimalloc v3 sources that libmimalloc-sys 0.1.49 vendors
+/// (`c_src/mimalloc/v3/include/mimalloc.h`); its Rust bindings do not name it.
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
+/// Training frees and reallocates the same large activation buffers every step; mimalloc's
+/// default purge hands them back to the kernel after 10 ms, so each step paid about 60,000 page
+/// faults and the zeroing of fresh pages (17% of training's CPU time at 64 px, measured with
+/// `perf stat`). Never purging keeps them mapped: memory stays at the peak the run reached.
+fn keep_freed_memory_mapped() {
+    // SAFETY: sets one integer option; mimalloc reads it on every later purge decision.
+    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
+}
+
 #[derive(Parser, Debug)]
 #[command(
     name = "pushbox",
@@ -311,6 +324,7 @@ struct BenchSimArgs {
 }
 
 fn main() {
+    keep_freed_memory_mapped();
     init_tracing();
     if let Err(error) = run(Cli::parse()) {
         eprintln!("error: {error:#}");

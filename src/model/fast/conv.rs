@@ -15,6 +15,7 @@
 use gemm::{gemm, Parallelism};
 
 use super::direct;
+use super::norm::lane_sum;
 use rayon::prelude::*;
 
 /// Most f32 values in one tile's patch matrix (4 MiB): bounds memory and keeps a tile in cache.
@@ -385,16 +386,23 @@ impl SameConv {
         })
     }
 
+    /// Per output channel, the sum of dy over images and pixels: in 16 lanes (a plain f32 sum
+    /// is one serial chain of adds, 5% of a training step) and over channels in parallel, each
+    /// in a fixed order.
     fn bias_gradient(&self, grad_y: &[f32]) -> Vec<f32> {
         let plane = self.plane();
-        let mut total = vec![0.0f32; self.c_out];
-        for image in 0..self.batch {
-            for (co, t) in total.iter_mut().enumerate() {
-                let start = (image * self.c_out + co) * plane;
-                *t += grad_y[start..start + plane].iter().sum::<f32>();
-            }
-        }
-        total
+        (0..self.c_out)
+            .into_par_iter()
+            .map(|co| {
+                let total: f64 = (0..self.batch)
+                    .map(|image| {
+                        let start = (image * self.c_out + co) * plane;
+                        lane_sum(&grad_y[start..start + plane], |v| v)
+                    })
+                    .sum();
+                total as f32
+            })
+            .collect()
     }
 }
 

@@ -43,7 +43,7 @@ const LANES: usize = 16;
 
 /// sum(f(x_i)) over a slice in 16 independent lanes (so it vectorizes), in a fixed order.
 #[inline(always)]
-fn lane_sum(xs: &[f32], f: impl Fn(f32) -> f32) -> f64 {
+pub(crate) fn lane_sum(xs: &[f32], f: impl Fn(f32) -> f32) -> f64 {
     let mut lanes = [0.0f32; LANES];
     let chunks = xs.chunks_exact(LANES);
     let tail = chunks.remainder();
