@@ -85,8 +85,12 @@ ABLATION := shead-botenc shead-visenc tnets-botenc tnets-visenc mhead-botenc mhe
             mhead-botenc-sigma-20 mhead-visenc-sigma-20 mhead-botenc-losses-qm mhead-visenc-losses-qm \
             mhead-botenc-losses-q-m mhead-visenc-losses-q-m
 
+# An interrupted training (its checkpoint is there, its card is not) continues from its last
+# finished epoch, bit for bit, when its data and settings are unchanged (train refuses the
+# checkpoint otherwise, and the run starts over): a long grid can span several sessions.
+TRAIN = $(BIN) train --config $(CONFIG) --data $(RUN)/experiences.parquet --out $(RUN)/models/$* $(FLAGS_$*) $(JOBS)
 $(RUN)/models/%/config.json: $(RUN)/experiences.parquet $(STAMPS)/train.sha
-	$(BIN) train --config $(CONFIG) --data $(RUN)/experiences.parquet --out $(RUN)/models/$* --force $(FLAGS_$*) $(JOBS)
+	if [ -f $(RUN)/models/$*/checkpoint/state.json ] && $(TRAIN) --resume; then :; else $(TRAIN) --force; fi
 
 $(RUN)/eval/%/summary.json: $(RUN)/models/%/config.json $(STAMPS)/evaluate.sha
 	$(BIN) evaluate --config $(CONFIG) --model $(RUN)/models/$* --out $(RUN)/eval/$* --force $(JOBS)

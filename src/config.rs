@@ -156,6 +156,13 @@ pub struct TrainConfig {
     pub kernel_sigma_px_224: Option<f64>,
     /// The terms the kernel applies to; the others use the performed action only.
     pub kernel_terms: Vec<LossTerm>,
+    /// pushbox's addition (unset = the paper): the kernel window keeps only the starts whose
+    /// fingertip start height (the highest point within `world.push_height_window_m`) is within
+    /// this many metres of the performed push's, so a push from the table beside a block lends
+    /// no label to pushes that start on the block and ride over it (see `model::loss`). Ignored
+    /// with `kernel_sigma_px_224 = "none"`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub kernel_start_height_tolerance_m: Option<f64>,
     /// The terms trained on; unset means the variant's own (shead: q; tnets: q, m; mhead: q, qm, m).
     pub losses: Option<Vec<LossTerm>>,
     /// (w1, w2, w3) of Eq. 8 for L_Q, L_Qm, L_M.
@@ -213,6 +220,7 @@ impl Default for TrainConfig {
             head_kernel: 7,
             kernel_sigma_px_224: Some(5.0),
             kernel_terms: LossTerm::ALL.to_vec(),
+            kernel_start_height_tolerance_m: None,
             losses: None,
             loss_weights: [1.0, 1.0, 100.0],
             free_space_weight: 0.0,
@@ -269,6 +277,11 @@ impl TrainConfig {
         if let Some(sigma) = self.kernel_sigma_px_224 {
             if !(sigma.is_finite() && sigma > 0.0) {
                 return field("kernel_sigma_px_224", format!("is {sigma}; expected a positive number or \"none\""));
+            }
+        }
+        if let Some(tolerance) = self.kernel_start_height_tolerance_m {
+            if !(tolerance.is_finite() && tolerance > 0.0) {
+                return field("kernel_start_height_tolerance_m", format!("is {tolerance}; expected a positive height in metres (leave it out for the paper's kernel)"));
             }
         }
         if !(self.free_space_weight.is_finite() && self.free_space_weight >= 0.0) {
@@ -845,6 +858,7 @@ mod tests {
         let cases = [
             ("[train]\nkernel_sigma_px_224 = \"wide\"\n", "train.kernel_sigma_px_224"),
             ("[train]\nkernel_sigma_px_224 = -1.0\n", "train.kernel_sigma_px_224"),
+            ("[train]\nkernel_start_height_tolerance_m = -0.01\n", "train.kernel_start_height_tolerance_m"),
             ("[train]\nmodel = \"shead\"\nlosses = [\"q\", \"m\"]\n", "train.losses"),
             ("[train]\nmodel = \"tnets\"\nlosses = [\"qm\"]\n", "train.losses"),
             ("[train]\nlosses = []\n", "train.losses"),

@@ -141,6 +141,11 @@ struct TrainArgs {
     /// Gaussian kernel sigma in 224-scale pixels, or `none` (default: train.kernel_sigma_px_224).
     #[arg(long)]
     kernel_sigma: Option<String>,
+    /// Keep the kernel window on starts whose fingertip start height is within M metres of the
+    /// performed push's, or `none` for the paper's window (default:
+    /// train.kernel_start_height_tolerance_m).
+    #[arg(long, value_name = "M")]
+    kernel_start_height_tolerance: Option<String>,
     /// Loss terms, comma-separated from q, qm, m (default: the variant's own).
     #[arg(long, value_delimiter = ',')]
     losses: Option<Vec<String>>,
@@ -323,6 +328,15 @@ struct BenchSimArgs {
     json: Option<PathBuf>,
 }
 
+/// A flag's value that is a positive number or `none`.
+fn positive_or_none(flag: &str, text: &str, expected: &str) -> Result<Option<f64>> {
+    if text == "none" {
+        return Ok(None);
+    }
+    let value = text.parse::<f64>().ok().filter(|v| v.is_finite() && *v > 0.0);
+    Ok(Some(value.with_context(|| format!("{flag} {text}: expected {expected} or `none`"))?))
+}
+
 fn main() {
     keep_freed_memory_mapped();
     init_tracing();
@@ -360,12 +374,11 @@ fn train_config(args: &TrainArgs) -> Result<pushbox::config::LoadedConfig> {
         train.encoding = serde_json::from_value(name(encoding)).with_context(|| format!("--encoding {encoding}"))?;
     }
     if let Some(sigma) = &args.kernel_sigma {
-        train.kernel_sigma_px_224 = match sigma.as_str() {
-            "none" => None,
-            text => Some(text.parse::<f64>().ok().filter(|s| s.is_finite() && *s > 0.0).with_context(|| {
-                format!("--kernel-sigma {text}: expected a positive sigma in 224-scale pixels or `none`")
-            })?),
-        };
+        train.kernel_sigma_px_224 = positive_or_none("--kernel-sigma", sigma, "a positive sigma in 224-scale pixels")?;
+    }
+    if let Some(tolerance) = &args.kernel_start_height_tolerance {
+        train.kernel_start_height_tolerance_m =
+            positive_or_none("--kernel-start-height-tolerance", tolerance, "a positive height in metres")?;
     }
     if let Some(losses) = &args.losses {
         let terms: Option<Vec<LossTerm>> = losses.iter().map(|t| LossTerm::parse(t)).collect();

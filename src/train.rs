@@ -156,6 +156,34 @@ struct Batch {
     bootstrap: Vec<f32>,
     /// [batch, 16, res, res]: each experience's free-space pushes, weighted 1 / their count.
     free_weights: Option<Vec<f32>>,
+    /// [batch, res, res]: each experience's fingertip start height per pixel, for the kernel's
+    /// start-height tolerance.
+    start_heights: Option<Vec<f32>>,
+}
+
+/// The fingertip start heights of every pixel, as the simulator reads them (train.
+/// kernel_start_height_tolerance_m).
+#[derive(Debug, Clone, Copy)]
+struct StartHeights {
+    frame: HeightmapFrame,
+    window_m: f64,
+    tolerance: f32,
+}
+
+impl StartHeights {
+    /// Each row's map under its symmetry, [rows, res, res]; rows are independent, so the
+    /// parallel fill is exact.
+    fn maps(&self, rows: &Experiences, symmetry: &(dyn Fn(usize) -> Symmetry + Sync)) -> Vec<f32> {
+        use rayon::prelude::*;
+        let plane = rows.resolution * rows.resolution;
+        let mut out = vec![0.0f32; rows.len() * plane];
+        out.par_chunks_mut(plane).enumerate().for_each(|(row, dst)| {
+            let heights = self.frame.window_maxima(rows.heightmap(row), self.window_m);
+            // The window is a square centred on the pixel, so it commutes with the symmetries.
+            symmetry(row).plane_into(&heights, rows.resolution, dst);
+        });
+        out
+    }
 }
 
 impl Batch {
@@ -166,6 +194,7 @@ impl Batch {
         encoder: &InputEncoder,
         with_next: bool,
         free_space: Option<&FreeSpace>,
+        start_heights: Option<&StartHeights>,
         symmetries: Option<&[Symmetry]>,
     ) -> Self {
         let n = rows.len();
@@ -206,6 +235,7 @@ impl Batch {
             reward_change: rows.reward_change.clone(),
             bootstrap: rows.terminated.iter().map(|&t| if t { 0.0 } else { 1.0 }).collect(),
             free_weights: free_space.map(|space| free_space_weights(space, rows, &symmetry)),
+            start_heights: start_heights.map(|heights| heights.maps(rows, &symmetry)),
         }
     }
 
@@ -361,6 +391,8 @@ struct Trainer<'o> {
     sigma_px: Option<f64>,
     /// Set when train.free_space_weight > 0.
     free_space: Option<FreeSpace>,
+    /// Set when the kernel is on and train.kernel_start_height_tolerance_m is set.
+    start_heights: Option<StartHeights>,
     table: ExperienceTable,
     source: Source,
     train_rows: Vec<usize>,
@@ -526,6 +558,10 @@ impl<'o> Trainer<'o> {
             resolution,
             sigma_px,
             free_space: (train_config.free_space_weight > 0.0).then(|| FreeSpace::new(&config.world)),
+            start_heights: train_config
+                .kernel_start_height_tolerance_m
+                .filter(|_| sigma_px.is_some())
+                .map(|tolerance| StartHeights { frame, window_m: config.world.push_height_window_m, tolerance: tolerance as f32 }),
             train_config,
             table,
             source,
@@ -676,9 +712,13 @@ impl<'o> Trainer<'o> {
 
     /// The loss terms on one batch's outputs; `kernel` applies the Gaussian kernel where configured.
     fn loss_terms(&self, outputs: &Outputs, batch: &Batch, y: Vec<f32>, kernel: bool, device: &Device) -> Vec<(LossTerm, Tensor<1>)> {
-        let plain = action_weights(&batch.actions, self.resolution, None, device);
+        let plain = action_weights(&batch.actions, self.resolution, None, None, device);
+        let same_start = match (&batch.start_heights, &self.start_heights) {
+            (Some(maps), Some(heights)) => Some((maps.as_slice(), heights.tolerance)),
+            _ => None,
+        };
         let kernel_weights = (kernel && self.sigma_px.is_some())
-            .then(|| action_weights(&batch.actions, self.resolution, self.sigma_px, device));
+            .then(|| action_weights(&batch.actions, self.resolution, self.sigma_px, same_start, device));
         let weights_for = |term: LossTerm| match &kernel_weights {
             Some(w) if self.train_config.kernel_terms.contains(&term) => w.clone(),
             _ => plain.clone(),
@@ -735,7 +775,14 @@ impl<'o> Trainer<'o> {
                     .train_config
                     .symmetry_augmentation
                     .then(|| (0..rows.len()).map(|_| Symmetry::from_index(augment_rng.random_range(0..8))).collect());
-                let batch = Batch::new(&rows, &self.encoder, with_next, self.free_space.as_ref(), symmetries.as_deref());
+                let batch = Batch::new(
+                    &rows,
+                    &self.encoder,
+                    with_next,
+                    self.free_space.as_ref(),
+                    self.start_heights.as_ref(),
+                    symmetries.as_deref(),
+                );
                 let y = self.targets(&batch);
                 let device = self.device.clone();
                 let outputs = self.model.forward(
@@ -844,7 +891,7 @@ impl<'o> Trainer<'o> {
             while done < limit {
                 let Some(rows) = batches.next_batch()? else { break };
                 done += 1;
-                let batch = Batch::new(&rows, &self.encoder, self.target.is_some(), None, None);
+                let batch = Batch::new(&rows, &self.encoder, self.target.is_some(), None, None, None);
                 let y = self.targets(&batch);
                 let outputs = model.forward(batch.heightmaps(&batch.input, self.resolution, &device), batch.p_box(&device));
                 for (term, value) in self.loss_terms(&outputs, &batch, y, false, &device) {

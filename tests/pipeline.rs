@@ -1,5 +1,6 @@
 //! The tiny pipeline through `make -f pipelines/Makefile`: every stage's output, a second `make`
-//! that does nothing, and a killed stage that leaves no target make considers up to date.
+//! that does nothing, a killed stage that leaves no target make considers up to date, and an
+//! interrupted training that make resumes.
 
 mod common;
 
@@ -128,4 +129,31 @@ fn a_killed_stage_leaves_no_target_that_make_considers_up_to_date() {
         .status()
         .unwrap();
     assert!(question.success(), "make wants to redo the finished extract");
+}
+
+#[test]
+fn make_resumes_an_interrupted_training_to_the_same_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    let (reference, resumed) = (dir.path().join("reference"), dir.path().join("resumed"));
+    let model = |run: &Path| run.join("models/mhead-visenc");
+    run_ok(&mut make(&reference, &[model(&reference).join("config.json").display().to_string()]));
+    // The same training, paused after its first epoch as an interruption would leave it.
+    run_ok(&mut make(&resumed, &[resumed.join("experiences.parquet").display().to_string()]));
+    run_ok(
+        pushbox()
+            .args(["train", "--config"])
+            .arg(tiny_config())
+            .arg("--data")
+            .arg(resumed.join("experiences.parquet"))
+            .arg("--out")
+            .arg(model(&resumed))
+            .args(["--model", "mhead", "--encoding", "visenc", "--stop-after", "1"]),
+    );
+    assert!(model(&resumed).join("checkpoint/state.json").is_file());
+    assert!(!model(&resumed).join("config.json").exists(), "a paused training wrote its card");
+    let output = run_ok(&mut make(&resumed, &[model(&resumed).join("config.json").display().to_string()]));
+    let log = format!("{}{}", String::from_utf8_lossy(&output.stdout), String::from_utf8_lossy(&output.stderr));
+    assert!(log.contains("resuming after epoch 1"), "make started the training over:\n{log}");
+    let weights = |run: &Path| std::fs::read(model(run).join("weights.safetensors")).unwrap();
+    assert_eq!(weights(&resumed), weights(&reference), "the resumed training ended elsewhere");
 }

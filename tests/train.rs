@@ -238,6 +238,7 @@ fn free_space_term_symmetry_augmentation_and_weight_average_train_reproducibly()
     let (a, b, plain) = (dir.path().join("a"), dir.path().join("b"), dir.path().join("plain"));
     let additions = [
         "--epochs", "2", "--free-space-weight", "0.5", "--symmetry-augmentation", "true", "--ema-decay", "0.9",
+        "--kernel-start-height-tolerance", "0.01",
     ];
     train_ok(&a, &[&additions[..], &["--jobs", "1"]].concat());
     train_ok(&b, &[&additions[..], &["--jobs", "2"]].concat());
@@ -246,6 +247,8 @@ fn free_space_term_symmetry_augmentation_and_weight_average_train_reproducibly()
     assert_eq!(train_card["free_space_weight"], 0.5);
     assert_eq!(train_card["symmetry_augmentation"], true);
     assert_eq!(train_card["ema_decay"], 0.9);
+    assert_eq!(train_card["kernel_start_height_tolerance_m"], 0.01);
+    assert!(card(&plain)["train"].get("kernel_start_height_tolerance_m").is_none(), "unset stays unset");
     assert_eq!(card(&plain)["train"]["free_space_weight"], 0.0);
     assert_eq!(card(&plain)["train"]["ema_decay"], 0.0);
     let weights = |m: &Path| std::fs::read(m.join("weights.safetensors")).unwrap();
@@ -423,6 +426,7 @@ fn bad_input_is_refused_with_a_clear_error_and_no_output() {
     assert_refused(&train(&out, &["--model", "dqn"]), &["dqn"]);
     assert_refused(&train(&out, &["--free-space-weight=-1"]), &["train.free_space_weight", ">= 0"]);
     assert_refused(&train(&out, &["--ema-decay", "1"]), &["train.ema_decay", "[0, 1)"]);
+    assert_refused(&train(&out, &["--kernel-start-height-tolerance", "0"]), &["--kernel-start-height-tolerance", "positive"]);
     assert!(!out.exists());
 
     // A diverging run stops with a clear error and leaves no model.

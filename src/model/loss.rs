@@ -9,7 +9,19 @@ use crate::sim::ROTATIONS;
 /// Per-experience weights over all 16 x res x res actions, each experience's weights summing to
 /// one: a Gaussian window (truncated at 3 sigma) on the performed orientation, or the single
 /// performed action when `sigma_px` is None. Returned as [batch, 16, res, res].
-pub fn action_weights(actions: &[(u32, u32, u32)], resolution: usize, sigma_px: Option<f64>, device: &Device) -> Tensor<4> {
+///
+/// `same_start`: the experiences' fingertip start heights ([batch, res, res], see
+/// `HeightmapFrame::window_maxima`) and a tolerance. The window then keeps only the starts whose
+/// height is within the tolerance of the performed start's: a push that starts on a block rides
+/// over it, so it is not "a nearby action with a similar outcome" of one that starts on the
+/// table beside the block, however close the two pixels are.
+pub fn action_weights(
+    actions: &[(u32, u32, u32)],
+    resolution: usize,
+    sigma_px: Option<f64>,
+    same_start: Option<(&[f32], f32)>,
+    device: &Device,
+) -> Tensor<4> {
     let plane = resolution * resolution;
     let per_experience = ROTATIONS as usize * plane;
     let mut weights = vec![0.0f32; actions.len() * per_experience];
@@ -26,6 +38,13 @@ pub fn action_weights(actions: &[(u32, u32, u32)], resolution: usize, sigma_px: 
                         let d2 = ((r - r0).pow(2) + (c - c0).pow(2)) as f64;
                         if d2 > (3.0 * sigma).powi(2) {
                             continue;
+                        }
+                        if let Some((heights, tolerance)) = same_start {
+                            let map = &heights[i * plane..(i + 1) * plane];
+                            let performed = map[row as usize * resolution + col as usize];
+                            if (map[r as usize * resolution + c as usize] - performed).abs() > tolerance {
+                                continue;
+                            }
                         }
                         let w = (-d2 / (2.0 * sigma * sigma)).exp();
                         total += w;
@@ -73,7 +92,7 @@ mod tests {
     #[test]
     fn plain_weights_pick_the_performed_action() {
         let device = Device::flex();
-        let w = values(action_weights(&[(3, 2, 5), (0, 0, 0)], 8, None, &device));
+        let w = values(action_weights(&[(3, 2, 5), (0, 0, 0)], 8, None, None, &device));
         assert_eq!(w.len(), 2 * 16 * 64);
         assert_eq!(w[3 * 64 + 2 * 8 + 5], 1.0);
         assert_eq!(w[16 * 64], 1.0);
@@ -83,7 +102,7 @@ mod tests {
     #[test]
     fn kernel_weights_are_a_normalized_gaussian_on_one_orientation() {
         let device = Device::flex();
-        let w = values(action_weights(&[(5, 10, 10)], 32, Some(2.0), &device));
+        let w = values(action_weights(&[(5, 10, 10)], 32, Some(2.0), None, &device));
         let plane = 32 * 32;
         let total: f32 = w.iter().sum();
         assert!((total - 1.0).abs() < 1e-5);
@@ -97,13 +116,36 @@ mod tests {
     }
 
     #[test]
+    fn a_start_height_tolerance_keeps_the_window_off_other_start_heights() {
+        let device = Device::flex();
+        let res = 32usize;
+        // Columns 12 and up start 3 cm higher (on a block); the push starts on the table at (10, 10).
+        let heights: Vec<f32> = (0..res * res).map(|i| if i % res >= 12 { 0.23 } else { 0.2 }).collect();
+        let plain = values(action_weights(&[(5, 10, 10)], res, Some(2.0), None, &device));
+        let same = values(action_weights(&[(5, 10, 10)], res, Some(2.0), Some((&heights, 0.01)), &device));
+        let at = |w: &[f32], r: usize, c: usize| w[5 * res * res + r * res + c];
+        assert!(at(&plain, 10, 12) > 0.0);
+        assert_eq!(at(&same, 10, 12), 0.0, "a start on the block gets no weight");
+        assert_eq!(at(&same, 10, 16), 0.0);
+        let total: f32 = same.iter().sum();
+        assert!((total - 1.0).abs() < 1e-5, "still normalized");
+        let ratio = at(&same, 10, 11) / at(&same, 10, 10);
+        assert!((ratio - (-1.0f32 / 8.0).exp()).abs() < 1e-5, "the same Gaussian on the kept starts");
+        assert!(at(&same, 10, 10) > at(&plain, 10, 10), "renormalized over fewer starts");
+        // A push that starts on the block spreads only over the block.
+        let on_block = values(action_weights(&[(5, 10, 14)], res, Some(2.0), Some((&heights, 0.01)), &device));
+        assert_eq!(at(&on_block, 10, 11), 0.0);
+        assert!(at(&on_block, 10, 12) > 0.0);
+    }
+
+    #[test]
     fn the_kernel_term_equals_a_hand_computed_weighted_sum() {
         let device = Device::flex();
         let (res, sigma) = (8usize, 1.0f64);
         let prediction: Vec<f32> = (0..16 * res * res).map(|i| (i % 7) as f32 * 0.1).collect();
         let pred = Tensor::<4>::from_data(TensorData::new(prediction.clone(), [1, 16, res, res]), &device);
         let target = Tensor::<1>::from_floats([0.25], &device);
-        let weights = action_weights(&[(2, 3, 4)], res, Some(sigma), &device);
+        let weights = action_weights(&[(2, 3, 4)], res, Some(sigma), None, &device);
         let loss: f32 = weighted_mse(pred, target, weights).into_data().try_to_vec::<f32>().unwrap()[0];
         // By hand: Gaussian weights within 3 sigma around (3, 4) on orientation 2.
         let (mut num, mut den) = (0.0f64, 0.0f64);
@@ -130,8 +172,8 @@ mod tests {
         let make = || Tensor::<4>::from_data(TensorData::new(prediction.clone(), [1, 16, res, res]), &device);
         let target = || Tensor::<1>::from_floats([1.0], &device);
         let action = [(7, 5, 9)];
-        let plain = weighted_mse(make(), target(), action_weights(&action, res, None, &device));
-        let tiny = weighted_mse(make(), target(), action_weights(&action, res, Some(0.05), &device));
+        let plain = weighted_mse(make(), target(), action_weights(&action, res, None, None, &device));
+        let tiny = weighted_mse(make(), target(), action_weights(&action, res, Some(0.05), None, &device));
         let plain: f32 = plain.into_data().try_to_vec::<f32>().unwrap()[0];
         let tiny: f32 = tiny.into_data().try_to_vec::<f32>().unwrap()[0];
         let p = prediction[7 * res * res + 5 * res + 9];
@@ -161,7 +203,7 @@ mod tests {
         let hm = Tensor::<4>::random([4, 1, res, res], burn::tensor::Distribution::Default, &device);
         let p_box = Tensor::<2>::from_floats([[0.1, 0.5], [0.9, 0.5], [0.5, 0.1], [0.5, 0.9]], &device);
         let actions = [(0, 3, 4), (5, 20, 20), (9, 10, 30), (15, 31, 0)];
-        let weights = action_weights(&actions, res, Some(1.5), &device);
+        let weights = action_weights(&actions, res, Some(1.5), None, &device);
         let reward = Tensor::<1>::from_floats([1.0, 0.0, 10.0, 2.5], &device);
         let change = Tensor::<1>::from_floats([1.0, 0.0, 1.0, 1.0], &device);
         let mut losses = Vec::new();
@@ -187,7 +229,7 @@ mod tests {
     fn bce_with_logits_matches_the_definition() {
         let device = Device::flex();
         let logits = Tensor::<4>::from_data(TensorData::new(vec![2.0f32; 16], [1, 16, 1, 1]), &device);
-        let w = action_weights(&[(4, 0, 0)], 1, None, &device);
+        let w = action_weights(&[(4, 0, 0)], 1, None, None, &device);
         let loss: f32 = weighted_bce_with_logits(logits, Tensor::<1>::from_floats([1.0], &device), w)
             .into_data()
             .try_to_vec::<f32>()

@@ -522,6 +522,12 @@ pub fn run(options: &ReportOptions) -> Result<ReportSummary> {
             if t.free_space_weight > 0.0 {
                 what.push(format!("trained with the free-space term, weight {} (train.free_space_weight)", t.free_space_weight));
             }
+            if let (Some(tolerance), Some(_)) = (t.kernel_start_height_tolerance_m, t.kernel_sigma_px_224) {
+                what.push(format!(
+                    "the kernel window kept only starts within {} mm of the performed push's fingertip height (train.kernel_start_height_tolerance_m)",
+                    tolerance * 1000.0
+                ));
+            }
             if t.ema_decay > 0.0 {
                 what.push(format!("validated and kept an exponential moving average of the weights, decay {} (train.ema_decay)", t.ema_decay));
             }

@@ -65,6 +65,47 @@ impl HeightmapFrame {
         let last = ((hi + half) / s - 0.5).floor().min(self.resolution as f64 - 1.0);
         (first <= last).then_some((first as usize, last as usize))
     }
+
+    /// The highest value of `map` over the pixels whose centres lie within `window_m` of pixel
+    /// (row, col)'s centre along x and y: where the fingertip's start height is read from.
+    pub fn window_max_at(&self, map: &[f32], row: usize, col: usize, window_m: f64) -> f32 {
+        let (x, y) = self.pixel_center(row, col);
+        let n = self.resolution;
+        let (Some((c0, c1)), Some((r0, r1))) =
+            (self.centers_within(x - window_m, x + window_m), self.centers_within(y - window_m, y + window_m))
+        else {
+            return map[row * n + col];
+        };
+        (r0..=r1)
+            .flat_map(|r| map[r * n + c0..=r * n + c1].iter().copied())
+            .fold(f32::NEG_INFINITY, f32::max)
+    }
+
+    /// `window_max_at` for every pixel, as a [res, res] map (separably: the window is a square).
+    pub fn window_maxima(&self, map: &[f32], window_m: f64) -> Vec<f32> {
+        let n = self.resolution;
+        assert_eq!(map.len(), n * n, "a [res, res] map");
+        // Pixel i's centre is at the same offset along x (its column) and y (its row).
+        let spans: Vec<(usize, usize)> = (0..n)
+            .map(|i| {
+                let (centre, _) = self.pixel_center(0, i);
+                self.centers_within(centre - window_m, centre + window_m).unwrap_or((i, i))
+            })
+            .collect();
+        let mut along_rows = vec![0.0f32; n * n];
+        for r in 0..n {
+            for (c, &(c0, c1)) in spans.iter().enumerate() {
+                along_rows[r * n + c] = map[r * n + c0..=r * n + c1].iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            }
+        }
+        let mut out = vec![0.0f32; n * n];
+        for (r, &(r0, r1)) in spans.iter().enumerate() {
+            for c in 0..n {
+                out[r * n + c] = (r0..=r1).map(|q| along_rows[q * n + c]).fold(f32::NEG_INFINITY, f32::max);
+            }
+        }
+        out
+    }
 }
 
 /// Push direction of orientation k: theta = k * 22.5 degrees.
@@ -118,5 +159,19 @@ mod tests {
     fn theta_of_rotations() {
         assert_eq!(push_theta(0), 0.0);
         assert!((push_theta(4) - std::f64::consts::FRAC_PI_2).abs() < 1e-12);
+    }
+
+    #[test]
+    fn window_maxima_match_the_per_pixel_window() {
+        for (resolution, window) in [(64usize, 0.01f64), (224, 0.01), (32, 0.0), (16, 0.2)] {
+            let f = HeightmapFrame::new(resolution, 0.448);
+            let map: Vec<f32> = (0..resolution * resolution).map(|i| ((i * 7919) % 997) as f32).collect();
+            let whole = f.window_maxima(&map, window);
+            for row in 0..resolution {
+                for col in 0..resolution {
+                    assert_eq!(whole[row * resolution + col], f.window_max_at(&map, row, col, window), "res {resolution} ({row}, {col})");
+                }
+            }
+        }
     }
 }

@@ -537,23 +537,7 @@ impl World {
     /// The fingertip's bottom height for a push from pixel (row, col): the highest heightmap value
     /// within the height window around the pixel centre, plus the clearance.
     pub fn fingertip_bottom(&self, hm1: &[f32], row: usize, col: usize) -> f64 {
-        let (x, y) = self.frame.pixel_center(row, col);
-        let w = self.world.push_height_window_m;
-        let n = self.frame.resolution;
-        let mut highest = f64::NEG_INFINITY;
-        if let (Some((c0, c1)), Some((r0, r1))) =
-            (self.frame.centers_within(x - w, x + w), self.frame.centers_within(y - w, y + w))
-        {
-            for r in r0..=r1 {
-                for c in c0..=c1 {
-                    highest = highest.max(hm1[r * n + c] as f64);
-                }
-            }
-        }
-        if !highest.is_finite() {
-            highest = hm1[row * n + col] as f64;
-        }
-        highest + self.world.push_clearance_m
+        self.frame.window_max_at(hm1, row, col, self.world.push_height_window_m) as f64 + self.world.push_clearance_m
     }
 
     /// The geometry of a push from HM1: direction, stroke start and end, fingertip height.

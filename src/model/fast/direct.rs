@@ -63,10 +63,10 @@ pub fn handles_weight_gradient(shape: &SameConv) -> bool {
 
 /// Output channels per weight-gradient block: CB x k sums stay in 32 registers.
 fn gradient_block(kernel: usize) -> usize {
-    match kernel {
-        3 => 8,
-        5 => 4,
-        _ => 4,
+    if kernel == 3 {
+        8
+    } else {
+        4
     }
 }
 

@@ -138,48 +138,47 @@ impl ChannelLayout {
             "batch norm parameters for {self:?}"
         );
         let mut stats = Vec::new();
-        // SAFETY: every channel task writes all of its segments, which tile the output.
-        let y = unsafe {
-            written_by(self.len(), |y| {
-                let out = SharedOut(y);
-                stats = (0..self.channels)
-                    .into_par_iter()
-                    .map(|c| {
-                        let out = out;
-                        let mut sum = 0.0f64;
-                        for b in 0..self.batch {
-                            sum += lane_sum(&x[self.segment(b, c)], |v| v);
+        let fill = |y: *mut f32| {
+            let out = SharedOut(y);
+            stats = (0..self.channels)
+                .into_par_iter()
+                .map(|c| {
+                    let out = out;
+                    let mut sum = 0.0f64;
+                    for b in 0..self.batch {
+                        sum += lane_sum(&x[self.segment(b, c)], |v| v);
+                    }
+                    let mean = (sum / self.count()) as f32;
+                    let mut squares = 0.0f64;
+                    for b in 0..self.batch {
+                        squares += lane_sum(&x[self.segment(b, c)], |v| (v - mean) * (v - mean));
+                    }
+                    let variance = (squares / self.count()) as f32;
+                    let scale = gamma[c] / (variance + epsilon as f32).sqrt();
+                    let shift = beta[c] - mean * scale;
+                    for b in 0..self.batch {
+                        let range = self.segment(b, c);
+                        let seg = &x[range.clone()];
+                        // SAFETY: channel c's segments are written by this task only.
+                        let dst = unsafe {
+                            std::slice::from_raw_parts_mut(out.0.add(range.start), range.len())
+                        };
+                        if relu {
+                            dst.iter_mut()
+                                .zip(seg)
+                                .for_each(|(d, &v)| *d = (v * scale + shift).max(0.0));
+                        } else {
+                            dst.iter_mut()
+                                .zip(seg)
+                                .for_each(|(d, &v)| *d = v * scale + shift);
                         }
-                        let mean = (sum / self.count()) as f32;
-                        let mut squares = 0.0f64;
-                        for b in 0..self.batch {
-                            squares += lane_sum(&x[self.segment(b, c)], |v| (v - mean) * (v - mean));
-                        }
-                        let variance = (squares / self.count()) as f32;
-                        let scale = gamma[c] / (variance + epsilon as f32).sqrt();
-                        let shift = beta[c] - mean * scale;
-                        for b in 0..self.batch {
-                            let range = self.segment(b, c);
-                            let seg = &x[range.clone()];
-                            // SAFETY: channel c's segments are written by this task only.
-                            let dst = unsafe {
-                                std::slice::from_raw_parts_mut(out.0.add(range.start), range.len())
-                            };
-                            if relu {
-                                dst.iter_mut()
-                                    .zip(seg)
-                                    .for_each(|(d, &v)| *d = (v * scale + shift).max(0.0));
-                            } else {
-                                dst.iter_mut()
-                                    .zip(seg)
-                                    .for_each(|(d, &v)| *d = v * scale + shift);
-                            }
-                        }
-                        (mean, variance)
-                    })
-                    .collect();
-            })
+                    }
+                    (mean, variance)
+                })
+                .collect();
         };
+        // SAFETY: every channel task writes all of its segments, which tile the output.
+        let y = unsafe { written_by(self.len(), fill) };
         let (mean, variance) = stats.into_iter().unzip();
         NormForward { y, mean, variance }
     }
@@ -204,44 +203,43 @@ impl ChannelLayout {
         );
         let n = self.count();
         let mut sums = Vec::new();
-        // SAFETY: every channel task writes all of its segments, which tile the gradient.
-        let dx = unsafe {
-            written_by(self.len(), |dx| {
-                let out = SharedOut(dx);
-                sums = (0..self.channels)
-                    .into_par_iter()
-                    .map(|c| {
-                        let out = out;
-                        let inv_std = 1.0 / (variance[c] + epsilon as f32).sqrt();
-                        let m = mean[c];
-                        let (mut sum_g, mut sum_gx) = (0.0f64, 0.0f64);
-                        for b in 0..self.batch {
-                            let range = self.segment(b, c);
-                            let (xs, ys, gs) = (&x[range.clone()], &y[range.clone()], &grad_y[range]);
-                            sum_g += lane_sum2(ys, gs, |yv, gv| masked(relu, yv, gv));
-                            sum_gx += lane_sum3(xs, ys, gs, |xv, yv, gv| masked(relu, yv, gv) * (xv - m))
-                                * inv_std as f64;
+        let fill = |dx: *mut f32| {
+            let out = SharedOut(dx);
+            sums = (0..self.channels)
+                .into_par_iter()
+                .map(|c| {
+                    let out = out;
+                    let inv_std = 1.0 / (variance[c] + epsilon as f32).sqrt();
+                    let m = mean[c];
+                    let (mut sum_g, mut sum_gx) = (0.0f64, 0.0f64);
+                    for b in 0..self.batch {
+                        let range = self.segment(b, c);
+                        let (xs, ys, gs) = (&x[range.clone()], &y[range.clone()], &grad_y[range]);
+                        sum_g += lane_sum2(ys, gs, |yv, gv| masked(relu, yv, gv));
+                        sum_gx += lane_sum3(xs, ys, gs, |xv, yv, gv| masked(relu, yv, gv) * (xv - m))
+                            * inv_std as f64;
+                    }
+                    let (mean_g, mean_gx) = ((sum_g / n) as f32, (sum_gx / n) as f32);
+                    let scale = gamma[c] * inv_std;
+                    for b in 0..self.batch {
+                        let range = self.segment(b, c);
+                        let (xs, ys, gs) =
+                            (&x[range.clone()], &y[range.clone()], &grad_y[range.clone()]);
+                        // SAFETY: channel c's segments are written by this task only.
+                        let dst = unsafe {
+                            std::slice::from_raw_parts_mut(out.0.add(range.start), range.len())
+                        };
+                        for (((d, &xv), &yv), &gv) in dst.iter_mut().zip(xs).zip(ys).zip(gs) {
+                            let xhat = (xv - m) * inv_std;
+                            *d = scale * (masked(relu, yv, gv) - mean_g - xhat * mean_gx);
                         }
-                        let (mean_g, mean_gx) = ((sum_g / n) as f32, (sum_gx / n) as f32);
-                        let scale = gamma[c] * inv_std;
-                        for b in 0..self.batch {
-                            let range = self.segment(b, c);
-                            let (xs, ys, gs) =
-                                (&x[range.clone()], &y[range.clone()], &grad_y[range.clone()]);
-                            // SAFETY: channel c's segments are written by this task only.
-                            let dst = unsafe {
-                                std::slice::from_raw_parts_mut(out.0.add(range.start), range.len())
-                            };
-                            for (((d, &xv), &yv), &gv) in dst.iter_mut().zip(xs).zip(ys).zip(gs) {
-                                let xhat = (xv - m) * inv_std;
-                                *d = scale * (masked(relu, yv, gv) - mean_g - xhat * mean_gx);
-                            }
-                        }
-                        (sum_gx as f32, sum_g as f32)
-                    })
-                    .collect();
-            })
+                    }
+                    (sum_gx as f32, sum_g as f32)
+                })
+                .collect();
         };
+        // SAFETY: every channel task writes all of its segments, which tile the gradient.
+        let dx = unsafe { written_by(self.len(), fill) };
         let (gamma_grad, beta_grad) = sums.into_iter().unzip();
         NormGradients {
             x: dx,
