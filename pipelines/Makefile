@@ -3,6 +3,7 @@
 #   make -f pipelines/Makefile PROFILE=quick            # the main job; ends with the report's path
 #   make -f pipelines/Makefile PROFILE=quick ablation   # the paper's model grid (Tables II and III)
 #   make -f pipelines/Makefile PROFILE=tiny RUN=/tmp/x  # outputs under another directory
+#   make -f pipelines/Makefile PROFILE=paper FEATURES=cuda DEVICE=cuda   # train and evaluate on a GPU
 #
 # Run from the repository root. Each stage depends on a stamp holding the sha256 of the config
 # sections it reads, rewritten only when that hash changes: touching the config reruns nothing,
@@ -17,6 +18,10 @@ RUN     ?= runs/$(PROFILE)
 BIN     ?= target/release/pushbox
 # Extra flags for every stage, e.g. JOBS=--jobs=2.
 JOBS    ?=
+# Where networks train and run (cpu, cuda, cuda:N, wgpu) and the cargo features the binary needs
+# for it (cuda, wgpu). The device is not part of a target's identity: switching it reruns nothing.
+DEVICE   ?= cpu
+FEATURES ?=
 
 STAMPS := $(RUN)/stamps
 MODEL  ?= mhead-visenc
@@ -32,8 +37,14 @@ all: $(RUN)/report/index.html
 
 # --- the binary ------------------------------------------------------------------------------
 SOURCES := Cargo.toml Cargo.lock build.rs $(wildcard schemas/*.proto) $(shell find src assets -type f 2>/dev/null)
-$(BIN): $(SOURCES)
-	cargo build --release --locked
+# FEATURES is part of the binary's identity: its stamp beside the binary is rewritten only when
+# it changes (a new stamp for the default build is dated 1970, so it forces no rebuild).
+FEATURES_STAMP := $(BIN).features
+$(shell mkdir -p $(dir $(BIN)); \
+  if [ ! -f $(FEATURES_STAMP) ]; then echo '$(FEATURES)' > $(FEATURES_STAMP); [ -n '$(FEATURES)' ] || touch -d @0 $(FEATURES_STAMP); \
+  elif [ "$$(cat $(FEATURES_STAMP))" != '$(FEATURES)' ]; then echo '$(FEATURES)' > $(FEATURES_STAMP); fi)
+$(BIN): $(SOURCES) $(FEATURES_STAMP)
+	cargo build --release --locked $(if $(FEATURES),--features $(FEATURES))
 	@touch $@
 
 # --- config stamps: <name>.sha changes only when the hash of its sections changes -------------
@@ -88,12 +99,12 @@ ABLATION := shead-botenc shead-visenc tnets-botenc tnets-visenc mhead-botenc mhe
 # An interrupted training (its checkpoint is there, its card is not) continues from its last
 # finished epoch, bit for bit, when its data and settings are unchanged (train refuses the
 # checkpoint otherwise, and the run starts over): a long grid can span several sessions.
-TRAIN = $(BIN) train --config $(CONFIG) --data $(RUN)/experiences.parquet --out $(RUN)/models/$* $(FLAGS_$*) $(JOBS)
+TRAIN = $(BIN) train --config $(CONFIG) --data $(RUN)/experiences.parquet --out $(RUN)/models/$* $(FLAGS_$*) --device $(DEVICE) $(JOBS)
 $(RUN)/models/%/config.json: $(RUN)/experiences.parquet $(STAMPS)/train.sha
 	if [ -f $(RUN)/models/$*/checkpoint/state.json ] && $(TRAIN) --resume; then :; else $(TRAIN) --force; fi
 
 $(RUN)/eval/%/summary.json: $(RUN)/models/%/config.json $(STAMPS)/evaluate.sha
-	$(BIN) evaluate --config $(CONFIG) --model $(RUN)/models/$* --out $(RUN)/eval/$* --force $(JOBS)
+	$(BIN) evaluate --config $(CONFIG) --model $(RUN)/models/$* --out $(RUN)/eval/$* --force --device $(DEVICE) $(JOBS)
 
 # Baselines run on the same scenarios (same evaluate.seed) and need no model.
 $(RUN)/baselines/%/summary.json: $(STAMPS)/evaluate.sha

@@ -182,6 +182,7 @@ pub struct NetBenchOptions {
     pub warmup: usize,
     pub steps: usize,
     pub kernels: crate::model::fast::Kernels,
+    pub device: crate::model::device::ComputeDevice,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -199,7 +200,7 @@ pub struct NetBenchResult {
 pub fn bench_net(options: &NetBenchOptions) -> Result<NetBenchResult> {
     use burn::module::Module;
     use burn::optim::{AdamConfig, GradientsParams};
-    use burn::tensor::{Device, Distribution, Tensor};
+    use burn::tensor::{Distribution, Tensor};
 
     use crate::model::network::{Encoding, NetworkConfig, PushNetwork};
 
@@ -219,7 +220,7 @@ pub fn bench_net(options: &NetBenchOptions) -> Result<NetBenchResult> {
     let mut times = Vec::with_capacity(options.steps);
     let parameters;
     if options.train {
-        let device = Device::flex().autodiff();
+        let device = options.device.burn()?.autodiff();
         device.seed(42);
         let mut net = PushNetwork::new(&config, &device).with_kernels(options.kernels);
         parameters = net.num_params();
@@ -244,7 +245,7 @@ pub fn bench_net(options: &NetBenchOptions) -> Result<NetBenchResult> {
             }
         }
     } else {
-        let device = Device::flex();
+        let device = options.device.burn()?;
         device.seed(42);
         let net = PushNetwork::new(&config, &device).with_kernels(options.kernels).valid();
         parameters = net.num_params();

@@ -18,6 +18,7 @@ use serde::Serialize;
 
 use crate::config::{sha256_hex, LoadedConfig};
 use crate::error::{Error, Result};
+use crate::model::device::ComputeDevice;
 use crate::model::input::InputEncoder;
 use crate::model::policy::LearnedPolicy;
 use crate::model::saved::{load_model, LoadedModel, CARD_FILE, WEIGHTS_FILE};
@@ -73,6 +74,8 @@ pub struct EvaluateOptions {
     pub policy: PolicyChoice,
     pub out: PathBuf,
     pub jobs: Option<usize>,
+    /// Where a model's network runs (baselines have none); the CPU is the reference.
+    pub device: ComputeDevice,
     pub force: bool,
     pub progress: bool,
 }
@@ -108,6 +111,8 @@ pub struct Timing {
     pub pushes_per_s: f64,
     pub policy_ms_per_push: f64,
     pub simulation_ms_per_push: f64,
+    /// Where the network ran (`cpu`, `cuda:N`; `none` for a baseline).
+    pub device: String,
 }
 
 /// `summary.json`.
@@ -221,7 +226,11 @@ pub fn run(options: &EvaluateOptions) -> Result<EvaluationSummary> {
     let config = &options.config.config;
     let rules_config = &config.evaluate;
     let resolution = config.world.heightmap_resolution;
-    let device = burn::tensor::Device::flex();
+    // Baselines run no network, so any device will do for them.
+    let device = match options.policy {
+        PolicyChoice::Model(_) => options.device.burn()?,
+        _ => burn::tensor::Device::flex(),
+    };
     let model = match &options.policy {
         PolicyChoice::Model(dir) => {
             let loaded = load_model(dir, &device)?;
@@ -435,6 +444,7 @@ pub fn run(options: &EvaluateOptions) -> Result<EvaluationSummary> {
             pushes_per_s: pushes as f64 / wall_seconds,
             policy_ms_per_push: per_push(policy_seconds),
             simulation_ms_per_push: per_push(simulation_seconds),
+            device: if model.is_some() { options.device.to_string() } else { "none".into() },
         },
     };
     if summary.push_cap_hits > 0 {

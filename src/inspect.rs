@@ -153,7 +153,11 @@ pub fn inspect_model(dir: &Path) -> Result<String> {
         loaded.model.num_params(),
         if card.mask_network.is_some() { " (two networks)" } else { "" }
     );
-    let sigma = t.kernel_sigma_px_224.map_or("none".to_string(), |s| format!("{s} px at 224"));
+    let sigma = match (t.kernel_sigma_px_224, t.kernel_start_height_tolerance_m) {
+        (None, _) => "none".to_string(),
+        (Some(s), None) => format!("{s} px at 224"),
+        (Some(s), Some(m)) => format!("{s} px at 224 over starts within {m} m of the push's height"),
+    };
     let losses: Vec<&str> = t.effective_losses().iter().map(|l| l.name()).collect();
     let _ = writeln!(
         out,
@@ -167,8 +171,14 @@ pub fn inspect_model(dir: &Path) -> Result<String> {
     let r = &card.result;
     let _ = writeln!(
         out,
-        "result: {} epochs ({}), best epoch {} with validation loss {:.5}, {} steps, {:.1} s",
-        r.epochs_run, r.stop_reason, r.best_epoch, r.best_validation_loss, r.optimizer_steps, r.train_seconds
+        "result: {} epochs ({}), best epoch {} with validation loss {:.5}, {} steps, {:.1} s{}",
+        r.epochs_run,
+        r.stop_reason,
+        r.best_epoch,
+        r.best_validation_loss,
+        r.optimizer_steps,
+        r.train_seconds,
+        if r.device.is_empty() { String::new() } else { format!(" on {}", r.device) }
     );
     let d = &card.data;
     let _ = writeln!(

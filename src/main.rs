@@ -6,6 +6,7 @@ use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
 
 use pushbox::config::Config;
+use pushbox::model::device::ComputeDevice;
 
 // The stages allocate and free many large buffers (heightmaps, Arrow columns, Parquet pages);
 // glibc's allocator returned them to the kernel and paid page faults each time (a third of
@@ -174,6 +175,10 @@ struct TrainArgs {
     /// reference) (default: the config's).
     #[arg(long, value_parser = ["fast", "burn"])]
     kernels: Option<String>,
+    /// Where the network runs: cpu (the reference, bit for bit), cuda / cuda:N (a binary built
+    /// with `--features cuda`) or wgpu (`--features wgpu`).
+    #[arg(long, default_value = "cpu", value_parser = parse_device)]
+    device: ComputeDevice,
     /// Worker threads (default: all cores).
     #[arg(long)]
     jobs: Option<usize>,
@@ -219,6 +224,10 @@ struct EvaluateArgs {
     /// reference) (default: the config's).
     #[arg(long, value_parser = ["fast", "burn"])]
     kernels: Option<String>,
+    /// Where the network runs: cpu (the reference, bit for bit), cuda / cuda:N (a binary built
+    /// with `--features cuda`) or wgpu (`--features wgpu`).
+    #[arg(long, default_value = "cpu", value_parser = parse_device)]
+    device: ComputeDevice,
     /// Worker threads (default: all cores). Outputs do not depend on it.
     #[arg(long)]
     jobs: Option<usize>,
@@ -302,6 +311,10 @@ struct BenchNetArgs {
     /// fast (pushbox's CPU kernels) or burn (burn's own ops, the reference).
     #[arg(long, value_parser = ["fast", "burn"], default_value = "fast")]
     kernels: String,
+    /// Where the network runs: cpu (the reference, bit for bit), cuda / cuda:N (a binary built
+    /// with `--features cuda`) or wgpu (`--features wgpu`).
+    #[arg(long, default_value = "cpu", value_parser = parse_device)]
+    device: ComputeDevice,
     /// Worker threads (default: all cores).
     #[arg(long)]
     jobs: Option<usize>,
@@ -326,6 +339,11 @@ struct BenchSimArgs {
     /// Also write the figures as JSON to this file.
     #[arg(long)]
     json: Option<PathBuf>,
+}
+
+/// `--device`: cpu, cuda or cuda:N.
+fn parse_device(text: &str) -> Result<ComputeDevice, String> {
+    text.parse().map_err(|e: pushbox::error::Error| e.to_string())
 }
 
 /// A flag's value that is a positive number or `none`.
@@ -425,6 +443,7 @@ fn train(args: TrainArgs) -> Result<()> {
         resume: args.resume,
         stop_after: args.stop_after,
         jobs: args.jobs,
+        device: args.device,
         progress: true,
     };
     let summary = pushbox::train::run(&options).with_context(|| format!("train into {} failed", args.out.display()))?;
@@ -480,6 +499,7 @@ fn evaluate(args: EvaluateArgs) -> Result<()> {
         policy,
         out: args.out.clone(),
         jobs: args.jobs,
+        device: args.device,
         force: args.force,
         progress: true,
     };
@@ -612,11 +632,13 @@ fn run(cli: Cli) -> Result<()> {
                 warmup: args.warmup,
                 steps: args.steps.max(1),
                 kernels: args.kernels.parse().map_err(anyhow::Error::msg)?,
+                device: args.device,
             };
             let result = pushbox::progress::worker_pool(args.jobs)?.install(|| pushbox::bench::bench_net(&options))?;
             let tag = format!(
-                "pushbox-{} burn-flex kernels={} threads={} mode={} res={} F={} C={} head_k={} batch={} params={}",
+                "pushbox-{} device={} kernels={} threads={} mode={} res={} F={} C={} head_k={} batch={} params={}",
                 pushbox::provenance::VERSION,
+                options.device,
                 options.kernels,
                 result.threads,
                 args.mode,

@@ -22,6 +22,8 @@ use serde::{Deserialize, Serialize};
 use crate::config::{LoadedConfig, LossTerm, TrainConfig};
 use crate::error::{Error, Result};
 use crate::model::data::{split_by_episode, ExperienceTable, Experiences};
+use crate::model::device::ComputeDevice;
+use crate::model::fast::Kernels;
 use crate::model::free_space::FreeSpace;
 use crate::model::input::{BoxInfo, InputEncoder};
 use crate::model::symmetry::Symmetry;
@@ -58,6 +60,8 @@ pub struct TrainOptions {
     /// Stop (with a checkpoint to resume from) after this many epochs of this invocation.
     pub stop_after: Option<u32>,
     pub jobs: Option<usize>,
+    /// Where the network trains; the CPU is the reference that reproduces bit for bit.
+    pub device: ComputeDevice,
     pub progress: bool,
 }
 
@@ -442,6 +446,8 @@ fn load_burnpack(model: &mut PushModel, path: &Path) -> Result<()> {
 
 impl<'o> Trainer<'o> {
     fn start(options: &'o TrainOptions) -> Result<Self> {
+        // Before anything is read or written: a device this binary cannot use is a usage error.
+        let inference_device = options.device.burn()?;
         let config = &options.config.config;
         let train_config = config.train.clone();
         let resolution = config.world.heightmap_resolution as usize;
@@ -512,8 +518,11 @@ impl<'o> Trainer<'o> {
             Source::Stream(table.clone())
         };
 
-        let device = Device::flex().autodiff();
+        let device = inference_device.clone().autodiff();
         device.seed(train_config.seed);
+        if train_config.kernels == Kernels::Fast && !options.device.runs_fast_kernels() {
+            tracing::info!("training on {}: burn's own ops (pushbox's kernels are CPU-only)", options.device);
+        }
         let (net_config, mask_config) = network_configs(&train_config, resolution);
         let mut model = PushModel::new(&net_config, mask_config.as_ref(), &device).with_kernels(train_config.kernels);
         let mut best = model.valid();
@@ -572,7 +581,7 @@ impl<'o> Trainer<'o> {
             data_sha256,
             fingerprint,
             device,
-            inference_device: Device::flex(),
+            inference_device,
             model,
             best,
             average,
@@ -997,6 +1006,7 @@ impl<'o> Trainer<'o> {
                 stop_reason: stop_reason.into(),
                 optimizer_steps: self.state.optimizer_steps,
                 train_seconds: self.state.train_seconds,
+                device: self.options.device.to_string(),
             },
             tensors: tensor_naming(self.train_config.model),
         };

@@ -262,6 +262,13 @@ fn bad_input_is_refused_with_a_clear_error_and_no_output() {
     // An unknown policy, and neither a model nor a policy.
     assert_refused(&evaluate(&out, &["--policy", "greedy"]), &["greedy", "random, edge or toward-box"]);
     assert_refused(&evaluate(&out, &[]), &["--model"]);
+    // A device this binary has no backend for.
+    if !cfg!(feature = "wgpu") {
+        assert_refused(
+            &evaluate(&out, &["--model", model.to_str().unwrap(), "--device", "wgpu"]),
+            &["device wgpu", "--features wgpu"],
+        );
+    }
     assert!(!out.exists());
 
     // An existing --out.

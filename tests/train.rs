@@ -255,6 +255,10 @@ fn free_space_term_symmetry_augmentation_and_weight_average_train_reproducibly()
     assert_eq!(weights(&a), weights(&b), "same seed and settings, different weights");
     assert_eq!(losses(&python_view(&a)), losses(&python_view(&b)));
     assert_ne!(weights(&a), weights(&plain), "the additions changed nothing");
+    let inspected = pushbox().arg("inspect").arg(&a).output().expect("the binary runs");
+    let text = String::from_utf8_lossy(&inspected.stdout);
+    assert!(inspected.status.success(), "{}", String::from_utf8_lossy(&inspected.stderr));
+    assert!(text.contains("over starts within 0.01 m of the push's height") && text.contains(" on cpu"), "{text}");
 }
 
 /// The fast kernels and burn's own ops compute the same training losses, batch statistics and
@@ -427,6 +431,10 @@ fn bad_input_is_refused_with_a_clear_error_and_no_output() {
     assert_refused(&train(&out, &["--free-space-weight=-1"]), &["train.free_space_weight", ">= 0"]);
     assert_refused(&train(&out, &["--ema-decay", "1"]), &["train.ema_decay", "[0, 1)"]);
     assert_refused(&train(&out, &["--kernel-start-height-tolerance", "0"]), &["--kernel-start-height-tolerance", "positive"]);
+    assert_refused(&train(&out, &["--device", "gpu"]), &["--device", "expected cpu, cuda, cuda:N"]);
+    if !cfg!(feature = "cuda") {
+        assert_refused(&train(&out, &["--device", "cuda:1"]), &["cuda:1", "--features cuda"]);
+    }
     assert!(!out.exists());
 
     // A diverging run stops with a clear error and leaves no model.

@@ -4,6 +4,7 @@
 
 pub mod averaging;
 pub mod data;
+pub mod device;
 pub mod fast;
 pub mod free_space;
 pub mod input;

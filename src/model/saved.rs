@@ -176,6 +176,9 @@ pub struct TrainResult {
     pub stop_reason: String,
     pub optimizer_steps: u64,
     pub train_seconds: f64,
+    /// Where the last invocation trained (`cpu`, `cuda:N`); cards older than the field say "".
+    #[serde(default)]
+    pub device: String,
 }
 
 /// `config.json`: the model card.

@@ -417,14 +417,62 @@ pub fn max_pool2x2(pool: &MaxPool2d, x: Tensor<4>, kernels: Kernels) -> Tensor<4
 /// aligned-corner upsampling.
 pub fn upsample2x(up: &Interpolate2d, x: Tensor<4>, kernels: Kernels) -> Tensor<4> {
     if !fast_on(kernels, &x) {
+        if x.device() != burn::tensor::Device::flex() {
+            // burn 0.22's GPU (cubecl) backends have no backward pass for bilinear interpolation
+            // ("not supported by JIT backend"), so there it runs as products with its matrices.
+            return upsample2x_by_matmul(x);
+        }
         return up.forward(x);
     }
     Tensor::from_dispatch(<Dispatch as FastOps>::upsample2x(x.into_dispatch()))
 }
 
+/// x2 bilinear, aligned-corner upsampling as Y = A X A^T, in plain 2-D matrix products (which
+/// every backend differentiates).
+fn upsample2x_by_matmul(x: Tensor<4>) -> Tensor<4> {
+    let [b, c, h, w] = x.dims();
+    let device = x.device();
+    let along_w = interpolation_matrix(w, &device).transpose(); // [w, 2w]
+    let along_h = interpolation_matrix(h, &device).transpose(); // [h, 2h]
+    let y = x.reshape([b * c * h, w]).matmul(along_w); // [bch, 2w]
+    let y = y.reshape([b * c, h, 2 * w]).swap_dims(1, 2).reshape([b * c * 2 * w, h]).matmul(along_h);
+    y.reshape([b * c, 2 * w, 2 * h]).swap_dims(1, 2).reshape([b, c, 2 * h, 2 * w])
+}
+
+/// The (2n x n) matrix of aligned-corner linear interpolation from n samples to 2n.
+fn interpolation_matrix(n: usize, device: &burn::tensor::Device) -> Tensor<2> {
+    let out = 2 * n;
+    let mut m = vec![0f32; out * n];
+    for i in 0..out {
+        let source = if n > 1 { i as f64 * (n - 1) as f64 / (out - 1) as f64 } else { 0.0 };
+        let low = (source.floor() as usize).min(n - 1);
+        let high = (low + 1).min(n - 1);
+        let frac = (source - low as f64) as f32;
+        m[i * n + low] += 1.0 - frac;
+        m[i * n + high] += frac;
+    }
+    Tensor::from_data(burn::tensor::TensorData::new(m, [out, n]), device)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn upsampling_by_matmul_equals_burns_bilinear_interpolation() {
+        use burn::nn::interpolate::{Interpolate2dConfig, InterpolateMode};
+        let device = burn::tensor::Device::flex();
+        let up = Interpolate2dConfig::new().with_scale_factor(Some([2.0, 2.0])).with_mode(InterpolateMode::Linear).init();
+        for [h, w] in [[1, 1], [2, 3], [4, 4], [7, 5]] {
+            let x = Tensor::<4>::random([2, 3, h, w], burn::tensor::Distribution::Default, &device);
+            let reference: Vec<f32> = up.forward(x.clone()).into_data().try_to_vec::<f32>().unwrap();
+            let by_matmul: Vec<f32> = upsample2x_by_matmul(x).into_data().try_to_vec::<f32>().unwrap();
+            assert_eq!(reference.len(), by_matmul.len());
+            for (a, b) in reference.iter().zip(&by_matmul) {
+                assert!((a - b).abs() < 1e-5, "{h} x {w}: {a} vs {b}");
+            }
+        }
+    }
     use burn::nn::conv::Conv2dConfig;
     use burn::tensor::{Device, Distribution};
 

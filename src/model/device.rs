@@ -1,0 +1,129 @@
+//! Where the network runs: the CPU (burn's Flex backend with pushbox's own kernels, the reference
+//! that reproduces bit for bit) or a GPU through burn's own ops (pushbox's kernels are CPU-only):
+//! CUDA in a binary built with the `cuda` cargo feature, wgpu (Vulkan, Metal, DX12) with `wgpu`.
+
+use std::fmt;
+use std::str::FromStr;
+
+use burn::tensor::Device;
+
+use crate::error::{Error, Result};
+
+/// A compute device as written on the command line: `cpu`, `cuda`, `cuda:N` or `wgpu`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ComputeDevice {
+    #[default]
+    Cpu,
+    /// The GPU with this CUDA index.
+    Cuda(usize),
+    /// wgpu's default adapter: a high-power GPU first; `CUBECL_WGPU_DEFAULT_DEVICE` (for
+    /// example `DiscreteGpu(1)` or `Cpu`) picks another.
+    Wgpu,
+}
+
+impl ComputeDevice {
+    /// Whether this binary was built with the backend the device needs.
+    pub fn built(self) -> bool {
+        match self {
+            ComputeDevice::Cpu => true,
+            ComputeDevice::Cuda(_) => cfg!(feature = "cuda"),
+            ComputeDevice::Wgpu => cfg!(feature = "wgpu"),
+        }
+    }
+
+    /// The burn device; a GPU device in a binary built without its backend is an error that
+    /// says how to build one.
+    pub fn burn(self) -> Result<Device> {
+        match self {
+            ComputeDevice::Cpu => Ok(Device::flex()),
+            #[cfg(feature = "cuda")]
+            ComputeDevice::Cuda(index) => Ok(Device::cuda(index)),
+            #[cfg(feature = "wgpu")]
+            ComputeDevice::Wgpu => Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
+            #[allow(unreachable_patterns)]
+            _ => {
+                let feature = if matches!(self, ComputeDevice::Wgpu) { "wgpu" } else { "cuda" };
+                Err(Error::Invalid(format!(
+                    "device {self}: this pushbox binary was built without that backend; build it with \
+                     `cargo build --release --features {feature}` (see the README's GPU section)"
+                )))
+            }
+        }
+    }
+
+    /// Whether pushbox's own CPU kernels can run here (they need burn's Flex backend).
+    pub fn runs_fast_kernels(self) -> bool {
+        self == ComputeDevice::Cpu
+    }
+}
+
+impl fmt::Display for ComputeDevice {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            ComputeDevice::Cpu => f.write_str("cpu"),
+            ComputeDevice::Cuda(index) => write!(f, "cuda:{index}"),
+            ComputeDevice::Wgpu => f.write_str("wgpu"),
+        }
+    }
+}
+
+impl serde::Serialize for ComputeDevice {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> std::result::Result<S::Ok, S::Error> {
+        serializer.collect_str(self)
+    }
+}
+
+impl FromStr for ComputeDevice {
+    type Err = Error;
+
+    fn from_str(text: &str) -> Result<Self> {
+        let invalid = || Error::Invalid(format!("device {text:?}: expected cpu, cuda, cuda:N (N a GPU index) or wgpu"));
+        match text {
+            "cpu" => Ok(ComputeDevice::Cpu),
+            "wgpu" => Ok(ComputeDevice::Wgpu),
+            "cuda" => Ok(ComputeDevice::Cuda(0)),
+            _ => text
+                .strip_prefix("cuda:")
+                .and_then(|index| index.parse().ok())
+                .map(ComputeDevice::Cuda)
+                .ok_or_else(invalid),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn devices_parse_print_and_round_trip() {
+        for (text, device) in [
+            ("cpu", ComputeDevice::Cpu),
+            ("cuda:0", ComputeDevice::Cuda(0)),
+            ("cuda:3", ComputeDevice::Cuda(3)),
+            ("wgpu", ComputeDevice::Wgpu),
+        ] {
+            assert_eq!(text.parse::<ComputeDevice>().unwrap(), device);
+            assert_eq!(device.to_string(), text);
+        }
+        assert_eq!("cuda".parse::<ComputeDevice>().unwrap(), ComputeDevice::Cuda(0));
+        for bad in ["gpu", "cuda:", "cuda:x", "cuda:-1", "CPU", "wgpu:0", ""] {
+            let message = bad.parse::<ComputeDevice>().unwrap_err().to_string();
+            assert!(message.contains("expected cpu, cuda, cuda:N (N a GPU index) or wgpu"), "{bad}: {message}");
+        }
+    }
+
+    #[test]
+    fn the_cpu_is_flex_and_a_gpu_needs_the_cuda_build() {
+        assert_eq!(ComputeDevice::Cpu.burn().unwrap(), Device::flex());
+        assert!(ComputeDevice::Cpu.runs_fast_kernels());
+        assert!(!ComputeDevice::Cuda(0).runs_fast_kernels());
+        assert!(!ComputeDevice::Wgpu.runs_fast_kernels());
+        for (device, feature) in [(ComputeDevice::Cuda(1), "cuda"), (ComputeDevice::Wgpu, "wgpu")] {
+            if !device.built() {
+                let message = device.burn().unwrap_err().to_string();
+                assert!(message.contains(&device.to_string()) && message.contains(&format!("--features {feature}")), "{message}");
+            }
+        }
+    }
+}
