@@ -19,7 +19,7 @@ use parquet::basic::{Compression, Encoding, ZstdLevel};
 use parquet::file::properties::EnabledStatistics;
 use parquet::schema::types::ColumnPath;
 use parquet::file::metadata::KeyValue;
-use parquet::file::properties::WriterProperties;
+use parquet::file::properties::{WriterProperties, WriterVersion};
 use rayon::prelude::*;
 use serde::Serialize;
 
@@ -39,6 +39,8 @@ pub const DATASET: &str = "dataset.json";
 pub const FORMAT: &str = "pushbox.dataset/1";
 /// Push sources, in dictionary order (the proto enum's values 1, 2, 3).
 pub const SOURCES: [&str; 3] = ["random", "edge", "policy"];
+/// The fixed-size heightmap columns, nearly all of the data.
+const HEIGHTMAP_COLUMNS: [&str; 2] = ["heightmap", "next_heightmap"];
 /// Uncompressed bytes of heightmap data aimed at per row group.
 const ROW_GROUP_BYTES: usize = 16 << 20;
 
@@ -173,17 +175,22 @@ fn parquet_error(path: &Path, e: impl std::fmt::Display) -> Error {
 fn writer_properties(row_group_rows: usize, provenance_json: Option<&str>) -> WriterProperties {
     let mut builder = WriterProperties::builder();
     // Heightmaps are nearly all of the data. Dictionary encoding them cost a third of extract's
-    // time; byte-stream-split floats compress about as well under zstd and encode far faster.
-    // Per-page min/max statistics of heightmap pixels are of no use to readers.
-    for column in ["heightmap", "next_heightmap"] {
+    // time; byte-stream-split cost a tenth for a 15% smaller file; plain floats under zstd are
+    // still smaller than pyarrow's defaults. Per-page min/max statistics of heightmap pixels are
+    // of no use to readers.
+    for column in HEIGHTMAP_COLUMNS {
         let path = ColumnPath::new(vec![column.to_string(), "list".to_string(), "item".to_string()]);
         builder = builder
             .set_column_dictionary_enabled(path.clone(), false)
-            .set_column_encoding(path.clone(), Encoding::BYTE_STREAM_SPLIT)
+            .set_column_encoding(path.clone(), Encoding::PLAIN)
             .set_column_statistics_enabled(path, EnabledStatistics::None);
     }
     builder
         .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("zstd level 3 exists")))
+        // Data page v2 compresses the values straight into the page; v1 first copies levels and
+        // values into one buffer and then regrows the output buffer (two extra copies of every
+        // page, a tenth of extract's time).
+        .set_writer_version(WriterVersion::PARQUET_2_0)
         .set_max_row_group_row_count(Some(row_group_rows))
         .set_created_by(format!("pushbox {}", provenance::VERSION))
         .set_key_value_metadata(
@@ -237,15 +244,15 @@ fn decode(path: &Path, model: &RewardModel) -> Result<EpisodeRows> {
     let log = EpisodeLog::read(path)?;
     let box_u: f64 = log.meta("box_u")?;
     let box_v: f64 = log.meta("box_v")?;
-    let distances: Vec<f32> = log.heightmaps.iter().map(|hm| model.mean_distance(hm, box_u, box_v)).collect();
+    let distances: Vec<f32> = (0..log.heightmap_count()).map(|i| model.mean_distance(log.heightmap(i), box_u, box_v)).collect();
     let rewards = log
         .outcomes
         .iter()
         .enumerate()
         .map(|(t, outcome)| {
             model.transition_with_distances(
-                &log.heightmaps[t],
-                &log.heightmaps[t + 1],
+                log.heightmap(t),
+                log.heightmap(t + 1),
                 distances[t],
                 distances[t + 1],
                 outcome.new_in_box,
@@ -264,65 +271,62 @@ fn decode(path: &Path, model: &RewardModel) -> Result<EpisodeRows> {
     })
 }
 
-/// Appends the rows of several episodes as one record batch.
-fn experience_batch(schema: &SchemaRef, episodes: &[EpisodeRows], first_index: u64) -> Result<RecordBatch> {
-    let rows: usize = episodes.iter().map(|e| e.rewards.len()).sum();
+/// The rows of one episode as a record batch. The heightmap columns are two overlapping slices
+/// of the log's heightmap buffer (maps 0..n and 1..n+1), not copies.
+fn experience_batch(schema: &SchemaRef, e: &EpisodeRows, first_index: u64) -> Result<RecordBatch> {
+    let rows = e.rewards.len();
     let mut index = Vec::with_capacity(rows);
     let mut episode_index = Vec::with_capacity(rows);
     let mut step = Vec::with_capacity(rows);
     let (mut is_first, mut is_last, mut terminated, mut truncated) = (vec![], vec![], vec![], vec![]);
     let (mut box_u, mut box_v, mut box_side, mut box_width) = (vec![], vec![], vec![], vec![]);
     let (mut rot, mut row, mut col, mut source) = (vec![], vec![], vec![], vec![]);
-    let (mut hm, mut next_hm) = (Vec::new(), Vec::new());
     let (mut change, mut r_change, mut dist, mut next_dist, mut r_dist) = (vec![], vec![], vec![], vec![], vec![]);
     let (mut in_box, mut on_floor, mut r_box, mut r_push) = (vec![], vec![], vec![], vec![]);
     let mut next = first_index;
-    for e in episodes {
-        let n = e.rewards.len();
-        let ep: u32 = e.log.meta("episode_index")?;
-        for (t, ((push, outcome), r)) in e.log.pushes.iter().zip(&e.log.outcomes).zip(&e.rewards).enumerate() {
-            index.push(next);
-            next += 1;
-            episode_index.push(ep);
-            step.push(t as u32);
-            is_first.push(t == 0);
-            is_last.push(t + 1 == n);
-            let done = outcome.on_table == 0;
-            terminated.push(done);
-            truncated.push(t + 1 == n && !done);
-            box_u.push(e.box_u as f32);
-            box_v.push(e.box_v as f32);
-            box_side.push(e.box_side);
-            box_width.push(e.box_width_m);
-            rot.push(push.rotation as u8);
-            row.push(push.row as u16);
-            col.push(push.col as u16);
-            source.push(match proto::PushSource::try_from(push.source) {
-                Ok(proto::PushSource::Edge) => 1u8,
-                Ok(proto::PushSource::Policy) => 2,
-                _ => 0,
-            });
-            hm.extend_from_slice(&e.log.heightmaps[t]);
-            next_hm.extend_from_slice(&e.log.heightmaps[t + 1]);
-            change.push(r.change_pixels);
-            r_change.push(r.reward_change);
-            dist.push(r.mean_dist);
-            next_dist.push(r.next_mean_dist);
-            r_dist.push(r.reward_dist);
-            in_box.push(outcome.new_in_box as u8);
-            on_floor.push(outcome.new_on_floor as u8);
-            r_box.push(r.reward_box);
-            r_push.push(r.reward_push);
-        }
+    let ep: u32 = e.log.meta("episode_index")?;
+    for (t, ((push, outcome), r)) in e.log.pushes.iter().zip(&e.log.outcomes).zip(&e.rewards).enumerate() {
+        index.push(next);
+        next += 1;
+        episode_index.push(ep);
+        step.push(t as u32);
+        is_first.push(t == 0);
+        is_last.push(t + 1 == rows);
+        let done = outcome.on_table == 0;
+        terminated.push(done);
+        truncated.push(t + 1 == rows && !done);
+        box_u.push(e.box_u as f32);
+        box_v.push(e.box_v as f32);
+        box_side.push(e.box_side);
+        box_width.push(e.box_width_m);
+        rot.push(push.rotation as u8);
+        row.push(push.row as u16);
+        col.push(push.col as u16);
+        source.push(match proto::PushSource::try_from(push.source) {
+            Ok(proto::PushSource::Edge) => 1u8,
+            Ok(proto::PushSource::Policy) => 2,
+            _ => 0,
+        });
+        change.push(r.change_pixels);
+        r_change.push(r.reward_change);
+        dist.push(r.mean_dist);
+        next_dist.push(r.next_mean_dist);
+        r_dist.push(r.reward_dist);
+        in_box.push(outcome.new_in_box as u8);
+        on_floor.push(outcome.new_on_floor as u8);
+        r_box.push(r.reward_box);
+        r_push.push(r.reward_push);
     }
     let pixels = match schema.field_with_name("heightmap").map(|f| f.data_type().clone()) {
         Ok(DataType::FixedSizeList(_, n)) => n,
         _ => unreachable!("the experience schema has a fixed-size heightmap"),
     };
-    let list = |values: Vec<f32>| -> Result<ArrayRef> {
+    let width = pixels as usize;
+    let list = |first_map: usize| -> Result<ArrayRef> {
         let item = Arc::new(Field::new("item", DataType::Float32, false));
+        let values = e.log.heightmaps.slice(first_map * width, rows * width);
         Ok(Arc::new(
-            FixedSizeListArray::try_new(item, pixels, Arc::new(Float32Array::from(values)), None)
+            FixedSizeListArray::try_new(item, pixels, Arc::new(Float32Array::new(values, None)), None)
                 .map_err(|e| Error::Invalid(format!("building a heightmap column: {e}")))?,
         ))
     };
@@ -347,8 +351,8 @@ fn experience_batch(schema: &SchemaRef, episodes: &[EpisodeRows], first_index: u
         Arc::new(UInt16Array::from(row)),
         Arc::new(UInt16Array::from(col)),
         Arc::new(sources),
-        list(hm)?,
-        list(next_hm)?,
+        list(0)?,
+        list(1)?,
         Arc::new(UInt32Array::from(change)),
         Arc::new(Float32Array::from(r_change)),
         Arc::new(Float32Array::from(dist)),
@@ -457,21 +461,29 @@ impl ParallelWriter {
         self.row_groups += 1;
         // Every column of ours is one leaf: column i is encoded by writer i, batch after batch.
         let fields: Vec<_> = self.schema.fields().iter().cloned().collect();
-        let chunks: Vec<parquet::errors::Result<_>> = writers
+        let schema_descr = self.writer.schema_descr();
+        let properties = self.writer.properties();
+        let chunks: Vec<parquet::errors::Result<EncodedChunk>> = writers
             .into_par_iter()
             .enumerate()
             .map(|(i, mut writer)| {
+                if HEIGHTMAP_COLUMNS.contains(&fields[i].name().as_str()) {
+                    return encode_fixed_size_floats(schema_descr.column(i), properties.clone(), &batches, i);
+                }
                 for batch in &batches {
                     for leaf in parquet::arrow::arrow_writer::compute_leaves(&fields[i], batch.column(i))? {
                         writer.write(&leaf)?;
                     }
                 }
-                writer.close()
+                Ok(EncodedChunk::Arrow(writer.close()?))
             })
             .collect();
         let mut row_group = self.writer.next_row_group()?;
         for chunk in chunks {
-            chunk?.append_to_row_group(&mut row_group)?;
+            match chunk? {
+                EncodedChunk::Arrow(chunk) => chunk.append_to_row_group(&mut row_group)?,
+                EncodedChunk::Raw(bytes, close) => row_group.append_column(&bytes, close)?,
+            }
         }
         row_group.close()?;
         Ok(())
@@ -485,6 +497,58 @@ impl ParallelWriter {
         self.writer.close()?;
         Ok(())
     }
+}
+
+/// One column chunk of a row group, encoded and waiting to be appended in column order.
+enum EncodedChunk {
+    Arrow(parquet::arrow::arrow_writer::ArrowColumnChunk),
+    Raw(bytes::Bytes, parquet::column::writer::ColumnCloseResult),
+}
+
+/// Encodes a column of non-null fixed-size float lists (a heightmap) with Parquet's column
+/// writer directly. The Arrow path computes repetition and definition levels and gathers values
+/// one by one; for fixed-size lists every row has the same levels, so one row's levels serve all
+/// rows and the values go in as contiguous slices. That path was about a third of extract's
+/// time. The chunk is the same Parquet data: required list of required floats, same encoding and
+/// compression settings.
+fn encode_fixed_size_floats(
+    descr: parquet::schema::types::ColumnDescPtr,
+    properties: parquet::file::properties::WriterPropertiesPtr,
+    batches: &[RecordBatch],
+    column: usize,
+) -> parquet::errors::Result<EncodedChunk> {
+    use arrow::array::{Array, AsArray};
+    use arrow::datatypes::Float32Type;
+    use parquet::data_type::FloatType;
+    let (max_def, max_rep) = (descr.max_def_level(), descr.max_rep_level());
+    let mut sink = parquet::file::writer::TrackedWrite::new(Vec::new());
+    let close = {
+        let page_writer = parquet::file::writer::SerializedPageWriter::new(&mut sink);
+        let mut writer = parquet::column::writer::get_typed_column_writer::<FloatType>(
+            parquet::column::writer::get_column_writer(descr, properties, Box::new(page_writer)),
+        );
+        let (mut def_levels, mut rep_levels) = (Vec::new(), Vec::new());
+        for batch in batches {
+            let list = batch.column(column).as_fixed_size_list_opt().ok_or_else(|| {
+                parquet::errors::ParquetError::General(format!("column {column} is not a fixed-size list"))
+            })?;
+            let width = list.value_length() as usize;
+            if def_levels.len() != width {
+                def_levels = vec![max_def; width];
+                rep_levels = vec![max_rep; width];
+                if let Some(first) = rep_levels.first_mut() {
+                    *first = 0;
+                }
+            }
+            let values = list.values().as_primitive::<Float32Type>().values();
+            for row in 0..list.len() {
+                let start = list.value_offset_at(row);
+                writer.write_batch(&values[start..start + width], Some(&def_levels), Some(&rep_levels))?;
+            }
+        }
+        writer.close()?
+    };
+    Ok(EncodedChunk::Raw(bytes::Bytes::from(sink.into_inner()?), close))
 }
 
 /// Removes temporary outputs if the stage fails before renaming them.
@@ -657,7 +721,7 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
             good.par_iter()
                 .zip(firsts.par_iter())
                 .filter(|((_, rows), _)| !rows.rewards.is_empty())
-                .map(|((_, rows), &first)| experience_batch(&schema, std::slice::from_ref(rows), first))
+                .map(|((_, rows), &first)| experience_batch(&schema, rows, first))
                 .collect()
         });
         for batch in batches {
@@ -840,4 +904,65 @@ struct DatasetInfo {
     files: DatasetFiles,
     columns: Vec<ColumnRecord>,
     provenance: Provenance,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use arrow::array::{Array, AsArray};
+    use arrow::datatypes::Float32Type;
+    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+
+    fn heightmap_batch(schema: &SchemaRef, rows: usize, width: usize, seed: usize) -> RecordBatch {
+        let values: Vec<f32> = (0..rows * width).map(|i| ((i * 7 + seed * 13) % 101) as f32 * 0.01).collect();
+        let item = Arc::new(Field::new("item", DataType::Float32, false));
+        let list = FixedSizeListArray::try_new(item, width as i32, Arc::new(Float32Array::from(values)), None).unwrap();
+        let ids = UInt32Array::from_iter_values((0..rows as u32).map(|r| r + 1000 * seed as u32));
+        RecordBatch::try_new(schema.clone(), vec![Arc::new(ids), Arc::new(list)]).unwrap()
+    }
+
+    /// The direct column writer must give what the Arrow writer gives: same values, across
+    /// several batches per row group, several row groups and several pages per chunk.
+    #[test]
+    fn fixed_size_heightmap_columns_read_back_as_written() {
+        let width = 300;
+        let item = Arc::new(Field::new("item", DataType::Float32, false));
+        let schema: SchemaRef = Arc::new(Schema::new(vec![
+            Field::new("id", DataType::UInt32, false),
+            Field::new("heightmap", DataType::FixedSizeList(item, width as i32), false),
+        ]));
+        let batches: Vec<RecordBatch> = [3, 1, 4, 1, 5].iter().enumerate().map(|(i, &rows)| heightmap_batch(&schema, rows, width, i)).collect();
+        let dir = std::env::temp_dir().join(format!("pushbox-extract-unit-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("direct.parquet");
+        let properties = WriterProperties::builder()
+            .set_writer_version(WriterVersion::PARQUET_2_0)
+            .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).unwrap()))
+            .set_data_page_size_limit(2000)
+            .build();
+        let mut writer = ParallelWriter::new(File::create(&path).unwrap(), &schema, properties, 4).unwrap();
+        for batch in &batches {
+            writer.write(batch.clone()).unwrap();
+        }
+        writer.close(KeyValue::new("k".to_string(), "v".to_string())).unwrap();
+
+        let reader = ParquetRecordBatchReaderBuilder::try_new(File::open(&path).unwrap()).unwrap();
+        let metadata = reader.metadata().clone();
+        assert!(metadata.num_row_groups() >= 3, "{} row groups", metadata.num_row_groups());
+        let read: Vec<RecordBatch> = reader.build().unwrap().map(|b| b.unwrap()).collect();
+        let read = arrow::compute::concat_batches(&read[0].schema(), &read).unwrap();
+        let written = arrow::compute::concat_batches(&schema, &batches).unwrap();
+        assert_eq!(read.schema().field(1), written.schema().field(1));
+        assert_eq!(read.num_rows(), 14);
+        let (got, want) = (read.column(1).as_fixed_size_list(), written.column(1).as_fixed_size_list());
+        for row in 0..want.len() {
+            assert_eq!(
+                got.value(row).as_primitive::<Float32Type>().values(),
+                want.value(row).as_primitive::<Float32Type>().values(),
+                "row {row}"
+            );
+        }
+        assert_eq!(read.column(0).as_ref(), written.column(0).as_ref());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

@@ -5,6 +5,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use arrow::buffer::ScalarBuffer;
 use foxglove::messages as fg;
 use prost::Message;
 
@@ -21,8 +22,9 @@ pub struct EpisodeLog {
     pub sha256: String,
     pub bytes: u64,
     pub resolution: usize,
-    /// HM1 before every push and after the last, row-major metres.
-    pub heightmaps: Vec<Vec<f32>>,
+    /// HM1 before every push and after the last, row-major metres, back to back (`heightmap(i)`
+    /// is one map). One buffer, so the experience columns slice it instead of copying.
+    pub heightmaps: ScalarBuffer<f32>,
     pub pushes: Vec<proto::Push>,
     pub outcomes: Vec<proto::PushOutcome>,
     pub metadata: BTreeMap<String, String>,
@@ -35,6 +37,22 @@ impl EpisodeLog {
             path: path.to_path_buf(),
             problem: problem.into(),
         }
+    }
+
+    /// Pixels of one heightmap.
+    pub fn pixels(&self) -> usize {
+        self.resolution * self.resolution
+    }
+
+    /// How many heightmaps the log holds (pushes + 1).
+    pub fn heightmap_count(&self) -> usize {
+        self.heightmaps.len().checked_div(self.pixels()).unwrap_or(0)
+    }
+
+    /// Heightmap `i` (before push `i`; the last one after the last push).
+    pub fn heightmap(&self, i: usize) -> &[f32] {
+        let pixels = self.pixels();
+        &self.heightmaps[i * pixels..(i + 1) * pixels]
     }
 
     /// A metadata value, parsed.
@@ -81,7 +99,16 @@ impl EpisodeLog {
             }
         }
 
-        let mut heightmaps = Vec::new();
+        // Sized from the metadata when it is plausible (a damaged value only costs regrowth).
+        let expected_values = metadata
+            .get("pushes")
+            .zip(metadata.get("heightmap_resolution"))
+            .and_then(|(n, r)| {
+                let r = r.parse::<usize>().ok()?;
+                n.parse::<usize>().ok()?.checked_add(1)?.checked_mul(r.checked_mul(r)?)
+            })
+            .filter(|&values| values <= 1 << 28);
+        let mut heightmaps: Vec<f32> = Vec::with_capacity(expected_values.unwrap_or(0));
         let mut pushes = Vec::new();
         let mut outcomes = Vec::new();
         let mut resolution = None;
@@ -108,13 +135,7 @@ impl EpisodeLog {
                     if *resolution.get_or_insert(n) != n || image.data.len() != n * n * 4 {
                         return Err(Self::input_error(path, format!("{TOPIC_HEIGHTMAP}: images change size or are short")));
                     }
-                    heightmaps.push(
-                        image
-                            .data
-                            .chunks_exact(4)
-                            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                            .collect(),
-                    );
+                    heightmaps.extend(image.data.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])));
                 }
                 TOPIC_PUSH => pushes.push(proto::Push::decode(message.data.as_ref()).map_err(decode_error)?),
                 TOPIC_OUTCOME => outcomes.push(proto::PushOutcome::decode(message.data.as_ref()).map_err(decode_error)?),
@@ -126,7 +147,7 @@ impl EpisodeLog {
             sha256: crate::config::sha256_hex(&bytes),
             bytes: bytes.len() as u64,
             resolution: resolution.unwrap_or(0),
-            heightmaps,
+            heightmaps: ScalarBuffer::from(heightmaps),
             pushes,
             outcomes,
             metadata,
@@ -139,14 +160,14 @@ impl EpisodeLog {
     fn check_consistency(&self) -> Result<()> {
         let n: usize = self.meta("pushes")?;
         let res: usize = self.meta("heightmap_resolution")?;
-        if self.pushes.len() != n || self.outcomes.len() != n || self.heightmaps.len() != n + 1 {
+        if self.pushes.len() != n || self.outcomes.len() != n || self.heightmap_count() != n + 1 {
             return Err(Self::input_error(
                 &self.path,
                 format!(
                     "the metadata records {n} pushes but the log holds {} {TOPIC_PUSH}, {} {TOPIC_OUTCOME} and {} {TOPIC_HEIGHTMAP} messages (expected pushes + 1)",
                     self.pushes.len(),
                     self.outcomes.len(),
-                    self.heightmaps.len()
+                    self.heightmap_count()
                 ),
             ));
         }

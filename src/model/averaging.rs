@@ -75,7 +75,7 @@ mod tests {
         let mut ids: Vec<_> = collect.0.keys().copied().collect();
         ids.sort_by_key(|id| id.val());
         ids.iter()
-            .flat_map(|id| collect.0[id].to_vec::<f32>().expect("f32 tensors"))
+            .flat_map(|id| collect.0[id].try_to_vec::<f32>().expect("f32 tensors"))
             .collect()
     }
 

@@ -311,7 +311,7 @@ fn score_map_figure(entry: &ModelEntry, rollout: &Path) -> Result<(String, Vec<u
         side: log.meta::<u8>("box_side")?,
         inner_width_m: log.meta::<f64>("box_inner_width_m")? as f32,
     };
-    let maps = policy.maps(&log.heightmaps[0], &info)?;
+    let maps = policy.maps(log.heightmap(0), &info)?;
     let plane = n * n;
     let best = maps
         .score
@@ -386,7 +386,7 @@ fn rollout_figure(rollout: &Path, label: &str) -> Result<(String, Vec<u8>)> {
     );
     let panel = Panel {
         title: "first heightmap (m)".into(),
-        values: &log.heightmaps[0],
+        values: log.heightmap(0),
         resolution: n,
         bar_label: "height (m)".into(),
         arrows,
