@@ -172,7 +172,8 @@ fn parquet_error(path: &Path, e: impl std::fmt::Display) -> Error {
     }
 }
 
-fn writer_properties(row_group_rows: usize, provenance_json: Option<&str>) -> WriterProperties {
+/// `row_values`: values per row of the widest column (one heightmap's pixels).
+fn writer_properties(row_group_rows: usize, row_values: usize, provenance_json: Option<&str>) -> WriterProperties {
     let mut builder = WriterProperties::builder();
     // Heightmaps are nearly all of the data. Dictionary encoding them cost a third of extract's
     // time; byte-stream-split cost a tenth for a 15% smaller file; plain floats under zstd are
@@ -191,6 +192,9 @@ fn writer_properties(row_group_rows: usize, provenance_json: Option<&str>) -> Wr
         // values into one buffer and then regrows the output buffer (two extra copies of every
         // page, a tenth of extract's time).
         .set_writer_version(WriterVersion::PARQUET_2_0)
+        // A write of one heightmap row fits one mini-batch; with the default 1,024 levels, the
+        // column writer scans the row's repetition levels value by value for the record's end.
+        .set_write_batch_size(row_values.max(1024))
         .set_max_row_group_row_count(Some(row_group_rows))
         .set_created_by(format!("pushbox {}", provenance::VERSION))
         .set_key_value_metadata(
@@ -624,7 +628,7 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
     let file = File::create(&experiences_tmp).map_err(|e| Error::io(&experiences_tmp, e))?;
     // Provenance needs every input's hash, known only at the end; Parquet writes key-value
     // metadata with the footer, so it is appended just before closing.
-    let mut writer = ParallelWriter::new(file, &schema, writer_properties(row_group_rows, None), row_group_rows)
+    let mut writer = ParallelWriter::new(file, &schema, writer_properties(row_group_rows, resolution * resolution, None), row_group_rows)
         .map_err(|e| parquet_error(&experiences_tmp, e))?;
     let mut episode_rows: Vec<EpisodeRow> = Vec::new();
     let mut used_inputs: Vec<(String, String, u32, u64)> = Vec::new();
@@ -764,7 +768,7 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
     let episodes_tmp = temp_path(&outputs[1]);
     {
         let file = File::create(&episodes_tmp).map_err(|e| Error::io(&episodes_tmp, e))?;
-        let mut writer = ArrowWriter::try_new(file, episode_schema(), Some(writer_properties(1 << 16, Some(&provenance_json))))
+        let mut writer = ArrowWriter::try_new(file, episode_schema(), Some(writer_properties(1 << 16, 1, Some(&provenance_json))))
             .map_err(|e| parquet_error(&episodes_tmp, e))?;
         writer
             .write(&episode_batch(&episode_rows)?)

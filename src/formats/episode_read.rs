@@ -135,7 +135,13 @@ impl EpisodeLog {
                     if *resolution.get_or_insert(n) != n || image.data.len() != n * n * 4 {
                         return Err(Self::input_error(path, format!("{TOPIC_HEIGHTMAP}: images change size or are short")));
                     }
-                    heightmaps.extend(image.data.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])));
+                    // Converted in place over two equal-length slices, which vectorizes (an
+                    // `extend` over the chunks did not, and cost a tenth of extract's time).
+                    let start = heightmaps.len();
+                    heightmaps.resize(start + n * n, 0.0);
+                    for (value, b) in heightmaps[start..].iter_mut().zip(image.data.chunks_exact(4)) {
+                        *value = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+                    }
                 }
                 TOPIC_PUSH => pushes.push(proto::Push::decode(message.data.as_ref()).map_err(decode_error)?),
                 TOPIC_OUTCOME => outcomes.push(proto::PushOutcome::decode(message.data.as_ref()).map_err(decode_error)?),
