@@ -7,7 +7,7 @@ root="$(cd "$(dirname "$0")/.." && pwd)"
 episodes="${1:-40}"; shift || true
 resolutions=("${@:-64 224}"); resolutions=(${resolutions[@]})
 python="${PUSHBOX_TEST_PYTHON:-${PUSHBOX_VENV:-$HOME/.cache/pushbox/venv}/bin/python}"
-bin="$root/target/release/pushbox"
+bin="${PUSHBOX_BIN:-$root/target/release/pushbox}"
 work="${BENCH_DIR:-/tmp/pushbox-bench-extract}"
 mkdir -p "$work"
 median() { sort -g | awk '{a[NR]=$1} END {print (NR%2) ? a[(NR+1)/2] : (a[NR/2]+a[NR/2+1])/2}'; }

@@ -635,9 +635,12 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
     let mut table_i = TableI::default();
     let (mut next_index, mut input_bytes, mut last_episode) = (0u64, 0u64, None::<(u32, String)>);
 
-    for chunk in inputs.chunks(batch_files) {
-        let decoded: Vec<Result<EpisodeRows>> =
-            pool.install(|| chunk.par_iter().map(|(_, path)| decode(path, &model)).collect());
+    let chunks: Vec<&[(String, PathBuf)]> = inputs.chunks(batch_files).collect();
+    let decode_chunk =
+        |chunk: &[(String, PathBuf)]| -> Vec<Result<EpisodeRows>> { chunk.par_iter().map(|(_, path)| decode(path, &model)).collect() };
+    let mut decoded_next = pool.install(|| chunks.first().map(|c| decode_chunk(c)).unwrap_or_default());
+    for (chunk_index, chunk) in chunks.iter().enumerate() {
+        let decoded = std::mem::take(&mut decoded_next);
         let mut good = Vec::with_capacity(decoded.len());
         for ((name, path), result) in chunk.iter().zip(decoded) {
             progress.inc(1);
@@ -728,10 +731,22 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
                 .map(|((_, rows), &first)| experience_batch(&schema, rows, first))
                 .collect()
         });
-        for batch in batches {
-            let batch = batch?;
-            pool.install(|| writer.write(batch)).map_err(|e| parquet_error(&experiences_tmp, e))?;
-        }
+        // Writing this chunk's rows overlaps decoding the next chunk's logs: alternating the two
+        // phases left a core idle for much of each (the heightmap columns are two tasks).
+        let following = chunks.get(chunk_index + 1);
+        let (written, next) = pool.install(|| {
+            rayon::join(
+                || -> Result<()> {
+                    for batch in batches {
+                        writer.write(batch?).map_err(|e| parquet_error(&experiences_tmp, e))?;
+                    }
+                    Ok(())
+                },
+                || following.map(|c| decode_chunk(c)).unwrap_or_default(),
+            )
+        });
+        written?;
+        decoded_next = next;
         progress.set_message(format!("{next_index} pushes"));
     }
     progress.finish_and_clear();
