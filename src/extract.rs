@@ -16,8 +16,6 @@ use arrow::buffer::OffsetBuffer;
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef, UInt8Type};
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, Encoding, ZstdLevel};
-use parquet::file::properties::EnabledStatistics;
-use parquet::schema::types::ColumnPath;
 use parquet::file::metadata::KeyValue;
 use parquet::file::properties::{WriterProperties, WriterVersion};
 use rayon::prelude::*;
@@ -39,8 +37,6 @@ pub const DATASET: &str = "dataset.json";
 pub const FORMAT: &str = "pushbox.dataset/1";
 /// Push sources, in dictionary order (the proto enum's values 1, 2, 3).
 pub const SOURCES: [&str; 3] = ["random", "edge", "policy"];
-/// The fixed-size heightmap columns, nearly all of the data.
-const HEIGHTMAP_COLUMNS: [&str; 2] = ["heightmap", "next_heightmap"];
 /// Uncompressed bytes of heightmap data aimed at per row group.
 const ROW_GROUP_BYTES: usize = 16 << 20;
 
@@ -172,29 +168,16 @@ fn parquet_error(path: &Path, e: impl std::fmt::Display) -> Error {
     }
 }
 
-/// `row_values`: values per row of the widest column (one heightmap's pixels).
-fn writer_properties(row_group_rows: usize, row_values: usize, provenance_json: Option<&str>) -> WriterProperties {
-    let mut builder = WriterProperties::builder();
-    // Heightmaps are nearly all of the data. Dictionary encoding them cost a third of extract's
-    // time; byte-stream-split cost a tenth for a 15% smaller file; plain floats under zstd are
-    // still smaller than pyarrow's defaults. Per-page min/max statistics of heightmap pixels are
-    // of no use to readers.
-    for column in HEIGHTMAP_COLUMNS {
-        let path = ColumnPath::new(vec![column.to_string(), "list".to_string(), "item".to_string()]);
-        builder = builder
-            .set_column_dictionary_enabled(path.clone(), false)
-            .set_column_encoding(path.clone(), Encoding::PLAIN)
-            .set_column_statistics_enabled(path, EnabledStatistics::None);
-    }
-    builder
-        .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("zstd level 3 exists")))
+/// Properties of both Parquet files. The heightmap columns are written by [`encode_float_rows`],
+/// which takes the compression, page size and offset index settings from here.
+fn writer_properties(row_group_rows: usize, provenance_json: Option<&str>) -> WriterProperties {
+    WriterProperties::builder()
+        // Level 1, pyarrow's default: level 3 made the experience table 2% smaller and extract
+        // 1.2x slower at 224 px (zstd is most of what is left of its time).
+        .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).expect("zstd level 1 exists")))
         // Data page v2 compresses the values straight into the page; v1 first copies levels and
-        // values into one buffer and then regrows the output buffer (two extra copies of every
-        // page, a tenth of extract's time).
+        // values into one buffer and then regrows the output buffer.
         .set_writer_version(WriterVersion::PARQUET_2_0)
-        // A write of one heightmap row fits one mini-batch; with the default 1,024 levels, the
-        // column writer scans the row's repetition levels value by value for the record's end.
-        .set_write_batch_size(row_values.max(1024))
         .set_max_row_group_row_count(Some(row_group_rows))
         .set_created_by(format!("pushbox {}", provenance::VERSION))
         .set_key_value_metadata(
@@ -321,16 +304,12 @@ fn experience_batch(schema: &SchemaRef, e: &EpisodeRows, first_index: u64) -> Re
         r_box.push(r.reward_box);
         r_push.push(r.reward_push);
     }
-    let pixels = match schema.field_with_name("heightmap").map(|f| f.data_type().clone()) {
-        Ok(DataType::FixedSizeList(_, n)) => n,
-        _ => unreachable!("the experience schema has a fixed-size heightmap"),
-    };
-    let width = pixels as usize;
+    let width = e.log.pixels();
     let list = |first_map: usize| -> Result<ArrayRef> {
         let item = Arc::new(Field::new("item", DataType::Float32, false));
         let values = e.log.heightmaps.slice(first_map * width, rows * width);
         Ok(Arc::new(
-            FixedSizeListArray::try_new(item, pixels, Arc::new(Float32Array::new(values, None)), None)
+            FixedSizeListArray::try_new(item, width as i32, Arc::new(Float32Array::new(values, None)), None)
                 .map_err(|e| Error::Invalid(format!("building a heightmap column: {e}")))?,
         ))
     };
@@ -465,26 +444,33 @@ impl ParallelWriter {
         self.row_groups += 1;
         // Every column of ours is one leaf: column i is encoded by writer i, batch after batch.
         let fields: Vec<_> = self.schema.fields().iter().cloned().collect();
+        let float_rows: Vec<usize> = (0..fields.len()).filter(|&i| is_float_rows(&fields[i])).collect();
         let schema_descr = self.writer.schema_descr();
         let properties = self.writer.properties();
-        let chunks: Vec<parquet::errors::Result<EncodedChunk>> = writers
-            .into_par_iter()
-            .enumerate()
-            .map(|(i, mut writer)| {
-                if HEIGHTMAP_COLUMNS.contains(&fields[i].name().as_str()) {
-                    return encode_fixed_size_floats(schema_descr.column(i), properties.clone(), &batches, i);
-                }
-                for batch in &batches {
-                    for leaf in parquet::arrow::arrow_writer::compute_leaves(&fields[i], batch.column(i))? {
-                        writer.write(&leaf)?;
-                    }
-                }
-                Ok(EncodedChunk::Arrow(writer.close()?))
-            })
-            .collect();
+        let (arrow_chunks, float_chunks) = rayon::join(
+            || {
+                writers
+                    .into_par_iter()
+                    .enumerate()
+                    .filter(|(i, _)| !float_rows.contains(i))
+                    .map(|(i, mut writer)| {
+                        for batch in &batches {
+                            for leaf in parquet::arrow::arrow_writer::compute_leaves(&fields[i], batch.column(i))? {
+                                writer.write(&leaf)?;
+                            }
+                        }
+                        Ok((i, EncodedChunk::Arrow(writer.close()?)))
+                    })
+                    .collect::<parquet::errors::Result<Vec<_>>>()
+            },
+            || encode_float_rows(schema_descr, properties, &batches, &float_rows),
+        );
+        let mut chunks = arrow_chunks?;
+        chunks.extend(float_chunks?);
+        chunks.sort_by_key(|(i, _)| *i);
         let mut row_group = self.writer.next_row_group()?;
-        for chunk in chunks {
-            match chunk? {
+        for (_, chunk) in chunks {
+            match chunk {
                 EncodedChunk::Arrow(chunk) => chunk.append_to_row_group(&mut row_group)?,
                 EncodedChunk::Raw(bytes, close) => row_group.append_column(&bytes, close)?,
             }
@@ -509,50 +495,276 @@ enum EncodedChunk {
     Raw(bytes::Bytes, parquet::column::writer::ColumnCloseResult),
 }
 
-/// Encodes a column of non-null fixed-size float lists (a heightmap) with Parquet's column
-/// writer directly. The Arrow path computes repetition and definition levels and gathers values
-/// one by one; for fixed-size lists every row has the same levels, so one row's levels serve all
-/// rows and the values go in as contiguous slices. That path was about a third of extract's
-/// time. The chunk is the same Parquet data: required list of required floats, same encoding and
-/// compression settings.
-fn encode_fixed_size_floats(
-    descr: parquet::schema::types::ColumnDescPtr,
-    properties: parquet::file::properties::WriterPropertiesPtr,
+/// Whether a field is a non-null fixed-size list of non-null floats (a heightmap column); those
+/// are written by [`encode_float_rows`] rather than the Arrow column writer.
+fn is_float_rows(field: &Field) -> bool {
+    !field.is_nullable()
+        && matches!(field.data_type(), DataType::FixedSizeList(item, _) if item.data_type() == &DataType::Float32 && !item.is_nullable())
+}
+
+/// The shape of one row's data page; rows of columns with the same shape can share pages.
+#[derive(PartialEq)]
+struct RowPageShape {
+    width: usize,
+    max_def: i16,
+    max_rep: i16,
+    zstd_level: Option<i32>,
+}
+
+/// One data page of consecutive rows, serialized (header and data).
+struct RowPage {
+    rows: usize,
+    bytes: Vec<u8>,
+    compressed_size: usize,
+    uncompressed_size: usize,
+}
+
+/// The RLE/bit-packed hybrid encoding of one run of `count` equal levels (Parquet's level
+/// encoding, without the v1 length prefix).
+fn rle_run(value: i16, count: usize, max_level: i16, out: &mut Vec<u8>) {
+    let mut header = (count as u64) << 1;
+    loop {
+        let byte = (header & 0x7f) as u8;
+        header >>= 7;
+        if header == 0 {
+            out.push(byte);
+            break;
+        }
+        out.push(byte | 0x80);
+    }
+    let bit_width = 16 - max_level.leading_zeros() as usize;
+    out.extend_from_slice(&value.to_le_bytes()[..bit_width.div_ceil(8)]);
+}
+
+/// A zstd compressor and its output buffer, kept per thread: a fresh context and a zero-filled
+/// buffer per page cost more than compressing the page.
+#[derive(Default)]
+struct ZstdScratch {
+    compressor: Option<(i32, zstd::bulk::Compressor<'static>)>,
+    out: Vec<u8>,
+}
+
+impl ZstdScratch {
+    fn compress(&mut self, level: i32, data: &[u8]) -> std::io::Result<&[u8]> {
+        if self.compressor.as_ref().map(|(l, _)| *l) != Some(level) {
+            self.compressor = Some((level, zstd::bulk::Compressor::new(level)?));
+        }
+        let Some((_, compressor)) = self.compressor.as_mut() else { unreachable!("set above") };
+        self.out.clear();
+        self.out.reserve(zstd::zstd_safe::compress_bound(data.len()));
+        // Writes into the spare capacity and sets the length: nothing is zero-filled.
+        compressor.compress_to_buffer(data, &mut self.out)?;
+        Ok(&self.out)
+    }
+}
+
+thread_local! {
+    static ZSTD_SCRATCH: std::cell::RefCell<ZstdScratch> = std::cell::RefCell::default();
+}
+
+/// Writes the columns of non-null fixed-size float lists (the heightmaps) of one row group as
+/// data pages (v2, plain floats) that columns viewing the same memory share.
+///
+/// An episode's `heightmap` and `next_heightmap` are views of one buffer of maps 0..=n, rows
+/// 0..n and 1..=n. Both columns are cut into pages at every column's first and last row in that
+/// buffer, and into runs of about a page's size between them, so every page but map 0's and map
+/// n's is the same memory in both columns and is compressed once. Parquet cannot say that two
+/// chunks share pages, so the bytes are written twice, but compression, most of extract's time,
+/// is done once; and every row has the same levels, so they are never computed value by value
+/// as the Arrow writer does. Pages are compressed in parallel.
+fn encode_float_rows(
+    schema: &parquet::schema::types::SchemaDescriptor,
+    properties: &parquet::file::properties::WriterPropertiesPtr,
     batches: &[RecordBatch],
-    column: usize,
-) -> parquet::errors::Result<EncodedChunk> {
+    columns: &[usize],
+) -> parquet::errors::Result<Vec<(usize, EncodedChunk)>> {
     use arrow::array::{Array, AsArray};
     use arrow::datatypes::Float32Type;
-    use parquet::data_type::FloatType;
-    let (max_def, max_rep) = (descr.max_def_level(), descr.max_rep_level());
-    let mut sink = parquet::file::writer::TrackedWrite::new(Vec::new());
-    let close = {
-        let page_writer = parquet::file::writer::SerializedPageWriter::new(&mut sink);
-        let mut writer = parquet::column::writer::get_typed_column_writer::<FloatType>(
-            parquet::column::writer::get_column_writer(descr, properties, Box::new(page_writer)),
-        );
-        let (mut def_levels, mut rep_levels) = (Vec::new(), Vec::new());
+    use parquet::basic::PageType;
+    use parquet::column::page::{CompressedPage, Page, PageWriter};
+    use parquet::errors::ParquetError;
+    use parquet::file::metadata::{ColumnChunkMetaData, OffsetIndexBuilder, PageEncodingStats};
+    use std::collections::HashMap;
+
+    if cfg!(target_endian = "big") {
+        return Err(ParquetError::NYI("writing heightmaps on a big-endian machine".into()));
+    }
+    // Each column's row spans, one per batch: (column slot, shape, buffer, first row's index in
+    // that buffer, the rows' bytes).
+    let mut shapes: Vec<RowPageShape> = Vec::new();
+    let mut spans: Vec<(usize, usize, usize, usize, &[u8])> = Vec::new();
+    for (slot, &column) in columns.iter().enumerate() {
+        let descr = schema.column(column);
+        let zstd_level = match properties.compression(descr.path()) {
+            Compression::UNCOMPRESSED => None,
+            Compression::ZSTD(level) => Some(level.compression_level()),
+            other => return Err(ParquetError::NYI(format!("heightmap pages compressed with {other}"))),
+        };
         for batch in batches {
             let list = batch.column(column).as_fixed_size_list_opt().ok_or_else(|| {
-                parquet::errors::ParquetError::General(format!("column {column} is not a fixed-size list"))
+                ParquetError::General(format!("column {column} is not a fixed-size list"))
             })?;
             let width = list.value_length() as usize;
-            if def_levels.len() != width {
-                def_levels = vec![max_def; width];
-                rep_levels = vec![max_rep; width];
-                if let Some(first) = rep_levels.first_mut() {
-                    *first = 0;
-                }
+            if descr.max_rep_level() != 1 || width == 0 {
+                return Err(ParquetError::NYI(format!(
+                    "heightmap column {column} of {width} values with repetition level {}",
+                    descr.max_rep_level()
+                )));
             }
-            let values = list.values().as_primitive::<Float32Type>().values();
-            for row in 0..list.len() {
-                let start = list.value_offset_at(row);
-                writer.write_batch(&values[start..start + width], Some(&def_levels), Some(&rep_levels))?;
-            }
+            let shape = RowPageShape {
+                width,
+                max_def: descr.max_def_level(),
+                max_rep: descr.max_rep_level(),
+                zstd_level,
+            };
+            let shape_index = shapes.iter().position(|s| *s == shape).unwrap_or_else(|| {
+                shapes.push(shape);
+                shapes.len() - 1
+            });
+            let buffer = list.values().as_primitive::<Float32Type>().values().inner();
+            let bytes = &buffer.as_slice()[..list.len() * width * 4];
+            let (first, base) = (bytes.as_ptr() as usize, buffer.data_ptr().as_ptr() as usize);
+            let row_bytes = width * 4;
+            let (base, first_row) = match (first - base) % row_bytes {
+                0 => (base, (first - base) / row_bytes),
+                _ => (first, 0),
+            };
+            spans.push((slot, shape_index, base, first_row, bytes));
         }
-        writer.close()?
-    };
-    Ok(EncodedChunk::Raw(bytes::Bytes::from(sink.into_inner()?), close))
+    }
+    // Page boundaries in each buffer: every span's ends.
+    let mut ends: HashMap<(usize, usize), Vec<usize>> = HashMap::new();
+    for &(_, shape, base, first_row, bytes) in &spans {
+        let rows = bytes.len() / (shapes[shape].width * 4);
+        ends.entry((shape, base)).or_default().extend([first_row, first_row + rows]);
+    }
+    for points in ends.values_mut() {
+        points.sort_unstable();
+        points.dedup();
+    }
+    // Cut spans into pages, the same memory giving the same page.
+    let mut pages: Vec<(usize, &[u8])> = Vec::new();
+    let mut seen: HashMap<(usize, usize, usize, usize), usize> = HashMap::new();
+    let mut pages_of: Vec<Vec<usize>> = vec![Vec::new(); columns.len()];
+    for &(slot, shape, base, first_row, bytes) in &spans {
+        let row_bytes = shapes[shape].width * 4;
+        let page_rows = (properties.data_page_size_limit() / row_bytes).max(1);
+        let points = &ends[&(shape, base)];
+        let end = first_row + bytes.len() / row_bytes;
+        let mut row = first_row;
+        while row < end {
+            let after = points.partition_point(|&p| p <= row);
+            let (segment_start, segment_end) = (points[after - 1], points[after]);
+            let page_end = segment_end.min(segment_start + ((row - segment_start) / page_rows + 1) * page_rows);
+            let page = *seen.entry((shape, base, row, page_end)).or_insert_with(|| {
+                let offset = (row - first_row) * row_bytes;
+                pages.push((shape, &bytes[offset..offset + (page_end - row) * row_bytes]));
+                pages.len() - 1
+            });
+            pages_of[slot].push(page);
+            row = page_end;
+        }
+    }
+
+    let threshold = properties.data_page_v2_compression_ratio_threshold();
+    let encoded: Vec<parquet::errors::Result<RowPage>> = pages
+        .par_iter()
+        .map(|&(shape_index, values)| {
+                let shape = &shapes[shape_index];
+                let rows = values.len() / (shape.width * 4);
+                // Each row starts a record (repetition 0) and holds no nulls (all at max_def).
+                let mut row_rep = Vec::new();
+                rle_run(0, 1, shape.max_rep, &mut row_rep);
+                if shape.width > 1 {
+                    rle_run(shape.max_rep, shape.width - 1, shape.max_rep, &mut row_rep);
+                }
+                let mut buf = Vec::with_capacity(rows * row_rep.len() + 16 + values.len() / 16);
+                for _ in 0..rows {
+                    buf.extend_from_slice(&row_rep);
+                }
+                let rep_len = buf.len();
+                rle_run(shape.max_def, rows * shape.width, shape.max_def, &mut buf);
+                let levels_len = buf.len();
+                let uncompressed = levels_len + values.len();
+                let compressed = match shape.zstd_level {
+                    Some(level) => ZSTD_SCRATCH.with_borrow_mut(|scratch| -> parquet::errors::Result<bool> {
+                        let n = scratch.compress(level, values).map_err(|e| ParquetError::External(Box::new(e)))?;
+                        // As the column writer does: keep the plain values when compression does not pay.
+                        let pays = (n.len() as f64) < uncompressed as f64 * threshold;
+                        if pays {
+                            buf.extend_from_slice(n);
+                        }
+                        Ok(pays)
+                    })?,
+                    None => false,
+                };
+                if !compressed {
+                    buf.extend_from_slice(values);
+                }
+                let page = Page::DataPageV2 {
+                    buf: bytes::Bytes::from(buf),
+                    num_values: (rows * shape.width) as u32,
+                    encoding: Encoding::PLAIN,
+                    num_nulls: 0,
+                    num_rows: rows as u32,
+                    def_levels_byte_len: (levels_len - rep_len) as u32,
+                    rep_levels_byte_len: rep_len as u32,
+                    is_compressed: compressed,
+                    statistics: None,
+                };
+                let mut sink = parquet::file::writer::TrackedWrite::new(Vec::new());
+                let spec = parquet::file::writer::SerializedPageWriter::new(&mut sink)
+                    .write_page(CompressedPage::new(page, uncompressed))?;
+                Ok(RowPage {
+                    rows,
+                    bytes: sink.into_inner()?,
+                    compressed_size: spec.compressed_size,
+                    uncompressed_size: spec.uncompressed_size,
+                })
+            })
+        .collect();
+    let encoded: Vec<RowPage> = encoded.into_iter().collect::<parquet::errors::Result<_>>()?;
+
+    let mut chunks = Vec::with_capacity(columns.len());
+    for (&column, page_list) in columns.iter().zip(&pages_of) {
+        let descr = schema.column(column);
+        let mut bytes = Vec::with_capacity(page_list.iter().map(|&p| encoded[p].bytes.len()).sum());
+        let mut offsets = OffsetIndexBuilder::new();
+        let (mut compressed, mut uncompressed, mut values, mut rows) = (0i64, 0i64, 0i64, 0usize);
+        for &p in page_list {
+            let page = &encoded[p];
+            offsets.append_offset_and_size(bytes.len() as i64, page.compressed_size as i32);
+            offsets.append_row_count(page.rows as i64);
+            bytes.extend_from_slice(&page.bytes);
+            compressed += page.compressed_size as i64;
+            uncompressed += page.uncompressed_size as i64;
+            values += (page.rows * shapes[pages[p].0].width) as i64;
+            rows += page.rows;
+        }
+        let metadata = ColumnChunkMetaData::builder(descr.clone())
+            .set_compression(properties.compression(descr.path()))
+            .set_encodings(vec![Encoding::PLAIN, Encoding::RLE])
+            .set_page_encoding_stats(vec![PageEncodingStats {
+                page_type: PageType::DATA_PAGE_V2,
+                encoding: Encoding::PLAIN,
+                count: page_list.len() as i32,
+            }])
+            .set_total_compressed_size(compressed)
+            .set_total_uncompressed_size(uncompressed)
+            .set_num_values(values)
+            .set_data_page_offset(0)
+            .build()?;
+        let close = parquet::column::writer::ColumnCloseResult {
+            bytes_written: bytes.len() as u64,
+            rows_written: rows as u64,
+            metadata,
+            bloom_filter: None,
+            column_index: None,
+            offset_index: (!properties.offset_index_disabled()).then(|| offsets.build()),
+        };
+        chunks.push((column, EncodedChunk::Raw(bytes::Bytes::from(bytes), close)));
+    }
+    Ok(chunks)
 }
 
 /// Removes temporary outputs if the stage fails before renaming them.
@@ -628,7 +840,7 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
     let file = File::create(&experiences_tmp).map_err(|e| Error::io(&experiences_tmp, e))?;
     // Provenance needs every input's hash, known only at the end; Parquet writes key-value
     // metadata with the footer, so it is appended just before closing.
-    let mut writer = ParallelWriter::new(file, &schema, writer_properties(row_group_rows, resolution * resolution, None), row_group_rows)
+    let mut writer = ParallelWriter::new(file, &schema, writer_properties(row_group_rows, None), row_group_rows)
         .map_err(|e| parquet_error(&experiences_tmp, e))?;
     let mut episode_rows: Vec<EpisodeRow> = Vec::new();
     let mut used_inputs: Vec<(String, String, u32, u64)> = Vec::new();
@@ -783,7 +995,7 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
     let episodes_tmp = temp_path(&outputs[1]);
     {
         let file = File::create(&episodes_tmp).map_err(|e| Error::io(&episodes_tmp, e))?;
-        let mut writer = ArrowWriter::try_new(file, episode_schema(), Some(writer_properties(1 << 16, 1, Some(&provenance_json))))
+        let mut writer = ArrowWriter::try_new(file, episode_schema(), Some(writer_properties(1 << 16, Some(&provenance_json))))
             .map_err(|e| parquet_error(&episodes_tmp, e))?;
         writer
             .write(&episode_batch(&episode_rows)?)
@@ -932,56 +1144,102 @@ mod tests {
     use arrow::datatypes::Float32Type;
     use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 
-    fn heightmap_batch(schema: &SchemaRef, rows: usize, width: usize, seed: usize) -> RecordBatch {
-        let values: Vec<f32> = (0..rows * width).map(|i| ((i * 7 + seed * 13) % 101) as f32 * 0.01).collect();
+    /// A batch like an episode's: `heightmap` and `next_heightmap` are two views of one buffer of
+    /// rows + 1 maps, offset by a map; `other` is its own buffer. `noisy` maps are incompressible.
+    fn heightmap_batch(schema: &SchemaRef, rows: usize, width: usize, seed: usize, noisy: bool) -> RecordBatch {
+        let mut state = seed as u64 + 1;
+        let values: Vec<f32> = (0..(rows + 1) * width)
+            .map(|i| {
+                if noisy {
+                    state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                    f32::from_bits((state >> 32) as u32)
+                } else {
+                    ((i * 7 + seed * 13) % 101) as f32 * 0.01
+                }
+            })
+            .collect();
+        let maps = Float32Array::from(values);
         let item = Arc::new(Field::new("item", DataType::Float32, false));
-        let list = FixedSizeListArray::try_new(item, width as i32, Arc::new(Float32Array::from(values)), None).unwrap();
+        let list = |first: usize, maps: &Float32Array| -> ArrayRef {
+            let values = maps.slice(first * width, rows * width);
+            Arc::new(FixedSizeListArray::try_new(item.clone(), width as i32, Arc::new(values), None).unwrap())
+        };
+        let other = Float32Array::from_iter_values((0..rows * width).map(|i| (i % 17) as f32));
         let ids = UInt32Array::from_iter_values((0..rows as u32).map(|r| r + 1000 * seed as u32));
-        RecordBatch::try_new(schema.clone(), vec![Arc::new(ids), Arc::new(list)]).unwrap()
+        RecordBatch::try_new(schema.clone(), vec![Arc::new(ids), list(0, &maps), list(1, &maps), list(0, &other)]).unwrap()
     }
 
-    /// The direct column writer must give what the Arrow writer gives: same values, across
-    /// several batches per row group, several row groups and several pages per chunk.
+    /// The direct heightmap writer must give what was written, read back by the parquet crate's
+    /// Arrow reader with the page index: several batches per row group, several row groups,
+    /// multi-row pages shared between overlapping columns, incompressible pages stored plain.
     #[test]
     fn fixed_size_heightmap_columns_read_back_as_written() {
         let width = 300;
         let item = Arc::new(Field::new("item", DataType::Float32, false));
+        let heightmap = |name: &str| Field::new(name, DataType::FixedSizeList(item.clone(), width as i32), false);
         let schema: SchemaRef = Arc::new(Schema::new(vec![
             Field::new("id", DataType::UInt32, false),
-            Field::new("heightmap", DataType::FixedSizeList(item, width as i32), false),
+            heightmap("heightmap"),
+            heightmap("next_heightmap"),
+            heightmap("other"),
         ]));
-        let batches: Vec<RecordBatch> = [3, 1, 4, 1, 5].iter().enumerate().map(|(i, &rows)| heightmap_batch(&schema, rows, width, i)).collect();
+        assert!(schema.fields()[1..].iter().all(|f| is_float_rows(f)) && !is_float_rows(&schema.fields()[0]));
+        let batches: Vec<RecordBatch> =
+            [3, 1, 4, 1, 5].iter().enumerate().map(|(i, &rows)| heightmap_batch(&schema, rows, width, i, i == 2)).collect();
         let dir = std::env::temp_dir().join(format!("pushbox-extract-unit-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("direct.parquet");
-        let properties = WriterProperties::builder()
-            .set_writer_version(WriterVersion::PARQUET_2_0)
-            .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).unwrap()))
-            .set_data_page_size_limit(2000)
-            .build();
+        let properties = writer_properties(4, None).into_builder().set_data_page_size_limit(2 * width * 4 + 100).build();
         let mut writer = ParallelWriter::new(File::create(&path).unwrap(), &schema, properties, 4).unwrap();
         for batch in &batches {
             writer.write(batch.clone()).unwrap();
         }
         writer.close(KeyValue::new("k".to_string(), "v".to_string())).unwrap();
 
-        let reader = ParquetRecordBatchReaderBuilder::try_new(File::open(&path).unwrap()).unwrap();
+        let options = parquet::arrow::arrow_reader::ArrowReaderOptions::new()
+            .with_page_index_policy(parquet::file::metadata::PageIndexPolicy::Required);
+        let reader = ParquetRecordBatchReaderBuilder::try_new_with_options(File::open(&path).unwrap(), options).unwrap();
         let metadata = reader.metadata().clone();
         assert!(metadata.num_row_groups() >= 3, "{} row groups", metadata.num_row_groups());
+        // Every page of next_heightmap but each episode's last map is, byte for byte, a page of
+        // heightmap: the cut that lets one compression serve both. No page is longer than the
+        // page limit allows.
+        let page_index = metadata.page_index().expect("a page index");
+        let file_bytes = std::fs::read(&path).unwrap();
+        let mut shared = 0;
+        for (group, row_group) in metadata.row_groups().iter().enumerate() {
+            let mut pages: Vec<Vec<&[u8]>> = Vec::new();
+            for column in 1..4 {
+                let chunk = row_group.column(column);
+                assert_eq!(chunk.num_values(), row_group.num_rows() * width as i64);
+                let locations = page_index.offset_index(group, column).expect("an offset index").page_locations();
+                let mut first_rows: Vec<i64> = locations.iter().map(|l| l.first_row_index).collect();
+                first_rows.push(row_group.num_rows());
+                assert!(first_rows.windows(2).all(|w| (1..=2).contains(&(w[1] - w[0]))), "{first_rows:?}");
+                pages.push(locations.iter().map(|l| &file_bytes[l.offset as usize..][..l.compressed_page_size as usize]).collect());
+            }
+            shared += pages[1].iter().filter(|page| pages[0].contains(page)).count();
+            assert!(!pages[2].iter().any(|page| pages[0].contains(page)));
+        }
+        let next_pages: usize = (0..metadata.num_row_groups())
+            .map(|g| page_index.offset_index(g, 2).unwrap().page_locations().len())
+            .sum();
+        assert_eq!(shared, next_pages - batches.len());
         let read: Vec<RecordBatch> = reader.build().unwrap().map(|b| b.unwrap()).collect();
         let read = arrow::compute::concat_batches(&read[0].schema(), &read).unwrap();
         let written = arrow::compute::concat_batches(&schema, &batches).unwrap();
-        assert_eq!(read.schema().field(1), written.schema().field(1));
+        assert_eq!(read.schema(), written.schema());
         assert_eq!(read.num_rows(), 14);
-        let (got, want) = (read.column(1).as_fixed_size_list(), written.column(1).as_fixed_size_list());
-        for row in 0..want.len() {
-            assert_eq!(
-                got.value(row).as_primitive::<Float32Type>().values(),
-                want.value(row).as_primitive::<Float32Type>().values(),
-                "row {row}"
-            );
-        }
         assert_eq!(read.column(0).as_ref(), written.column(0).as_ref());
+        for column in 1..4 {
+            let (got, want) = (read.column(column).as_fixed_size_list(), written.column(column).as_fixed_size_list());
+            for row in 0..want.len() {
+                let bits = |list: &FixedSizeListArray| -> Vec<u32> {
+                    list.value(row).as_primitive::<Float32Type>().values().iter().map(|v| v.to_bits()).collect()
+                };
+                assert_eq!(bits(got), bits(want), "column {column} row {row}");
+            }
+        }
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

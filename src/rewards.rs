@@ -49,11 +49,9 @@ impl RewardModel {
     /// c_t: pixels whose height changed by at least the change threshold.
     pub fn change_pixels(&self, before: &[f32], after: &[f32]) -> u32 {
         let threshold = self.config.change_threshold_m as f32;
-        before
-            .iter()
-            .zip(after)
-            .filter(|(a, b)| (*a - *b).abs() >= threshold)
-            .count() as u32
+        // Summed as u32 flags, which vectorizes (a `filter().count()` did not, and was a tenth of
+        // extract's time at 224 px).
+        before.iter().zip(after).map(|(a, b)| ((a - b).abs() >= threshold) as u32).sum()
     }
 
     /// Eq. 1: 1 when c_t >= tau_mask, else 0.
@@ -75,13 +73,22 @@ impl RewardModel {
         let n = self.frame.resolution;
         let threshold = self.table_height + self.config.object_threshold_m as f32;
         let (mut sum, mut count) = (0.0f64, 0usize);
+        // Most of the table is free of objects: blocks of 16 pixels are first tested at once (a
+        // comparison that vectorizes), and only those holding an object are summed, pixel by
+        // pixel in row order: the same sum as a plain scan.
+        const BLOCK: usize = 16;
         for row in first..=last {
             let dv = row as f64 - box_v;
-            for col in first..=last {
-                if heightmap[row * n + col] > threshold {
-                    let du = col as f64 - box_u;
-                    sum += (du * du + dv * dv).sqrt();
-                    count += 1;
+            let cells = &heightmap[row * n + first..=row * n + last];
+            for (b, block) in cells.chunks(BLOCK).enumerate() {
+                if block.iter().fold(false, |any, &h| any | (h > threshold)) {
+                    for (i, &h) in block.iter().enumerate() {
+                        if h > threshold {
+                            let du = (first + b * BLOCK + i) as f64 - box_u;
+                            sum += (du * du + dv * dv).sqrt();
+                            count += 1;
+                        }
+                    }
                 }
             }
         }

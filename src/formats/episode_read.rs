@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use arrow::buffer::ScalarBuffer;
+use arrow::buffer::{MutableBuffer, ScalarBuffer};
 use foxglove::messages as fg;
 use prost::Message;
 
@@ -108,7 +108,9 @@ impl EpisodeLog {
                 n.parse::<usize>().ok()?.checked_add(1)?.checked_mul(r.checked_mul(r)?)
             })
             .filter(|&values| values <= 1 << 28);
-        let mut heightmaps: Vec<f32> = Vec::with_capacity(expected_values.unwrap_or(0));
+        // The log's floats are little-endian: on a little-endian machine each map is one copy of
+        // its bytes (no zero-fill and conversion, which were a tenth of extract's time at 224 px).
+        let mut heightmaps = MutableBuffer::with_capacity(expected_values.unwrap_or(0) * 4);
         let mut pushes = Vec::new();
         let mut outcomes = Vec::new();
         let mut resolution = None;
@@ -135,12 +137,10 @@ impl EpisodeLog {
                     if *resolution.get_or_insert(n) != n || image.data.len() != n * n * 4 {
                         return Err(Self::input_error(path, format!("{TOPIC_HEIGHTMAP}: images change size or are short")));
                     }
-                    // Converted in place over two equal-length slices, which vectorizes (an
-                    // `extend` over the chunks did not, and cost a tenth of extract's time).
-                    let start = heightmaps.len();
-                    heightmaps.resize(start + n * n, 0.0);
-                    for (value, b) in heightmaps[start..].iter_mut().zip(image.data.chunks_exact(4)) {
-                        *value = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+                    if cfg!(target_endian = "little") {
+                        heightmaps.extend_from_slice(&image.data);
+                    } else {
+                        heightmaps.extend(image.data.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])));
                     }
                 }
                 TOPIC_PUSH => pushes.push(proto::Push::decode(message.data.as_ref()).map_err(decode_error)?),
@@ -148,12 +148,13 @@ impl EpisodeLog {
                 _ => {}
             }
         }
+        let heightmaps_len = heightmaps.len();
         let log = Self {
             path: path.to_path_buf(),
             sha256: crate::config::sha256_hex(&bytes),
             bytes: bytes.len() as u64,
             resolution: resolution.unwrap_or(0),
-            heightmaps: ScalarBuffer::from(heightmaps),
+            heightmaps: ScalarBuffer::new(heightmaps.into(), 0, heightmaps_len / 4),
             pushes,
             outcomes,
             metadata,
