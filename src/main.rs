@@ -27,6 +27,22 @@ fn keep_freed_memory_mapped() {
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
 }
 
+/// mimalloc asks the kernel for transparent huge pages on the memory it maps, and a huge page is
+/// backed and zeroed whole on first touch, however little of it is used: extract's peak RSS was
+/// 87 MB at 64 px with them and 43 MB without (149 and 126 MB at 224 px), in the same time. Only
+/// extract opts out: training steps were about 9% slower without them (`bench net`, three
+/// alternating pairs).
+/// mimalloc's own option is read when it maps its first arena, before `main`, so the process
+/// opts out with the kernel instead.
+fn no_transparent_huge_pages() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: PR_SET_THP_DISABLE takes integer arguments only and changes no memory; a kernel
+    // without it returns an error, which leaves the default.
+    unsafe {
+        libc::prctl(libc::PR_SET_THP_DISABLE, 1, 0, 0, 0);
+    }
+}
+
 #[derive(Parser, Debug)]
 #[command(
     name = "pushbox",
@@ -554,6 +570,7 @@ fn run(cli: Cli) -> Result<()> {
             println!("logs: {}", args.out.display());
         }
         Command::Extract(args) => {
+            no_transparent_huge_pages();
             let config = args.config.as_ref().map(load_config).transpose()?;
             let options = pushbox::extract::ExtractOptions {
                 episodes_dir: args.episodes.clone(),
