@@ -2,6 +2,7 @@
 # Extract throughput: pushbox (all cores and one core) against benchmarks/extract_py.py (mcap +
 # pyarrow) and against merely reading the logs (cat > /dev/null), on the same logs in one session.
 # Usage: benchmarks/extract.sh [EPISODES_PER_RESOLUTION] [RESOLUTIONS...]   (default 40 episodes, 64 224)
+# Each time is the median of REPS runs (default 5).
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 episodes="${1:-40}"; shift || true
@@ -9,6 +10,7 @@ resolutions=("${@:-64 224}"); resolutions=(${resolutions[@]})
 python="${PUSHBOX_TEST_PYTHON:-${PUSHBOX_VENV:-$HOME/.cache/pushbox/venv}/bin/python}"
 bin="${PUSHBOX_BIN:-$root/target/release/pushbox}"
 work="${BENCH_DIR:-/tmp/pushbox-bench-extract}"
+reps="${REPS:-5}"
 mkdir -p "$work"
 median() { sort -g | awk '{a[NR]=$1} END {print (NR%2) ? a[(NR+1)/2] : (a[NR/2]+a[NR/2+1])/2}'; }
 timed() { local s e; s=$(date +%s.%N); "$@" >/dev/null 2>&1; e=$(date +%s.%N); echo "$e - $s" | bc -l; }
@@ -22,10 +24,10 @@ for res in "${resolutions[@]}"; do
   fi
   pushes=$("$python" -c "import json;print(json.load(open('$dir/episodes/simulate.json'))['pushes'])")
   hm_mb=$(echo "$pushes * $res * $res * 8 / 1000000" | bc -l)
-  cat_s=$(for i in 1 2 3; do timed sh -c "cat $dir/episodes/*.mcap > /dev/null"; done | median)
-  px_s=$(for i in 1 2 3; do timed "$bin" extract --episodes "$dir/episodes" --out "$dir/run" --force; done | median)
-  p1_s=$(for i in 1 2 3; do timed "$bin" extract --episodes "$dir/episodes" --out "$dir/run1" --force --jobs 1; done | median)
-  py_s=$(for i in 1 2 3; do timed "$python" "$root/benchmarks/extract_py.py" "$dir/episodes" "$dir/py.parquet"; done | median)
+  cat_s=$(for i in $(seq "$reps"); do timed sh -c "cat $dir/episodes/*.mcap > /dev/null"; done | median)
+  px_s=$(for i in $(seq "$reps"); do timed "$bin" extract --episodes "$dir/episodes" --out "$dir/run" --force; done | median)
+  p1_s=$(for i in $(seq "$reps"); do timed "$bin" extract --episodes "$dir/episodes" --out "$dir/run1" --force --jobs 1; done | median)
+  py_s=$(for i in $(seq "$reps"); do timed "$python" "$root/benchmarks/extract_py.py" "$dir/episodes" "$dir/py.parquet"; done | median)
   printf "%-5s %7d %9.1f %12.3f %12.3f %12.3f %12.3f %9.1fx %9.1fx\n" "$res" "$pushes" "$hm_mb" "$cat_s" "$px_s" "$p1_s" "$py_s" \
     "$(echo "$py_s / $px_s" | bc -l)" "$(echo "$px_s / $cat_s" | bc -l)"
 done

@@ -546,10 +546,10 @@ struct ZstdScratch {
 
 impl ZstdScratch {
     fn compress(&mut self, level: i32, data: &[u8]) -> std::io::Result<&[u8]> {
-        if self.compressor.as_ref().map(|(l, _)| *l) != Some(level) {
-            self.compressor = Some((level, zstd::bulk::Compressor::new(level)?));
-        }
-        let Some((_, compressor)) = self.compressor.as_mut() else { unreachable!("set above") };
+        let compressor = match &mut self.compressor {
+            Some((current, compressor)) if *current == level => compressor,
+            slot => &mut slot.insert((level, zstd::bulk::Compressor::new(level)?)).1,
+        };
         self.out.clear();
         self.out.reserve(zstd::zstd_safe::compress_bound(data.len()));
         // Writes into the spare capacity and sets the length: nothing is zero-filled.
@@ -621,12 +621,17 @@ fn encode_float_rows(
                 shapes.push(shape);
                 shapes.len() - 1
             });
+            if list.is_empty() {
+                continue;
+            }
             let buffer = list.values().as_primitive::<Float32Type>().values().inner();
             let bytes = &buffer.as_slice()[..list.len() * width * 4];
             let (first, base) = (bytes.as_ptr() as usize, buffer.data_ptr().as_ptr() as usize);
             let row_bytes = width * 4;
-            let (base, first_row) = match (first - base) % row_bytes {
-                0 => (base, (first - base) / row_bytes),
+            // Rows are located by their index in the allocation they view; rows not aligned to
+            // it are their own buffer (and share nothing).
+            let (base, first_row) = match first.checked_sub(base) {
+                Some(offset) if offset % row_bytes == 0 => (base, offset / row_bytes),
                 _ => (first, 0),
             };
             spans.push((slot, shape_index, base, first_row, bytes));
@@ -683,7 +688,9 @@ fn encode_float_rows(
                     buf.extend_from_slice(&row_rep);
                 }
                 let rep_len = buf.len();
-                rle_run(shape.max_def, rows * shape.width, shape.max_def, &mut buf);
+                if shape.max_def > 0 {
+                    rle_run(shape.max_def, rows * shape.width, shape.max_def, &mut buf);
+                }
                 let levels_len = buf.len();
                 let uncompressed = levels_len + values.len();
                 let compressed = match shape.zstd_level {
