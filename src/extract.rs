@@ -810,7 +810,8 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
         None => {
             let mut found = None;
             for path in &files {
-                match EpisodeLog::read(path).and_then(|log| attached_config(&log)) {
+                // Only the attachment: the log is decoded, and checked whole, with the others.
+                match EpisodeLog::read_attached_config(path).and_then(|text| parse_attached_config(path, &text)) {
                     Ok(config) => {
                         found = Some((config, format!("{} (attached config.toml)", path.file_name().map(|n| n.to_string_lossy()).unwrap_or_default())));
                         break;
@@ -1058,11 +1059,14 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
 }
 
 fn attached_config(log: &EpisodeLog) -> Result<Config> {
-    let config: Config = toml::from_str(&log.config_toml).map_err(|e| Error::Input {
-        path: log.path.clone(),
+    parse_attached_config(&log.path, &log.config_toml)
+}
+
+fn parse_attached_config(path: &Path, toml_text: &str) -> Result<Config> {
+    toml::from_str(toml_text).map_err(|e| Error::Input {
+        path: path.to_path_buf(),
         problem: format!("its attached config.toml does not parse: {}", e.message()),
-    })?;
-    Ok(config)
+    })
 }
 
 #[derive(Debug, Clone, Serialize)]

@@ -66,6 +66,33 @@ impl EpisodeLog {
         })
     }
 
+    /// The `config.toml` attached to a log, read without decoding its messages.
+    pub fn read_attached_config(path: &Path) -> Result<String> {
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        let summary = Self::summary(path, &bytes)?;
+        Self::config_attachment(path, &bytes, &summary)
+    }
+
+    fn summary(path: &Path, bytes: &[u8]) -> Result<mcap::Summary> {
+        mcap::Summary::read(bytes)
+            .map_err(|e| Self::input_error(path, format!("is truncated or damaged (no readable summary: {e})")))?
+            .ok_or_else(|| Self::input_error(path, "has no summary section: it was never finished"))
+    }
+
+    fn config_attachment(path: &Path, bytes: &[u8], summary: &mcap::Summary) -> Result<String> {
+        let mut config_toml = None;
+        for index in &summary.attachment_indexes {
+            let attachment = mcap::read::attachment(bytes, index).map_err(|source| Error::Mcap {
+                path: path.to_path_buf(),
+                error: source,
+            })?;
+            if attachment.name == CONFIG_ATTACHMENT {
+                config_toml = Some(String::from_utf8_lossy(&attachment.data).into_owned());
+            }
+        }
+        config_toml.ok_or_else(|| Self::input_error(path, "has no config.toml attachment"))
+    }
+
     /// Reads and validates one log.
     pub fn read(path: &Path) -> Result<Self> {
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
@@ -73,9 +100,7 @@ impl EpisodeLog {
             path: path.to_path_buf(),
             error: source,
         };
-        let summary = mcap::Summary::read(&bytes)
-            .map_err(|e| Self::input_error(path, format!("is truncated or damaged (no readable summary: {e})")))?
-            .ok_or_else(|| Self::input_error(path, "has no summary section: it was never finished"))?;
+        let summary = Self::summary(path, &bytes)?;
         let mut metadata = None;
         for index in &summary.metadata_indexes {
             let record = mcap::read::metadata(&bytes, index).map_err(mcap_err)?;
@@ -85,14 +110,7 @@ impl EpisodeLog {
         }
         let metadata =
             metadata.ok_or_else(|| Self::input_error(path, "has no `episode` metadata record (not a pushbox episode log?)"))?;
-        let mut config_toml = None;
-        for index in &summary.attachment_indexes {
-            let attachment = mcap::read::attachment(&bytes, index).map_err(mcap_err)?;
-            if attachment.name == CONFIG_ATTACHMENT {
-                config_toml = Some(String::from_utf8_lossy(&attachment.data).into_owned());
-            }
-        }
-        let config_toml = config_toml.ok_or_else(|| Self::input_error(path, "has no config.toml attachment"))?;
+        let config_toml = Self::config_attachment(path, &bytes, &summary)?;
         for topic in [TOPIC_HEIGHTMAP, TOPIC_PUSH, TOPIC_OUTCOME] {
             if !summary.channels.values().any(|c| c.topic == topic) {
                 return Err(Self::input_error(path, format!("has no `{topic}` channel")));
