@@ -514,6 +514,7 @@ struct RowPageShape {
 /// One data page of consecutive rows, serialized (header and data).
 struct RowPage {
     rows: usize,
+    values: usize,
     bytes: Vec<u8>,
     compressed_size: usize,
     uncompressed_size: usize,
@@ -562,6 +563,18 @@ thread_local! {
     static ZSTD_SCRATCH: std::cell::RefCell<ZstdScratch> = std::cell::RefCell::default();
 }
 
+/// The rows of one column in one batch, located in the allocation they view.
+struct Span<'a> {
+    /// Index into the encoded columns.
+    slot: usize,
+    shape: usize,
+    /// The allocation's address, or the rows' own when they are not aligned to whole rows of it.
+    base: usize,
+    /// Index of the first row in that allocation, in rows.
+    first_row: usize,
+    bytes: &'a [u8],
+}
+
 /// Writes the columns of non-null fixed-size float lists (the heightmaps) of one row group as
 /// data pages (v2, plain floats) that columns viewing the same memory share.
 ///
@@ -578,21 +591,37 @@ fn encode_float_rows(
     batches: &[RecordBatch],
     columns: &[usize],
 ) -> parquet::errors::Result<Vec<(usize, EncodedChunk)>> {
+    if cfg!(target_endian = "big") {
+        return Err(parquet::errors::ParquetError::NYI("writing heightmaps on a big-endian machine".into()));
+    }
+    let (shapes, spans) = float_row_spans(schema, properties, batches, columns)?;
+    let (pages, pages_of) = cut_pages(&shapes, &spans, columns.len(), properties.data_page_size_limit());
+    let threshold = properties.data_page_v2_compression_ratio_threshold();
+    let encoded: Vec<RowPage> = pages
+        .par_iter()
+        .map(|&(shape, values)| encode_row_page(&shapes[shape], values, threshold))
+        .collect::<parquet::errors::Result<_>>()?;
+    columns
+        .iter()
+        .zip(&pages_of)
+        .map(|(&column, page_list)| {
+            Ok((column, float_rows_chunk(schema.column(column), properties, page_list, &encoded)?))
+        })
+        .collect()
+}
+
+/// Each column's rows, one span per batch, and the page shapes they use.
+fn float_row_spans<'a>(
+    schema: &parquet::schema::types::SchemaDescriptor,
+    properties: &parquet::file::properties::WriterPropertiesPtr,
+    batches: &'a [RecordBatch],
+    columns: &[usize],
+) -> parquet::errors::Result<(Vec<RowPageShape>, Vec<Span<'a>>)> {
     use arrow::array::{Array, AsArray};
     use arrow::datatypes::Float32Type;
-    use parquet::basic::PageType;
-    use parquet::column::page::{CompressedPage, Page, PageWriter};
     use parquet::errors::ParquetError;
-    use parquet::file::metadata::{ColumnChunkMetaData, OffsetIndexBuilder, PageEncodingStats};
-    use std::collections::HashMap;
-
-    if cfg!(target_endian = "big") {
-        return Err(ParquetError::NYI("writing heightmaps on a big-endian machine".into()));
-    }
-    // Each column's row spans, one per batch: (column slot, shape, buffer, first row's index in
-    // that buffer, the rows' bytes).
     let mut shapes: Vec<RowPageShape> = Vec::new();
-    let mut spans: Vec<(usize, usize, usize, usize, &[u8])> = Vec::new();
+    let mut spans = Vec::new();
     for (slot, &column) in columns.iter().enumerate() {
         let descr = schema.column(column);
         let zstd_level = match properties.compression(descr.path()) {
@@ -617,7 +646,7 @@ fn encode_float_rows(
                 max_rep: descr.max_rep_level(),
                 zstd_level,
             };
-            let shape_index = shapes.iter().position(|s| *s == shape).unwrap_or_else(|| {
+            let shape = shapes.iter().position(|s| *s == shape).unwrap_or_else(|| {
                 shapes.push(shape);
                 shapes.len() - 1
             });
@@ -628,150 +657,170 @@ fn encode_float_rows(
             let bytes = &buffer.as_slice()[..list.len() * width * 4];
             let (first, base) = (bytes.as_ptr() as usize, buffer.data_ptr().as_ptr() as usize);
             let row_bytes = width * 4;
-            // Rows are located by their index in the allocation they view; rows not aligned to
-            // it are their own buffer (and share nothing).
             let (base, first_row) = match first.checked_sub(base) {
                 Some(offset) if offset % row_bytes == 0 => (base, offset / row_bytes),
                 _ => (first, 0),
             };
-            spans.push((slot, shape_index, base, first_row, bytes));
+            spans.push(Span {
+                slot,
+                shape,
+                base,
+                first_row,
+                bytes,
+            });
         }
     }
-    // Page boundaries in each buffer: every span's ends.
+    Ok((shapes, spans))
+}
+
+/// Cuts spans into pages at every span's ends in its allocation and every `page_limit` bytes
+/// between them: the same memory gives the same page. Returns the distinct pages (shape, bytes)
+/// and each column's pages in row order.
+fn cut_pages<'a>(
+    shapes: &[RowPageShape],
+    spans: &[Span<'a>],
+    columns: usize,
+    page_limit: usize,
+) -> (Vec<(usize, &'a [u8])>, Vec<Vec<usize>>) {
+    use std::collections::HashMap;
+    let row_bytes = |span: &Span| shapes[span.shape].width * 4;
     let mut ends: HashMap<(usize, usize), Vec<usize>> = HashMap::new();
-    for &(_, shape, base, first_row, bytes) in &spans {
-        let rows = bytes.len() / (shapes[shape].width * 4);
-        ends.entry((shape, base)).or_default().extend([first_row, first_row + rows]);
+    for span in spans {
+        let rows = span.bytes.len() / row_bytes(span);
+        ends.entry((span.shape, span.base)).or_default().extend([span.first_row, span.first_row + rows]);
     }
     for points in ends.values_mut() {
         points.sort_unstable();
         points.dedup();
     }
-    // Cut spans into pages, the same memory giving the same page.
-    let mut pages: Vec<(usize, &[u8])> = Vec::new();
+    let mut pages: Vec<(usize, &'a [u8])> = Vec::new();
     let mut seen: HashMap<(usize, usize, usize, usize), usize> = HashMap::new();
-    let mut pages_of: Vec<Vec<usize>> = vec![Vec::new(); columns.len()];
-    for &(slot, shape, base, first_row, bytes) in &spans {
-        let row_bytes = shapes[shape].width * 4;
-        let page_rows = (properties.data_page_size_limit() / row_bytes).max(1);
-        let points = &ends[&(shape, base)];
-        let end = first_row + bytes.len() / row_bytes;
-        let mut row = first_row;
+    let mut pages_of: Vec<Vec<usize>> = vec![Vec::new(); columns];
+    for span in spans {
+        let row_bytes = row_bytes(span);
+        let page_rows = (page_limit / row_bytes).max(1);
+        let points = &ends[&(span.shape, span.base)];
+        let end = span.first_row + span.bytes.len() / row_bytes;
+        let mut row = span.first_row;
         while row < end {
             let after = points.partition_point(|&p| p <= row);
             let (segment_start, segment_end) = (points[after - 1], points[after]);
             let page_end = segment_end.min(segment_start + ((row - segment_start) / page_rows + 1) * page_rows);
-            let page = *seen.entry((shape, base, row, page_end)).or_insert_with(|| {
-                let offset = (row - first_row) * row_bytes;
-                pages.push((shape, &bytes[offset..offset + (page_end - row) * row_bytes]));
+            let page = *seen.entry((span.shape, span.base, row, page_end)).or_insert_with(|| {
+                let offset = (row - span.first_row) * row_bytes;
+                pages.push((span.shape, &span.bytes[offset..offset + (page_end - row) * row_bytes]));
                 pages.len() - 1
             });
-            pages_of[slot].push(page);
+            pages_of[span.slot].push(page);
             row = page_end;
         }
     }
+    (pages, pages_of)
+}
 
-    let threshold = properties.data_page_v2_compression_ratio_threshold();
-    let encoded: Vec<parquet::errors::Result<RowPage>> = pages
-        .par_iter()
-        .map(|&(shape_index, values)| {
-                let shape = &shapes[shape_index];
-                let rows = values.len() / (shape.width * 4);
-                // Each row starts a record (repetition 0) and holds no nulls (all at max_def).
-                let mut row_rep = Vec::new();
-                rle_run(0, 1, shape.max_rep, &mut row_rep);
-                if shape.width > 1 {
-                    rle_run(shape.max_rep, shape.width - 1, shape.max_rep, &mut row_rep);
-                }
-                let mut buf = Vec::with_capacity(rows * row_rep.len() + 16 + values.len() / 16);
-                for _ in 0..rows {
-                    buf.extend_from_slice(&row_rep);
-                }
-                let rep_len = buf.len();
-                if shape.max_def > 0 {
-                    rle_run(shape.max_def, rows * shape.width, shape.max_def, &mut buf);
-                }
-                let levels_len = buf.len();
-                let uncompressed = levels_len + values.len();
-                let compressed = match shape.zstd_level {
-                    Some(level) => ZSTD_SCRATCH.with_borrow_mut(|scratch| -> parquet::errors::Result<bool> {
-                        let n = scratch.compress(level, values).map_err(|e| ParquetError::External(Box::new(e)))?;
-                        // As the column writer does: keep the plain values when compression does not pay.
-                        let pays = (n.len() as f64) < uncompressed as f64 * threshold;
-                        if pays {
-                            buf.extend_from_slice(n);
-                        }
-                        Ok(pays)
-                    })?,
-                    None => false,
-                };
-                if !compressed {
-                    buf.extend_from_slice(values);
-                }
-                let page = Page::DataPageV2 {
-                    buf: bytes::Bytes::from(buf),
-                    num_values: (rows * shape.width) as u32,
-                    encoding: Encoding::PLAIN,
-                    num_nulls: 0,
-                    num_rows: rows as u32,
-                    def_levels_byte_len: (levels_len - rep_len) as u32,
-                    rep_levels_byte_len: rep_len as u32,
-                    is_compressed: compressed,
-                    statistics: None,
-                };
-                let mut sink = parquet::file::writer::TrackedWrite::new(Vec::new());
-                let spec = parquet::file::writer::SerializedPageWriter::new(&mut sink)
-                    .write_page(CompressedPage::new(page, uncompressed))?;
-                Ok(RowPage {
-                    rows,
-                    bytes: sink.into_inner()?,
-                    compressed_size: spec.compressed_size,
-                    uncompressed_size: spec.uncompressed_size,
-                })
-            })
-        .collect();
-    let encoded: Vec<RowPage> = encoded.into_iter().collect::<parquet::errors::Result<_>>()?;
-
-    let mut chunks = Vec::with_capacity(columns.len());
-    for (&column, page_list) in columns.iter().zip(&pages_of) {
-        let descr = schema.column(column);
-        let mut bytes = Vec::with_capacity(page_list.iter().map(|&p| encoded[p].bytes.len()).sum());
-        let mut offsets = OffsetIndexBuilder::new();
-        let (mut compressed, mut uncompressed, mut values, mut rows) = (0i64, 0i64, 0i64, 0usize);
-        for &p in page_list {
-            let page = &encoded[p];
-            offsets.append_offset_and_size(bytes.len() as i64, page.compressed_size as i32);
-            offsets.append_row_count(page.rows as i64);
-            bytes.extend_from_slice(&page.bytes);
-            compressed += page.compressed_size as i64;
-            uncompressed += page.uncompressed_size as i64;
-            values += (page.rows * shapes[pages[p].0].width) as i64;
-            rows += page.rows;
-        }
-        let metadata = ColumnChunkMetaData::builder(descr.clone())
-            .set_compression(properties.compression(descr.path()))
-            .set_encodings(vec![Encoding::PLAIN, Encoding::RLE])
-            .set_page_encoding_stats(vec![PageEncodingStats {
-                page_type: PageType::DATA_PAGE_V2,
-                encoding: Encoding::PLAIN,
-                count: page_list.len() as i32,
-            }])
-            .set_total_compressed_size(compressed)
-            .set_total_uncompressed_size(uncompressed)
-            .set_num_values(values)
-            .set_data_page_offset(0)
-            .build()?;
-        let close = parquet::column::writer::ColumnCloseResult {
-            bytes_written: bytes.len() as u64,
-            rows_written: rows as u64,
-            metadata,
-            bloom_filter: None,
-            column_index: None,
-            offset_index: (!properties.offset_index_disabled()).then(|| offsets.build()),
-        };
-        chunks.push((column, EncodedChunk::Raw(bytes::Bytes::from(bytes), close)));
+/// One page of whole rows: the levels, then the values compressed (or plain when compression does
+/// not pay, as the column writer does), serialized with its header.
+fn encode_row_page(shape: &RowPageShape, values: &[u8], threshold: f64) -> parquet::errors::Result<RowPage> {
+    use parquet::column::page::{CompressedPage, Page, PageWriter};
+    let rows = values.len() / (shape.width * 4);
+    // Each row starts a record (repetition 0) and holds no nulls (all at max_def).
+    let mut row_rep = Vec::new();
+    rle_run(0, 1, shape.max_rep, &mut row_rep);
+    if shape.width > 1 {
+        rle_run(shape.max_rep, shape.width - 1, shape.max_rep, &mut row_rep);
     }
-    Ok(chunks)
+    let mut buf = Vec::with_capacity(rows * row_rep.len() + 16 + values.len() / 16);
+    for _ in 0..rows {
+        buf.extend_from_slice(&row_rep);
+    }
+    let rep_len = buf.len();
+    if shape.max_def > 0 {
+        rle_run(shape.max_def, rows * shape.width, shape.max_def, &mut buf);
+    }
+    let levels_len = buf.len();
+    let uncompressed = levels_len + values.len();
+    let compressed = match shape.zstd_level {
+        Some(level) => ZSTD_SCRATCH.with_borrow_mut(|scratch| -> parquet::errors::Result<bool> {
+            let out = scratch
+                .compress(level, values)
+                .map_err(|e| parquet::errors::ParquetError::External(Box::new(e)))?;
+            let pays = (out.len() as f64) < uncompressed as f64 * threshold;
+            if pays {
+                buf.extend_from_slice(out);
+            }
+            Ok(pays)
+        })?,
+        None => false,
+    };
+    if !compressed {
+        buf.extend_from_slice(values);
+    }
+    let page = Page::DataPageV2 {
+        buf: bytes::Bytes::from(buf),
+        num_values: (rows * shape.width) as u32,
+        encoding: Encoding::PLAIN,
+        num_nulls: 0,
+        num_rows: rows as u32,
+        def_levels_byte_len: (levels_len - rep_len) as u32,
+        rep_levels_byte_len: rep_len as u32,
+        is_compressed: compressed,
+        statistics: None,
+    };
+    let mut sink = parquet::file::writer::TrackedWrite::new(Vec::new());
+    let spec = parquet::file::writer::SerializedPageWriter::new(&mut sink).write_page(CompressedPage::new(page, uncompressed))?;
+    Ok(RowPage {
+        rows,
+        values: rows * shape.width,
+        bytes: sink.into_inner()?,
+        compressed_size: spec.compressed_size,
+        uncompressed_size: spec.uncompressed_size,
+    })
+}
+
+/// One column chunk from its pages, with the metadata and offset index the column writer gives.
+fn float_rows_chunk(
+    descr: parquet::schema::types::ColumnDescPtr,
+    properties: &parquet::file::properties::WriterPropertiesPtr,
+    page_list: &[usize],
+    encoded: &[RowPage],
+) -> parquet::errors::Result<EncodedChunk> {
+    use parquet::basic::PageType;
+    use parquet::file::metadata::{ColumnChunkMetaData, OffsetIndexBuilder, PageEncodingStats};
+    let mut bytes = Vec::with_capacity(page_list.iter().map(|&p| encoded[p].bytes.len()).sum());
+    let mut offsets = OffsetIndexBuilder::new();
+    let (mut compressed, mut uncompressed, mut values, mut rows) = (0i64, 0i64, 0i64, 0usize);
+    for &p in page_list {
+        let page = &encoded[p];
+        offsets.append_offset_and_size(bytes.len() as i64, page.compressed_size as i32);
+        offsets.append_row_count(page.rows as i64);
+        bytes.extend_from_slice(&page.bytes);
+        compressed += page.compressed_size as i64;
+        uncompressed += page.uncompressed_size as i64;
+        values += page.values as i64;
+        rows += page.rows;
+    }
+    let metadata = ColumnChunkMetaData::builder(descr.clone())
+        .set_compression(properties.compression(descr.path()))
+        .set_encodings(vec![Encoding::PLAIN, Encoding::RLE])
+        .set_page_encoding_stats(vec![PageEncodingStats {
+            page_type: PageType::DATA_PAGE_V2,
+            encoding: Encoding::PLAIN,
+            count: page_list.len() as i32,
+        }])
+        .set_total_compressed_size(compressed)
+        .set_total_uncompressed_size(uncompressed)
+        .set_num_values(values)
+        .set_data_page_offset(0)
+        .build()?;
+    let close = parquet::column::writer::ColumnCloseResult {
+        bytes_written: bytes.len() as u64,
+        rows_written: rows as u64,
+        metadata,
+        bloom_filter: None,
+        column_index: None,
+        offset_index: (!properties.offset_index_disabled()).then(|| offsets.build()),
+    };
+    Ok(EncodedChunk::Raw(bytes::Bytes::from(bytes), close))
 }
 
 /// Removes temporary outputs if the stage fails before renaming them.
