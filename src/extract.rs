@@ -521,7 +521,9 @@ struct RowPage {
 }
 
 /// The RLE/bit-packed hybrid encoding of one run of `count` equal levels (Parquet's level
-/// encoding, without the v1 length prefix).
+/// encoding, without the v1 length prefix). Written here because the parquet crate keeps its
+/// level and RLE encoders, like its codecs, behind the unstable `experimental` feature; a run is
+/// a ULEB128 header and the value.
 fn rle_run(value: i16, count: usize, max_level: i16, out: &mut Vec<u8>) {
     let mut header = (count as u64) << 1;
     loop {
@@ -683,10 +685,10 @@ fn cut_pages<'a>(
     page_limit: usize,
 ) -> (Vec<(usize, &'a [u8])>, Vec<Vec<usize>>) {
     use std::collections::HashMap;
-    let row_bytes = |span: &Span| shapes[span.shape].width * 4;
+    let row_bytes_of = |span: &Span| shapes[span.shape].width * 4;
     let mut ends: HashMap<(usize, usize), Vec<usize>> = HashMap::new();
     for span in spans {
-        let rows = span.bytes.len() / row_bytes(span);
+        let rows = span.bytes.len() / row_bytes_of(span);
         ends.entry((span.shape, span.base)).or_default().extend([span.first_row, span.first_row + rows]);
     }
     for points in ends.values_mut() {
@@ -697,7 +699,7 @@ fn cut_pages<'a>(
     let mut seen: HashMap<(usize, usize, usize, usize), usize> = HashMap::new();
     let mut pages_of: Vec<Vec<usize>> = vec![Vec::new(); columns];
     for span in spans {
-        let row_bytes = row_bytes(span);
+        let row_bytes = row_bytes_of(span);
         let page_rows = (page_limit / row_bytes).max(1);
         let points = &ends[&(span.shape, span.base)];
         let end = span.first_row + span.bytes.len() / row_bytes;
