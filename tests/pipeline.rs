@@ -1,6 +1,6 @@
 //! The tiny pipeline through `make -f pipelines/Makefile`: every stage's output, a second `make`
-//! that does nothing, a killed stage that leaves no target make considers up to date, and an
-//! interrupted training that make resumes.
+//! that does nothing, a killed stage that leaves no target make considers up to date, an
+//! interrupted training that make resumes, and the ablation grid's one report.
 
 mod common;
 
@@ -156,4 +156,58 @@ fn make_resumes_an_interrupted_training_to_the_same_weights() {
     assert!(log.contains("resuming after epoch 1"), "make started the training over:\n{log}");
     let weights = |run: &Path| std::fs::read(model(run).join("weights.safetensors")).unwrap();
     assert_eq!(weights(&resumed), weights(&reference), "the resumed training ended elsewhere");
+}
+
+#[test]
+fn the_ablation_target_trains_the_whole_grid_and_builds_one_report_over_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("tiny");
+    let output = run_ok(&mut make(&run, &["ablation".into()]));
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(stdout.contains(&format!("report: {}/ablation-report/index.html", run.display())), "{stdout}");
+    // Table II (variant x encoding, and Combined) and Table III (sigma, loss subsets): 17 models,
+    // each trained as its name says (no loss subset: the variant's own losses) and evaluated,
+    // plus the three baselines.
+    let grid: [(&str, &str, &str, Option<f64>, Option<&[&str]>); 17] = [
+        ("shead-botenc", "shead", "botenc", Some(5.0), None),
+        ("shead-visenc", "shead", "visenc", Some(5.0), None),
+        ("tnets-botenc", "tnets", "botenc", Some(5.0), None),
+        ("tnets-visenc", "tnets", "visenc", Some(5.0), None),
+        ("mhead-botenc", "mhead", "botenc", Some(5.0), None),
+        ("mhead-visenc", "mhead", "visenc", Some(5.0), None),
+        ("mhead-combined", "mhead", "combined", Some(5.0), None),
+        ("mhead-botenc-sigma-none", "mhead", "botenc", None, None),
+        ("mhead-visenc-sigma-none", "mhead", "visenc", None, None),
+        ("mhead-botenc-sigma-5", "mhead", "botenc", Some(5.0), None),
+        ("mhead-visenc-sigma-5", "mhead", "visenc", Some(5.0), None),
+        ("mhead-botenc-sigma-20", "mhead", "botenc", Some(20.0), None),
+        ("mhead-visenc-sigma-20", "mhead", "visenc", Some(20.0), None),
+        ("mhead-botenc-losses-qm", "mhead", "botenc", Some(5.0), Some(&["qm"])),
+        ("mhead-visenc-losses-qm", "mhead", "visenc", Some(5.0), Some(&["qm"])),
+        ("mhead-botenc-losses-q-m", "mhead", "botenc", Some(5.0), Some(&["q", "m"])),
+        ("mhead-visenc-losses-q-m", "mhead", "visenc", Some(5.0), Some(&["q", "m"])),
+    ];
+    let report = std::fs::read_to_string(run.join("ablation-report/report.md")).unwrap();
+    let paired = report.split("\n## ").find(|s| s.starts_with("Paired differences")).expect("a paired differences section");
+    for (name, model, encoding, sigma, losses) in grid {
+        let card: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(run.join(format!("models/{name}/config.json"))).unwrap()).unwrap();
+        let train = &card["train"];
+        assert_eq!(train["model"], model, "{name}: {train}");
+        assert_eq!(train["encoding"], encoding, "{name}: {train}");
+        assert_eq!(train["kernel_sigma_px_224"].as_f64(), sigma, "{name}: {train}");
+        assert_eq!(train["losses"], serde_json::json!(losses), "{name}: {train}");
+        let summary: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(run.join(format!("eval/{name}/summary.json"))).unwrap()).unwrap();
+        assert_eq!(summary["policy"], "model", "{name}");
+        assert!(report.contains(&format!("| {name} |")), "the report has no row for {name}:\n{report}");
+        assert!(paired.contains(&format!("| {name} |")), "no paired differences for {name}:\n{paired}");
+    }
+    // The paired differences are one row per model against each baseline, not all 190 pairs.
+    assert!(paired.contains("| model | minus random | minus edge | minus toward-box |"), "{paired}");
+    assert_eq!(paired.lines().filter(|l| l.starts_with("| ")).count(), 2 + 17, "{paired}");
+    for baseline in ["random", "edge", "toward-box"] {
+        assert!(report.contains(&format!("| {baseline} |")), "the report has no row for {baseline}:\n{report}");
+    }
+    assert!(!report.contains("## Gaps"), "the report names gaps:\n{report}");
 }

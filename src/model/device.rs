@@ -22,18 +22,30 @@ pub enum ComputeDevice {
 }
 
 impl ComputeDevice {
+    /// The cargo feature of the backend this device needs (none for the CPU), and whether this
+    /// binary was built with it.
+    fn backend_feature(self) -> Option<(&'static str, bool)> {
+        match self {
+            ComputeDevice::Cpu => None,
+            ComputeDevice::Cuda(_) => Some(("cuda", cfg!(feature = "cuda"))),
+            ComputeDevice::Wgpu => Some(("wgpu", cfg!(feature = "wgpu"))),
+        }
+    }
+
     /// Whether this binary was built with the backend the device needs.
     pub fn built(self) -> bool {
-        match self {
-            ComputeDevice::Cpu => true,
-            ComputeDevice::Cuda(_) => cfg!(feature = "cuda"),
-            ComputeDevice::Wgpu => cfg!(feature = "wgpu"),
-        }
+        self.backend_feature().is_none_or(|(_, built)| built)
     }
 
     /// The burn device; a GPU device in a binary built without its backend is an error that
     /// says how to build one.
     pub fn burn(self) -> Result<Device> {
+        if let Some((feature, false)) = self.backend_feature() {
+            return Err(Error::Invalid(format!(
+                "device {self}: this pushbox binary was built without that backend; build it with \
+                 `cargo build --release --features {feature}` (see the README's GPU section)"
+            )));
+        }
         match self {
             ComputeDevice::Cpu => Ok(Device::flex()),
             #[cfg(feature = "cuda")]
@@ -41,13 +53,7 @@ impl ComputeDevice {
             #[cfg(feature = "wgpu")]
             ComputeDevice::Wgpu => Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
             #[allow(unreachable_patterns)]
-            _ => {
-                let feature = if matches!(self, ComputeDevice::Wgpu) { "wgpu" } else { "cuda" };
-                Err(Error::Invalid(format!(
-                    "device {self}: this pushbox binary was built without that backend; build it with \
-                     `cargo build --release --features {feature}` (see the README's GPU section)"
-                )))
-            }
+            _ => unreachable!("a device whose backend is not built was refused above"),
         }
     }
 

@@ -300,6 +300,62 @@ fn paired_difference(a: &Evaluation, b: &Evaluation, metric: usize, rng: &mut Ch
 }
 
 /// Score maps of one state (Fig. 4): Q, M and Q_m of the chosen orientation with the push drawn.
+/// Up to this many evaluations, the report lists the paired difference of every pair; beyond
+/// it (an ablation grid: 17 models and 3 baselines make 190 pairs) each model against each
+/// baseline, one row per model.
+const ALL_PAIRS_UP_TO: usize = 6;
+
+fn paired_differences(page: &mut Page, evaluations: &[Evaluation]) {
+    let mut rng = ChaCha8Rng::seed_from_u64(0x5EED);
+    page.section("paired", "Paired differences on shared scenarios");
+    let baselines: Vec<&Evaluation> = evaluations.iter().filter(|e| e.summary["policy"] != "model").collect();
+    if evaluations.len() > ALL_PAIRS_UP_TO && !baselines.is_empty() {
+        let mut rows = Vec::new();
+        for a in evaluations.iter().filter(|e| e.summary["policy"] == "model") {
+            let cells: Vec<String> = baselines
+                .iter()
+                .map(|b| match paired_difference(a, b, 0, &mut rng) {
+                    Some((mean, [lo, hi])) => format!("{mean:+.2} [{lo:+.2}, {hi:+.2}]"),
+                    None => "other scenarios".into(),
+                })
+                .collect();
+            rows.push(std::iter::once(a.name.clone()).chain(cells).collect());
+        }
+        page.paragraph(&format!(
+            "Delta N_ObjB of each model minus each baseline: per-scenario differences, mean and paired bootstrap 95% \
+             interval; an interval excluding 0 is a difference the scenarios resolve. With more than {ALL_PAIRS_UP_TO} \
+             evaluations only these pairs are listed; `pushbox report` over any two gives theirs."
+        ));
+        page.table(&Table {
+            header: std::iter::once("model".to_string()).chain(baselines.iter().map(|b| format!("minus {}", b.name))).collect(),
+            rows,
+        });
+        return;
+    }
+    let mut pairs = Vec::new();
+    for (i, a) in evaluations.iter().enumerate() {
+        for b in evaluations.iter().skip(i + 1) {
+            if let Some((mean, [lo, hi])) = paired_difference(a, b, 0, &mut rng) {
+                let act = paired_difference(a, b, 3, &mut rng).expect("same scenarios");
+                pairs.push(vec![
+                    format!("{} - {}", a.name, b.name),
+                    format!("{mean:+.2} [{lo:+.2}, {hi:+.2}]"),
+                    format!("{:+.1} [{:+.1}, {:+.1}]", act.0, act.1[0], act.1[1]),
+                ]);
+            }
+        }
+    }
+    if pairs.is_empty() {
+        page.paragraph("No two evaluations share their scenarios (same seeds), so no paired difference is shown.");
+    } else {
+        page.paragraph("Per-scenario differences, mean and paired bootstrap 95% interval; an interval excluding 0 is a difference the scenarios resolve.");
+        page.table(&Table {
+            header: vec!["pair".into(), "delta N_ObjB".into(), "delta N_Act".into()],
+            rows: pairs,
+        });
+    }
+}
+
 fn score_map_figure(entry: &ModelEntry, rollout: &Path) -> Result<(String, Vec<u8>)> {
     let log = EpisodeLog::read(rollout)?;
     let card = &entry.loaded.card;
@@ -542,30 +598,7 @@ pub fn run(options: &ReportOptions) -> Result<ReportSummary> {
     if !deviations.is_empty() {
         page.paragraph(&format!("Settings that differ from the paper's method: {}.", deviations.join(". ")));
     }
-    let mut rng = ChaCha8Rng::seed_from_u64(0x5EED);
-    let mut pairs = Vec::new();
-    for (i, a) in evaluations.iter().enumerate() {
-        for b in evaluations.iter().skip(i + 1) {
-            if let Some((mean, [lo, hi])) = paired_difference(a, b, 0, &mut rng) {
-                let act = paired_difference(a, b, 3, &mut rng).expect("same scenarios");
-                pairs.push(vec![
-                    format!("{} - {}", a.name, b.name),
-                    format!("{mean:+.2} [{lo:+.2}, {hi:+.2}]"),
-                    format!("{:+.1} [{:+.1}, {:+.1}]", act.0, act.1[0], act.1[1]),
-                ]);
-            }
-        }
-    }
-    page.section("paired", "Paired differences on shared scenarios");
-    if pairs.is_empty() {
-        page.paragraph("No two evaluations share their scenarios (same seeds), so no paired difference is shown.");
-    } else {
-        page.paragraph("Per-scenario differences, mean and paired bootstrap 95% interval; an interval excluding 0 is a difference the scenarios resolve.");
-        page.table(&Table {
-            header: vec!["pair".into(), "delta N_ObjB".into(), "delta N_Act".into()],
-            rows: pairs,
-        });
-    }
+    paired_differences(&mut page, &evaluations);
 
     // Fig. 5: learning curves.
     page.section("learning-curves", "Learning curves (Fig. 5)");

@@ -339,8 +339,12 @@ impl<C: CheckpointStrategy> FastOps for Autodiff<Flex, C> {
 /// Whether the fast path can take `x`: the kernels exist for Flex (and autodiff over it) only, so
 /// on any other device burn's own ops run.
 fn fast_on(kernels: Kernels, x: &Tensor<4>) -> bool {
-    // Device equality ignores autodiff.
-    kernels == Kernels::Fast && x.device() == burn::tensor::Device::flex()
+    kernels == Kernels::Fast && on_flex(x)
+}
+
+/// Whether `x` lives on burn's Flex CPU backend (device equality ignores autodiff).
+fn on_flex(x: &Tensor<4>) -> bool {
+    x.device() == burn::tensor::Device::flex()
 }
 
 /// Whether `conv` has the form the fast kernel computes.
@@ -417,7 +421,7 @@ pub fn max_pool2x2(pool: &MaxPool2d, x: Tensor<4>, kernels: Kernels) -> Tensor<4
 /// aligned-corner upsampling.
 pub fn upsample2x(up: &Interpolate2d, x: Tensor<4>, kernels: Kernels) -> Tensor<4> {
     if !fast_on(kernels, &x) {
-        if x.device() != burn::tensor::Device::flex() {
+        if !on_flex(&x) {
             // burn 0.22's GPU (cubecl) backends have no backward pass for bilinear interpolation
             // ("not supported by JIT backend"), so there it runs as products with its matrices.
             return upsample2x_by_matmul(x);
