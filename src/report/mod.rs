@@ -299,12 +299,12 @@ fn paired_difference(a: &Evaluation, b: &Evaluation, metric: usize, rng: &mut Ch
     Some(crate::evaluate::bootstrap(&differences, 2000, rng))
 }
 
-/// Score maps of one state (Fig. 4): Q, M and Q_m of the chosen orientation with the push drawn.
 /// Up to this many evaluations, the report lists the paired difference of every pair; beyond
 /// it (an ablation grid: 17 models and 3 baselines make 190 pairs) each model against each
 /// baseline, one row per model.
 const ALL_PAIRS_UP_TO: usize = 6;
 
+/// The section of paired differences between evaluations that met the same scenarios.
 fn paired_differences(page: &mut Page, evaluations: &[Evaluation]) {
     let mut rng = ChaCha8Rng::seed_from_u64(0x5EED);
     page.section("paired", "Paired differences on shared scenarios");
@@ -356,6 +356,7 @@ fn paired_differences(page: &mut Page, evaluations: &[Evaluation]) {
     }
 }
 
+/// Score maps of one state (Fig. 4): Q, M and Q_m of the chosen orientation with the push drawn.
 fn score_map_figure(entry: &ModelEntry, rollout: &Path) -> Result<(String, Vec<u8>)> {
     let log = EpisodeLog::read(rollout)?;
     let card = &entry.loaded.card;
