@@ -304,6 +304,11 @@ fn paired_difference(a: &Evaluation, b: &Evaluation, metric: usize, rng: &mut Ch
 /// baseline, one row per model.
 const ALL_PAIRS_UP_TO: usize = 6;
 
+/// A paired difference of N_ObjB as a table cell: mean and interval, signed.
+fn interval_cell((mean, [lo, hi]): (f64, [f64; 2])) -> String {
+    format!("{mean:+.2} [{lo:+.2}, {hi:+.2}]")
+}
+
 /// The section of paired differences between evaluations that met the same scenarios.
 fn paired_differences(page: &mut Page, evaluations: &[Evaluation]) {
     let mut rng = ChaCha8Rng::seed_from_u64(0x5EED);
@@ -314,10 +319,7 @@ fn paired_differences(page: &mut Page, evaluations: &[Evaluation]) {
         for a in evaluations.iter().filter(|e| e.summary["policy"] == "model") {
             let cells: Vec<String> = baselines
                 .iter()
-                .map(|b| match paired_difference(a, b, 0, &mut rng) {
-                    Some((mean, [lo, hi])) => format!("{mean:+.2} [{lo:+.2}, {hi:+.2}]"),
-                    None => "other scenarios".into(),
-                })
+                .map(|b| paired_difference(a, b, 0, &mut rng).map_or_else(|| "other scenarios".into(), interval_cell))
                 .collect();
             rows.push(std::iter::once(a.name.clone()).chain(cells).collect());
         }
@@ -335,11 +337,11 @@ fn paired_differences(page: &mut Page, evaluations: &[Evaluation]) {
     let mut pairs = Vec::new();
     for (i, a) in evaluations.iter().enumerate() {
         for b in evaluations.iter().skip(i + 1) {
-            if let Some((mean, [lo, hi])) = paired_difference(a, b, 0, &mut rng) {
+            if let Some(objects_in_box) = paired_difference(a, b, 0, &mut rng) {
                 let act = paired_difference(a, b, 3, &mut rng).expect("same scenarios");
                 pairs.push(vec![
                     format!("{} - {}", a.name, b.name),
-                    format!("{mean:+.2} [{lo:+.2}, {hi:+.2}]"),
+                    interval_cell(objects_in_box),
                     format!("{:+.1} [{:+.1}, {:+.1}]", act.0, act.1[0], act.1[1]),
                 ]);
             }
