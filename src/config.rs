@@ -138,6 +138,47 @@ impl LossTerm {
     }
 }
 
+/// The step size over a run's planned optimizer steps.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LearningRateSchedule {
+    /// `learning_rate` at every step (the paper).
+    #[default]
+    Constant,
+    /// Half a cosine from `learning_rate` at the first step down to zero after the last planned
+    /// one. A short CPU budget ends on small steps instead of stopping mid-stride.
+    Cosine,
+}
+
+impl std::str::FromStr for LearningRateSchedule {
+    type Err = String;
+
+    fn from_str(text: &str) -> Result<Self, Self::Err> {
+        match text {
+            "constant" => Ok(LearningRateSchedule::Constant),
+            "cosine" => Ok(LearningRateSchedule::Cosine),
+            other => Err(format!("unknown learning rate schedule {other:?}: expected \"constant\" or \"cosine\"")),
+        }
+    }
+}
+
+impl LearningRateSchedule {
+    pub fn is_constant(&self) -> bool {
+        *self == LearningRateSchedule::Constant
+    }
+
+    /// The step size of optimizer step `step` (0-based) of `planned` steps.
+    pub fn rate(&self, peak: f64, step: u64, planned: u64) -> f64 {
+        match self {
+            LearningRateSchedule::Constant => peak,
+            LearningRateSchedule::Cosine => {
+                let progress = (step as f64 / planned.max(1) as f64).min(1.0);
+                0.5 * peak * (1.0 + (std::f64::consts::PI * progress).cos())
+            }
+        }
+    }
+}
+
 /// Offline training of the `train` stage (paper Sec. II-D, III-A).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -186,7 +227,12 @@ pub struct TrainConfig {
     /// Stop after this many epochs without a lower validation loss.
     pub patience: u32,
     pub batch_size: usize,
+    /// Adam's step size (the peak of the schedule).
     pub learning_rate: f64,
+    /// How the step size changes over the planned `epochs x` batches per epoch steps (constant =
+    /// the paper).
+    #[serde(skip_serializing_if = "LearningRateSchedule::is_constant")]
+    pub learning_rate_schedule: LearningRateSchedule,
     /// Share of episodes held out for validation.
     pub validation_fraction: f64,
     /// Cap on optimizer steps per epoch (unset: the whole training split).
@@ -232,6 +278,7 @@ impl Default for TrainConfig {
             patience: 5,
             batch_size: 8,
             learning_rate: 1e-4,
+            learning_rate_schedule: LearningRateSchedule::Constant,
             validation_fraction: 0.15,
             max_batches_per_epoch: None,
             max_validation_batches: None,
@@ -877,6 +924,26 @@ mod tests {
         }
         let losses = parse("[train]\nlosses = [\"qm\"]\n").unwrap().train.effective_losses();
         assert_eq!(losses, [LossTerm::Qm], "MHead trains on any subset (Table III)");
+    }
+
+    #[test]
+    fn the_cosine_schedule_falls_from_the_peak_to_zero_and_constant_stays_out_of_the_hash() {
+        let cosine = parse("[train]\nlearning_rate_schedule = \"cosine\"\n").unwrap().train;
+        assert_eq!(cosine.learning_rate_schedule, LearningRateSchedule::Cosine);
+        let rate = |step| cosine.learning_rate_schedule.rate(0.002, step, 100);
+        assert_eq!(rate(0), 0.002);
+        assert!((rate(50) - 0.001).abs() < 1e-12, "{}", rate(50));
+        assert!(rate(99) > 0.0 && rate(99) < 1e-5, "{}", rate(99));
+        assert_eq!(rate(100), 0.0);
+        assert_eq!(rate(250), 0.0, "past the plan it stays at zero");
+        assert!((1..100).all(|s| rate(s) < rate(s - 1)), "falls at every step");
+        assert_eq!(LearningRateSchedule::Constant.rate(0.002, 77, 100), 0.002);
+        // Configs written before the schedule existed keep their hash (and their trained models).
+        let default = parse("").unwrap();
+        assert!(!default.to_toml().contains("learning_rate_schedule"), "{}", default.to_toml());
+        assert!(Config { train: cosine, ..default }.to_toml().contains("learning_rate_schedule = \"cosine\""));
+        let err = parse("[train]\nlearning_rate_schedule = \"step\"\n").unwrap_err();
+        assert!(err.contains("learning_rate_schedule") || err.contains("cosine"), "{err}");
     }
 
     #[test]

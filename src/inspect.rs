@@ -161,11 +161,12 @@ pub fn inspect_model(dir: &Path) -> Result<String> {
     let losses: Vec<&str> = t.effective_losses().iter().map(|l| l.name()).collect();
     let _ = writeln!(
         out,
-        "training: losses {}, kernel sigma {sigma}, gamma {}, batch {}, learning rate {}, seed {}",
+        "training: losses {}, kernel sigma {sigma}, gamma {}, batch {}, learning rate {}{}, seed {}",
         losses.join(","),
         t.gamma,
         t.batch_size,
         t.learning_rate,
+        if t.learning_rate_schedule.is_constant() { "" } else { " (cosine to 0)" },
         t.seed
     );
     let r = &card.result;

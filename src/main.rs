@@ -187,6 +187,10 @@ struct TrainArgs {
     batch_size: Option<usize>,
     #[arg(long)]
     learning_rate: Option<f64>,
+    /// Step size over the planned steps: constant (the paper) or cosine, from the learning rate
+    /// down to zero (default: train.learning_rate_schedule).
+    #[arg(long, value_parser = ["constant", "cosine"])]
+    learning_rate_schedule: Option<String>,
     /// Kernels that run the network: fast (pushbox's CPU kernels) or burn (burn's own ops, the
     /// reference) (default: the config's).
     #[arg(long, value_parser = ["fast", "burn"])]
@@ -440,6 +444,9 @@ fn train_config(args: &TrainArgs) -> Result<pushbox::config::LoadedConfig> {
     }
     if let Some(learning_rate) = args.learning_rate {
         train.learning_rate = learning_rate;
+    }
+    if let Some(schedule) = &args.learning_rate_schedule {
+        train.learning_rate_schedule = schedule.parse().map_err(anyhow::Error::msg)?;
     }
     if let Some(kernels) = &args.kernels {
         train.kernels = kernels.parse().map_err(anyhow::Error::msg)?;

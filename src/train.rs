@@ -101,6 +101,7 @@ pub struct EpochMetrics {
     pub train: TermLosses,
     /// At the performed action only, over the whole validation split.
     pub validation: TermLosses,
+    /// The step size of the epoch's last optimizer step.
     pub learning_rate: f64,
     pub train_samples: u64,
     /// Wall time of the epoch, validation included.
@@ -595,6 +596,12 @@ impl<'o> Trainer<'o> {
         ChaCha8Rng::seed_from_u64(splitmix64(self.train_config.seed ^ splitmix64(epoch as u64)))
     }
 
+    /// The scheduled step size of optimizer step `step` (0-based).
+    fn learning_rate_at(&self, step: u64) -> f64 {
+        let planned = self.train_config.epochs as u64 * self.batches_per_epoch();
+        self.train_config.learning_rate_schedule.rate(self.train_config.learning_rate, step, planned)
+    }
+
     fn batches_per_epoch(&self) -> u64 {
         let full = self.train_rows.len().div_ceil(self.train_config.batch_size) as u64;
         self.train_config.max_batches_per_epoch.map_or(full, |cap| cap.min(full))
@@ -632,6 +639,7 @@ impl<'o> Trainer<'o> {
             let train_seconds = started.elapsed().as_secs_f64();
             let validation = self.validate()?;
             let seconds = started.elapsed().as_secs_f64();
+            let last_rate = self.learning_rate_at(self.state.optimizer_steps.saturating_sub(1));
             let improved = validation.total < self.state.best_validation_loss;
             if improved {
                 self.best = self.validated_model();
@@ -654,7 +662,7 @@ impl<'o> Trainer<'o> {
                 epoch,
                 train,
                 validation,
-                learning_rate: self.train_config.learning_rate,
+                learning_rate: last_rate,
                 train_samples: samples,
                 seconds,
                 train_seconds,
@@ -827,7 +835,8 @@ impl<'o> Trainer<'o> {
                 sums.total += value as f64;
                 let grads = GradientsParams::from_grads(loss.backward(), &self.model);
                 let model = std::mem::replace(&mut self.model, self.best.clone());
-                self.model = self.optimizer.step(self.train_config.learning_rate, model, grads);
+                let rate = self.learning_rate_at(self.state.optimizer_steps);
+                self.model = self.optimizer.step(rate, model, grads);
                 if let Some(average) = self.average.take() {
                     self.average = Some(crate::model::averaging::blend(average, &self.model.valid(), self.train_config.ema_decay));
                 }

@@ -238,7 +238,7 @@ fn free_space_term_symmetry_augmentation_and_weight_average_train_reproducibly()
     let (a, b, plain) = (dir.path().join("a"), dir.path().join("b"), dir.path().join("plain"));
     let additions = [
         "--epochs", "2", "--free-space-weight", "0.5", "--symmetry-augmentation", "true", "--ema-decay", "0.9",
-        "--kernel-start-height-tolerance", "0.01",
+        "--kernel-start-height-tolerance", "0.01", "--learning-rate-schedule", "cosine", "--learning-rate", "0.002",
     ];
     train_ok(&a, &[&additions[..], &["--jobs", "1"]].concat());
     train_ok(&b, &[&additions[..], &["--jobs", "2"]].concat());
@@ -248,7 +248,18 @@ fn free_space_term_symmetry_augmentation_and_weight_average_train_reproducibly()
     assert_eq!(train_card["symmetry_augmentation"], true);
     assert_eq!(train_card["ema_decay"], 0.9);
     assert_eq!(train_card["kernel_start_height_tolerance_m"], 0.01);
+    assert_eq!(train_card["learning_rate_schedule"], "cosine");
     assert!(card(&plain)["train"].get("kernel_start_height_tolerance_m").is_none(), "unset stays unset");
+    assert!(card(&plain)["train"].get("learning_rate_schedule").is_none(), "constant stays out of the card");
+    // The cosine step size of each epoch's last step falls from the peak toward zero; the
+    // constant one stays at the configured rate.
+    let rates = |view: &serde_json::Value| -> Vec<f64> {
+        view["metrics"].as_array().unwrap().iter().map(|row| row["learning_rate"].as_f64().unwrap()).collect()
+    };
+    let cosine = rates(&python_view(&a));
+    assert_eq!(cosine.len(), 2);
+    assert!(0.002 > cosine[0] && cosine[0] > cosine[1] && cosine[1] > 0.0 && cosine[1] < 0.0002, "{cosine:?}");
+    assert!(rates(&python_view(&plain)).iter().all(|&r| r == 0.001), "{:?}", rates(&python_view(&plain)));
     assert_eq!(card(&plain)["train"]["free_space_weight"], 0.0);
     assert_eq!(card(&plain)["train"]["ema_decay"], 0.0);
     let weights = |m: &Path| std::fs::read(m.join("weights.safetensors")).unwrap();
@@ -259,6 +270,7 @@ fn free_space_term_symmetry_augmentation_and_weight_average_train_reproducibly()
     let text = String::from_utf8_lossy(&inspected.stdout);
     assert!(inspected.status.success(), "{}", String::from_utf8_lossy(&inspected.stderr));
     assert!(text.contains("over starts within 0.01 m of the push's height") && text.contains(" on cpu"), "{text}");
+    assert!(text.contains("learning rate 0.002 (cosine to 0)"), "{text}");
 }
 
 /// The fast kernels and burn's own ops compute the same training losses, batch statistics and
@@ -288,11 +300,14 @@ fn fast_kernels_and_burn_ops_train_to_the_same_losses() {
     assert!(compared >= 8, "only {compared} numbers compared");
 }
 
-/// With and without the weight average, whose state is part of the checkpoint.
+/// With and without the weight average, whose state is part of the checkpoint, and with the
+/// cosine schedule.
 #[test]
 fn resume_after_an_interruption_reaches_the_same_result() {
     resume_reaches_the_same_result(&[]);
     resume_reaches_the_same_result(&["--ema-decay", "0.8"]);
+    // The cosine step size is a function of the optimizer step, which the checkpoint restores.
+    resume_reaches_the_same_result(&["--learning-rate-schedule", "cosine"]);
 }
 
 fn resume_reaches_the_same_result(settings: &[&str]) {

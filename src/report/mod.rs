@@ -593,6 +593,12 @@ pub fn run(options: &ReportOptions) -> Result<ReportSummary> {
             if t.symmetry_augmentation {
                 what.push("trained on the table's eight symmetries (train.symmetry_augmentation)".to_string());
             }
+            if !t.learning_rate_schedule.is_constant() {
+                what.push(format!(
+                    "the step size fell along a cosine from {} to zero over the planned steps (train.learning_rate_schedule)",
+                    t.learning_rate
+                ));
+            }
         }
         if !what.is_empty() {
             deviations.push(format!("{}: {}", e.name, what.join("; ")));
