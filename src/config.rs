@@ -229,8 +229,8 @@ pub struct TrainConfig {
     pub batch_size: usize,
     /// Adam's step size (the peak of the schedule).
     pub learning_rate: f64,
-    /// How the step size changes over the planned `epochs x` batches per epoch steps (constant =
-    /// the paper).
+    /// How the step size changes over the planned `epochs` x batches-per-epoch optimizer steps
+    /// (constant = the paper).
     #[serde(skip_serializing_if = "LearningRateSchedule::is_constant")]
     pub learning_rate_schedule: LearningRateSchedule,
     /// Share of episodes held out for validation.

@@ -256,15 +256,17 @@ fn free_space_term_symmetry_augmentation_and_weight_average_train_reproducibly()
     let rates = |view: &serde_json::Value| -> Vec<f64> {
         view["metrics"].as_array().unwrap().iter().map(|row| row["learning_rate"].as_f64().unwrap()).collect()
     };
-    let cosine = rates(&python_view(&a));
+    let view_a = python_view(&a);
+    let cosine = rates(&view_a);
     assert_eq!(cosine.len(), 2);
     assert!(0.002 > cosine[0] && cosine[0] > cosine[1] && cosine[1] > 0.0 && cosine[1] < 0.0002, "{cosine:?}");
-    assert!(rates(&python_view(&plain)).iter().all(|&r| r == 0.001), "{:?}", rates(&python_view(&plain)));
+    let constant = rates(&python_view(&plain));
+    assert!(constant.iter().all(|&r| r == 0.001), "{constant:?}");
     assert_eq!(card(&plain)["train"]["free_space_weight"], 0.0);
     assert_eq!(card(&plain)["train"]["ema_decay"], 0.0);
     let weights = |m: &Path| std::fs::read(m.join("weights.safetensors")).unwrap();
     assert_eq!(weights(&a), weights(&b), "same seed and settings, different weights");
-    assert_eq!(losses(&python_view(&a)), losses(&python_view(&b)));
+    assert_eq!(losses(&view_a), losses(&python_view(&b)));
     assert_ne!(weights(&a), weights(&plain), "the additions changed nothing");
     let inspected = pushbox().arg("inspect").arg(&a).output().expect("the binary runs");
     let text = String::from_utf8_lossy(&inspected.stdout);
