@@ -47,8 +47,6 @@ const TARGET_CHECKPOINT: &str = "target.bpk";
 const OPTIMIZER_CHECKPOINT: &str = "optimizer.bpk";
 /// Mixed into the epoch seed for the augmentation stream.
 const AUGMENT_STREAM: u64 = 0x5379_6D6D_6574_7279;
-/// Batches prepared ahead of the one being trained on.
-const PREFETCH_BATCHES: usize = 2;
 
 /// What `pushbox train` was asked to do.
 #[derive(Debug, Clone)]
@@ -178,12 +176,13 @@ struct StartHeights {
 }
 
 impl StartHeights {
-    /// Each row's map under its symmetry, [rows, res, res]. Serial: it runs on the batch
-    /// producer's thread, beside the worker pool.
-    fn maps(&self, rows: &Experiences, symmetry: &dyn Fn(usize) -> Symmetry) -> Vec<f32> {
+    /// Each row's map under its symmetry, [rows, res, res]; rows are independent, so the
+    /// parallel fill is exact.
+    fn maps(&self, rows: &Experiences, symmetry: &(dyn Fn(usize) -> Symmetry + Sync)) -> Vec<f32> {
+        use rayon::prelude::*;
         let plane = rows.resolution * rows.resolution;
         let mut out = vec![0.0f32; rows.len() * plane];
-        out.chunks_mut(plane).enumerate().for_each(|(row, dst)| {
+        out.par_chunks_mut(plane).enumerate().for_each(|(row, dst)| {
             let heights = self.frame.window_maxima(rows.heightmap(row), self.window_m);
             // The window is a square centred on the pixel, so it commutes with the symmetries.
             symmetry(row).plane_into(&heights, rows.resolution, dst);
@@ -255,11 +254,12 @@ impl Batch {
 }
 
 /// Each row's free-space map, normalized so that an experience's weights sum to one (all zero
-/// when no push of its state is free). Serial: it runs on the batch producer's thread.
-fn free_space_weights(space: &FreeSpace, rows: &Experiences, symmetry: &dyn Fn(usize) -> Symmetry) -> Vec<f32> {
+/// when no push of its state is free). Rows are independent, so the parallel fill is exact.
+fn free_space_weights(space: &FreeSpace, rows: &Experiences, symmetry: &(dyn Fn(usize) -> Symmetry + Sync)) -> Vec<f32> {
+    use rayon::prelude::*;
     let per_row = crate::sim::ROTATIONS as usize * rows.resolution * rows.resolution;
     let mut weights = vec![0.0f32; rows.len() * per_row];
-    weights.chunks_mut(per_row).enumerate().for_each(|(row, out)| {
+    weights.par_chunks_mut(per_row).enumerate().for_each(|(row, out)| {
         let g = symmetry(row);
         if g == Symmetry::IDENTITY {
             space.map_into(rows.heightmap(row), out);
@@ -273,52 +273,6 @@ fn free_space_weights(space: &FreeSpace, rows: &Experiences, symmetry: &dyn Fn(u
         }
     });
     weights
-}
-
-/// Draws one epoch's training batches and prepares them, on a thread of its own.
-struct BatchProducer<'a> {
-    source: &'a Source,
-    keep: &'a BTreeSet<u32>,
-    rows: Vec<usize>,
-    batch_size: usize,
-    buffer_rows: usize,
-    batches: u64,
-    symmetry_augmentation: bool,
-    encoder: InputEncoder,
-    with_next: bool,
-    free_space: Option<FreeSpace>,
-    start_heights: Option<StartHeights>,
-}
-
-impl BatchProducer<'_> {
-    /// Sends up to `batches` batches, stopping at the first error (which it sends) or when the
-    /// receiver is gone.
-    fn run(self, rng: ChaCha8Rng, mut augment_rng: ChaCha8Rng, sender: std::sync::mpsc::SyncSender<Result<Batch>>) {
-        let mut batches = Batches::new(self.source, self.keep, &self.rows, self.batch_size, self.buffer_rows, true, rng);
-        for _ in 0..self.batches {
-            let batch = match batches.next_batch() {
-                Ok(None) => return,
-                Ok(Some(rows)) => {
-                    let symmetries: Option<Vec<Symmetry>> = self
-                        .symmetry_augmentation
-                        .then(|| (0..rows.len()).map(|_| Symmetry::from_index(augment_rng.random_range(0..8))).collect());
-                    Ok(Batch::new(
-                        &rows,
-                        &self.encoder,
-                        self.with_next,
-                        self.free_space.as_ref(),
-                        self.start_heights.as_ref(),
-                        symmetries.as_deref(),
-                    ))
-                }
-                Err(error) => Err(error),
-            };
-            let failed = batch.is_err();
-            if sender.send(batch).is_err() || failed {
-                return;
-            }
-        }
-    }
 }
 
 /// Where batches come from: the whole table in memory, or its row groups streamed through a
@@ -816,34 +770,36 @@ impl<'o> Trainer<'o> {
         let bar = crate::progress::progress_bar("train", "batches", total_batches, self.options.progress);
         let rng = self.epoch_rng(epoch);
         // Its own stream, so that turning augmentation on leaves the batch order as it was.
-        let augment_rng = ChaCha8Rng::seed_from_u64(splitmix64(self.epoch_rng(epoch).random::<u64>() ^ AUGMENT_STREAM));
+        let mut augment_rng = ChaCha8Rng::seed_from_u64(splitmix64(self.epoch_rng(epoch).random::<u64>() ^ AUGMENT_STREAM));
         let with_next = self.target.is_some();
         let mut sums = TermLosses::default();
         let (mut batches_done, mut samples) = (0u64, 0u64);
         let source = std::mem::replace(&mut self.source, Source::Memory(Experiences::default()));
         let train_episodes = self.train_episodes.clone();
-        // The next batch is prepared on its own thread while the network trains on this one:
-        // the step's serial stretches leave a core idle. The producer draws from the same
-        // generators in the same order, so the batches are those of a serial loop.
-        let producer = BatchProducer {
-            source: &source,
-            keep: &train_episodes,
-            rows: self.train_rows.clone(),
-            batch_size: self.train_config.batch_size,
-            buffer_rows: self.train_config.shuffle_buffer_rows,
-            batches: total_batches,
-            symmetry_augmentation: self.train_config.symmetry_augmentation,
-            encoder: self.encoder.clone(),
-            with_next,
-            free_space: self.free_space.clone(),
-            start_heights: self.start_heights,
-        };
-        let result = std::thread::scope(|scope| -> Result<()> {
-            let (sender, receiver) = std::sync::mpsc::sync_channel::<Result<Batch>>(PREFETCH_BATCHES);
-            scope.spawn(move || producer.run(rng, augment_rng, sender));
-            // Returning early drops the receiver, which stops the producer.
-            for batch in receiver {
-                let batch = batch?;
+        let result = (|| -> Result<()> {
+            let mut batches = Batches::new(
+                &source,
+                &train_episodes,
+                &self.train_rows,
+                self.train_config.batch_size,
+                self.train_config.shuffle_buffer_rows,
+                true,
+                rng,
+            );
+            while batches_done < total_batches {
+                let Some(rows) = batches.next_batch()? else { break };
+                let symmetries: Option<Vec<Symmetry>> = self
+                    .train_config
+                    .symmetry_augmentation
+                    .then(|| (0..rows.len()).map(|_| Symmetry::from_index(augment_rng.random_range(0..8))).collect());
+                let batch = Batch::new(
+                    &rows,
+                    &self.encoder,
+                    with_next,
+                    self.free_space.as_ref(),
+                    self.start_heights.as_ref(),
+                    symmetries.as_deref(),
+                );
                 let y = self.targets(&batch);
                 let device = self.device.clone();
                 let outputs = self.model.forward(
@@ -898,7 +854,7 @@ impl<'o> Trainer<'o> {
                 ));
             }
             Ok(())
-        });
+        })();
         self.source = source;
         bar.finish_and_clear();
         result?;
