@@ -2,6 +2,7 @@
 #
 #   make -f pipelines/Makefile PROFILE=quick            # the main job; ends with the report's path
 #   make -f pipelines/Makefile PROFILE=quick ablation   # the paper's model grid (Tables II and III)
+#   make -j2 -f pipelines/Makefile PROFILE=quick JOBS=--jobs=1 ablation   # the same, two trainings at a time
 #   make -f pipelines/Makefile PROFILE=tiny RUN=/tmp/x  # outputs under another directory
 #   make -f pipelines/Makefile PROFILE=paper FEATURES=cuda DEVICE=cuda   # train and evaluate on a GPU
 #
@@ -26,6 +27,14 @@ FEATURES ?=
 STAMPS := $(RUN)/stamps
 MODEL  ?= mhead-visenc
 BASELINES := random edge toward-box
+# The ablation grid's epochs per model (empty: the profile's train.epochs). On the quick profile
+# ten of the main job's fifteen epochs run all seventeen models, their evaluations and the one
+# report in about an hour on 2 cores (make -j2 JOBS=--jobs=1; see README); five epochs left most
+# models untrained. ABLATION_EPOCHS= on the command line gives every model the profile's budget.
+# The grid lives in $(RUN)/ablation/, apart from the main job's model.
+ABLATION_EPOCHS_quick := 10
+ABLATION_EPOCHS ?= $(ABLATION_EPOCHS_$(PROFILE))
+ABLATION_DIR := $(RUN)/ablation
 
 .DELETE_ON_ERROR:
 .SUFFIXES:
@@ -43,6 +52,11 @@ FEATURES_STAMP := $(BIN).features
 $(shell mkdir -p $(dir $(BIN)); \
   if [ ! -f $(FEATURES_STAMP) ]; then echo '$(FEATURES)' > $(FEATURES_STAMP); [ -n '$(FEATURES)' ] || touch -d @0 $(FEATURES_STAMP); \
   elif [ "$$(cat $(FEATURES_STAMP))" != '$(FEATURES)' ]; then echo '$(FEATURES)' > $(FEATURES_STAMP); fi)
+# The grid's budget is not in the config, so a stamp holds it, rewritten only when it changes.
+ABLATION_BUDGET_STAMP := $(STAMPS)/ablation-epochs
+$(shell mkdir -p $(STAMPS); \
+  [ -f $(ABLATION_BUDGET_STAMP) ] && [ "$$(cat $(ABLATION_BUDGET_STAMP))" = '$(ABLATION_EPOCHS)' ] || \
+  echo '$(ABLATION_EPOCHS)' > $(ABLATION_BUDGET_STAMP))
 $(BIN): $(SOURCES) $(FEATURES_STAMP)
 	cargo build --release --locked $(if $(FEATURES),--features $(FEATURES))
 	@touch $@
@@ -99,12 +113,23 @@ ABLATION := shead-botenc shead-visenc tnets-botenc tnets-visenc mhead-botenc mhe
 # An interrupted training (its checkpoint is there, its card is not) continues from its last
 # finished epoch, bit for bit, when its data and settings are unchanged (train refuses the
 # checkpoint otherwise, and the run starts over): a long grid can span several sessions.
-TRAIN = $(BIN) train --config $(CONFIG) --data $(RUN)/experiences.parquet --out $(RUN)/models/$* $(FLAGS_$*) --device $(DEVICE) $(JOBS)
+# $(call TRAIN,DIR,FLAGS): train the model named by the target's stem into DIR/models/.
+TRAIN = $(BIN) train --config $(CONFIG) --data $(RUN)/experiences.parquet --out $(1)/models/$* $(FLAGS_$*) $(2) --device $(DEVICE) $(JOBS)
+RESUME_OR_TRAIN = if [ -f $(1)/models/$*/checkpoint/state.json ] && $(call TRAIN,$(1),$(2)) --resume; then :; \
+  else $(call TRAIN,$(1),$(2)) --force; fi
+EVALUATE_MODEL = $(BIN) evaluate --config $(CONFIG) --model $(1)/models/$* --out $(1)/eval/$* --force --device $(DEVICE) $(JOBS)
+
 $(RUN)/models/%/config.json: $(RUN)/experiences.parquet $(STAMPS)/train.sha
-	if [ -f $(RUN)/models/$*/checkpoint/state.json ] && $(TRAIN) --resume; then :; else $(TRAIN) --force; fi
+	$(call RESUME_OR_TRAIN,$(RUN),)
 
 $(RUN)/eval/%/summary.json: $(RUN)/models/%/config.json $(STAMPS)/evaluate.sha
-	$(BIN) evaluate --config $(CONFIG) --model $(RUN)/models/$* --out $(RUN)/eval/$* --force --device $(DEVICE) $(JOBS)
+	$(call EVALUATE_MODEL,$(RUN))
+
+$(ABLATION_DIR)/models/%/config.json: $(RUN)/experiences.parquet $(STAMPS)/train.sha $(ABLATION_BUDGET_STAMP)
+	$(call RESUME_OR_TRAIN,$(ABLATION_DIR),$(if $(ABLATION_EPOCHS),--epochs $(ABLATION_EPOCHS)))
+
+$(ABLATION_DIR)/eval/%/summary.json: $(ABLATION_DIR)/models/%/config.json $(STAMPS)/evaluate.sha
+	$(call EVALUATE_MODEL,$(ABLATION_DIR))
 
 # Baselines run on the same scenarios (same evaluate.seed) and need no model.
 $(RUN)/baselines/%/summary.json: $(STAMPS)/evaluate.sha
@@ -114,7 +139,7 @@ MAIN_EVALS := $(RUN)/eval/$(MODEL)/summary.json $(BASELINES:%=$(RUN)/baselines/%
 $(RUN)/report/index.html: $(MAIN_EVALS) $(BIN)
 	$(BIN) report --out $(RUN)/report --force $(dir $(MAIN_EVALS))
 
-ABLATION_EVALS := $(ABLATION:%=$(RUN)/eval/%/summary.json) $(BASELINES:%=$(RUN)/baselines/%/summary.json)
+ABLATION_EVALS := $(ABLATION:%=$(ABLATION_DIR)/eval/%/summary.json) $(BASELINES:%=$(RUN)/baselines/%/summary.json)
 $(RUN)/ablation-report/index.html: $(ABLATION_EVALS) $(BIN)
 	$(BIN) report --out $(RUN)/ablation-report --force $(dir $(ABLATION_EVALS))
 

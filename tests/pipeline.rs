@@ -162,7 +162,8 @@ fn make_resumes_an_interrupted_training_to_the_same_weights() {
 fn the_ablation_target_trains_the_whole_grid_and_builds_one_report_over_it() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("tiny");
-    let output = run_ok(&mut make(&run, &["ablation".into()]));
+    // The grid's own budget (one epoch per model instead of tiny's two) reaches every model.
+    let output = run_ok(&mut make(&run, &["ablation".into(), "ABLATION_EPOCHS=1".into()]));
     let stdout = String::from_utf8_lossy(&output.stdout);
     assert!(stdout.contains(&format!("report: {}/ablation-report/index.html", run.display())), "{stdout}");
     // Table II (variant x encoding, and Combined) and Table III (sigma, loss subsets): 17 models,
@@ -191,14 +192,15 @@ fn the_ablation_target_trains_the_whole_grid_and_builds_one_report_over_it() {
     let paired = report.split("\n## ").find(|s| s.starts_with("Paired differences")).expect("a paired differences section");
     for (name, model, encoding, sigma, losses) in grid {
         let card: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(run.join(format!("models/{name}/config.json"))).unwrap()).unwrap();
+            serde_json::from_slice(&std::fs::read(run.join(format!("ablation/models/{name}/config.json"))).unwrap()).unwrap();
         let train = &card["train"];
+        assert_eq!(train["epochs"], 1, "{name}: {train}");
         assert_eq!(train["model"], model, "{name}: {train}");
         assert_eq!(train["encoding"], encoding, "{name}: {train}");
         assert_eq!(train["kernel_sigma_px_224"].as_f64(), sigma, "{name}: {train}");
         assert_eq!(train["losses"], serde_json::json!(losses), "{name}: {train}");
         let summary: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(run.join(format!("eval/{name}/summary.json"))).unwrap()).unwrap();
+            serde_json::from_slice(&std::fs::read(run.join(format!("ablation/eval/{name}/summary.json"))).unwrap()).unwrap();
         assert_eq!(summary["policy"], "model", "{name}");
         assert!(report.contains(&format!("| {name} |")), "the report has no row for {name}:\n{report}");
         assert!(paired.contains(&format!("| {name} |")), "no paired differences for {name}:\n{paired}");
@@ -210,4 +212,13 @@ fn the_ablation_target_trains_the_whole_grid_and_builds_one_report_over_it() {
         assert!(report.contains(&format!("| {baseline} |")), "the report has no row for {baseline}:\n{report}");
     }
     assert!(!report.contains("## Gaps"), "the report names gaps:\n{report}");
+    // The grid sits apart from the main job's model, which it neither trained nor needs.
+    assert!(!run.join("models").exists(), "the grid trained into the main job's models/");
+    // Up to date with the same budget; another budget (here the profile's own) reruns it.
+    let target = format!("{}/ablation-report/index.html", run.display());
+    let up_to_date = |budget: &str| {
+        make(&run, &["-q".into(), target.clone(), budget.into()]).status().unwrap().success()
+    };
+    assert!(up_to_date("ABLATION_EPOCHS=1"), "a second make of the same grid would rerun something");
+    assert!(!up_to_date("ABLATION_EPOCHS="), "a new budget leaves the grid up to date");
 }
