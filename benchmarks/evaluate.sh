@@ -2,7 +2,7 @@
 # Evaluation speed: pushes/s of a model policy (the paper network, F 32, C 64, 7x7 heads, MHead
 # VisEnc) and of the toward-box baseline on the same scenarios, split into policy (network
 # inference) and simulation time, and the inference latency of one state beside
-# ../shared/bench/torch_hourglass.py infer with identical settings, in one session.
+# benchmarks/torch_hourglass.py infer with identical settings, in one run.
 # Usage: benchmarks/evaluate.sh [SCENARIOS] [RESOLUTIONS...]   (default 4 scenarios, 64 224)
 # TORCH_PYTHON: a Python with torch installed (optional; a multi-GB download, never a CI step).
 set -euo pipefail
@@ -38,6 +38,6 @@ PY
   done
   "$bin" bench net --mode infer --resolution "$res" --front 32 --channels 64 --head-kernel 7 --batch 1 --warmup 2 --steps 10 --jobs "$threads"
   if [ -n "${TORCH_PYTHON:-}" ]; then
-    OMP_NUM_THREADS="$threads" "$TORCH_PYTHON" -c "import torch; torch.set_num_threads($threads); import runpy, sys; sys.argv=['torch_hourglass.py','infer','$res','32','64','64','1','2','10','7']; runpy.run_path('$root/../shared/bench/torch_hourglass.py', run_name='__main__')" | grep RESULT
+    OMP_NUM_THREADS="$threads" "$TORCH_PYTHON" -c "import torch; torch.set_num_threads($threads); import runpy, sys; sys.argv=['torch_hourglass.py','infer','$res','32','64','64','1','2','10','7']; runpy.run_path('$root/benchmarks/torch_hourglass.py', run_name='__main__')" | grep RESULT
   fi
 done

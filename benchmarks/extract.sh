@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Extract throughput: pushbox (all cores and one core) against benchmarks/extract_py.py (mcap +
-# pyarrow) and against merely reading the logs (cat > /dev/null), on the same logs in one session.
+# pyarrow) and against merely reading the logs (cat > /dev/null), on the same logs in one run.
 # Usage: benchmarks/extract.sh [EPISODES_PER_RESOLUTION] [RESOLUTIONS...]   (default 40 episodes, 64 224)
 # Each time is the median of REPS runs (default 5).
 set -euo pipefail

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Network speed: training steps and single-state inference of the reference MHead network with
 # pushbox's fast kernels, with burn's own ops, and (when TORCH_PYTHON is set) with
-# ../shared/bench/torch_hourglass.py, all in one session with the same threads, for the quick
+# benchmarks/torch_hourglass.py, all in one run with the same threads, for the quick
 # network (F 16, C 32, 3x3 heads) and the paper network (F 32, C 64, 7x7 heads).
 # Usage: benchmarks/net.sh [TRAIN_RESOLUTION] [INFER_RESOLUTIONS...]   (default 64; 64 224)
 # THREADS (default 2), STEPS (default 5). Prints the RESULT lines of each run.
@@ -12,7 +12,7 @@ infer_res=("${@:-64 224}"); infer_res=(${infer_res[@]})
 threads="${THREADS:-2}"
 steps="${STEPS:-5}"
 bin="$root/target/release/pushbox"
-torch_script="$root/../shared/bench/torch_hourglass.py"
+torch_script="$root/benchmarks/torch_hourglass.py"
 torch() {
   [ -n "${TORCH_PYTHON:-}" ] || return 0
   OMP_NUM_THREADS="$threads" "$TORCH_PYTHON" -c "import torch; torch.set_num_threads($threads); import runpy, sys; sys.argv=['torch_hourglass.py'] + sys.argv[1:]; runpy.run_path('$torch_script', run_name='__main__')" "$@" | grep RESULT

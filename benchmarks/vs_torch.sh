@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# pushbox's fast kernels against ../shared/bench/torch_hourglass.py on one configuration, in
+# pushbox's fast kernels against benchmarks/torch_hourglass.py on one configuration, in
 # alternating rounds (pushbox, PyTorch, pushbox, ...), so that every ratio comes from two adjacent
 # runs. On a shared machine whose speed drifts, the median of those per-round ratios is a steadier
 # figure than the ratio of two separate medians.
@@ -15,7 +15,7 @@ batch="${6:-$([ "$mode" = train ] && echo 16 || echo 1)}"
 rounds="${ROUNDS:-5}"; steps="${STEPS:-5}"; threads="${THREADS:-2}"; kernels="${KERNELS:-fast}"
 : "${TORCH_PYTHON:?set TORCH_PYTHON to a python with torch installed}"
 bin="$root/target/release/pushbox"
-torch_script="$root/../shared/bench/torch_hourglass.py"
+torch_script="$root/benchmarks/torch_hourglass.py"
 if [ "$mode" = train ]; then warmup=1; field=samples_per_s; else warmup=2; steps=$((steps * 2)); field=median_ms; fi
 
 value() { grep RESULT | tr ' ' '\n' | sed -n "s/^$field=//p"; }

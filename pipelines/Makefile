@@ -112,7 +112,7 @@ ABLATION := shead-botenc shead-visenc tnets-botenc tnets-visenc mhead-botenc mhe
 
 # An interrupted training (its checkpoint is there, its card is not) continues from its last
 # finished epoch, bit for bit, when its data and settings are unchanged (train refuses the
-# checkpoint otherwise, and the run starts over): a long grid can span several sessions.
+# checkpoint otherwise, and the run starts over): a long grid can be run in parts.
 # $(call TRAIN,DIR,FLAGS): train the model named by the target's stem into DIR/models/.
 TRAIN = $(BIN) train --config $(CONFIG) --data $(RUN)/experiences.parquet --out $(1)/models/$* $(FLAGS_$*) $(2) --device $(DEVICE) $(JOBS)
 RESUME_OR_TRAIN = if [ -f $(1)/models/$*/checkpoint/state.json ] && $(call TRAIN,$(1),$(2)) --resume; then :; \

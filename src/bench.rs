@@ -122,7 +122,7 @@ pub fn bench_sim(options: &SimBenchOptions) -> Result<Vec<SimBenchResult>> {
         let mut run_config = config.clone();
         run_config.simulation.seed = options.seed;
         let toml = run_config.to_toml();
-        let sha = crate::config::sha256_hex(toml.as_bytes());
+        let sha = crate::provenance::sha256_hex(toml.as_bytes());
         // Three timed repetitions of the same episodes; the median run is reported.
         let mut rates = Vec::new();
         let mut pushes = 0u64;

@@ -4,7 +4,6 @@
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 
 use crate::error::{Error, Result};
 
@@ -47,7 +46,7 @@ pub struct EvaluateConfig {
     /// Bootstrap resamples for the 95% confidence intervals.
     pub bootstrap_samples: u32,
     /// Which kernels run the learned policies' networks.
-    pub kernels: crate::model::fast::Kernels,
+    pub kernels: Kernels,
 }
 
 impl Default for EvaluateConfig {
@@ -60,8 +59,62 @@ impl Default for EvaluateConfig {
             avoid_failed_repeats: false,
             record: 5,
             bootstrap_samples: 2000,
-            kernels: crate::model::fast::Kernels::Fast,
+            kernels: Kernels::Fast,
         }
+    }
+}
+
+/// How the target parameters p_box reach the network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Encoding {
+    /// HM1 input, p_box through the bottleneck branch.
+    BotEnc,
+    /// HM2 input (the box painted in), no branch.
+    VisEnc,
+    /// HM2 input and the bottleneck branch.
+    Combined,
+}
+
+impl Encoding {
+    pub fn uses_branch(&self) -> bool {
+        matches!(self, Encoding::BotEnc | Encoding::Combined)
+    }
+
+    pub fn uses_hm2(&self) -> bool {
+        matches!(self, Encoding::VisEnc | Encoding::Combined)
+    }
+}
+
+/// Which implementation runs the network's hot operations.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Kernels {
+    /// pushbox's CPU kernels (`model::fast`).
+    #[default]
+    Fast,
+    /// burn's own operations, the reference.
+    Burn,
+}
+
+impl std::str::FromStr for Kernels {
+    type Err = String;
+
+    fn from_str(text: &str) -> Result<Self, Self::Err> {
+        match text {
+            "fast" => Ok(Kernels::Fast),
+            "burn" => Ok(Kernels::Burn),
+            other => Err(format!("unknown kernels {other:?}: expected \"fast\" or \"burn\"")),
+        }
+    }
+}
+
+impl std::fmt::Display for Kernels {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Kernels::Fast => "fast",
+            Kernels::Burn => "burn",
+        })
     }
 }
 
@@ -184,7 +237,7 @@ impl LearningRateSchedule {
 #[serde(deny_unknown_fields, default)]
 pub struct TrainConfig {
     pub model: Variant,
-    pub encoding: crate::model::network::Encoding,
+    pub encoding: Encoding,
     /// Channels of the front (F).
     pub front_channels: usize,
     /// Channels of the hourglass (C; 64 in the paper).
@@ -253,14 +306,14 @@ pub struct TrainConfig {
     pub shuffle_buffer_rows: usize,
     /// Which kernels run the network: pushbox's fast CPU kernels or burn's own ops (the
     /// reference). Results agree within float tolerance, not bit for bit, so it is recorded.
-    pub kernels: crate::model::fast::Kernels,
+    pub kernels: Kernels,
 }
 
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {
             model: Variant::MHead,
-            encoding: crate::model::network::Encoding::VisEnc,
+            encoding: Encoding::VisEnc,
             front_channels: 32,
             channels: 64,
             head_kernel: 7,
@@ -287,7 +340,7 @@ impl Default for TrainConfig {
             heightmap_scale_m: 0.1,
             memory_budget_mib: 4096,
             shuffle_buffer_rows: 2048,
-            kernels: crate::model::fast::Kernels::Fast,
+            kernels: Kernels::Fast,
         }
     }
 }
@@ -392,7 +445,7 @@ impl TrainConfig {
 }
 
 /// `kernel_sigma_px_224`: a number, or the string "none".
-mod kernel_sigma {
+pub(crate) mod kernel_sigma {
     use serde::{Deserialize, Deserializer, Serializer};
 
     pub fn serialize<S: Serializer>(value: &Option<f64>, serializer: S) -> Result<S::Ok, S::Error> {
@@ -624,7 +677,7 @@ impl Config {
         Ok(LoadedConfig {
             path: path.to_path_buf(),
             config,
-            file_sha256: sha256_hex(&bytes),
+            file_sha256: crate::provenance::sha256_hex(&bytes),
         })
     }
 
@@ -636,7 +689,7 @@ impl Config {
     /// sha256 of the resolved configuration's TOML text: equal for equal settings, whatever the
     /// file's comments and layout.
     pub fn resolved_sha256(&self) -> String {
-        sha256_hex(self.to_toml().as_bytes())
+        crate::provenance::sha256_hex(self.to_toml().as_bytes())
     }
 
     /// sha256 of the resolved TOML of some sections (`world`, `simulation`, ...): what a stage
@@ -652,7 +705,7 @@ impl Config {
             picked.insert(name.to_string(), section.clone());
         }
         let text = toml::to_string(&toml::Value::Table(picked)).map_err(|e| e.to_string())?;
-        Ok(sha256_hex(text.as_bytes()))
+        Ok(crate::provenance::sha256_hex(text.as_bytes()))
     }
 
     /// Checks every value; on failure returns the dotted field name and what was expected.
@@ -822,12 +875,6 @@ impl Config {
         }
         Ok(())
     }
-}
-
-/// Lowercase hex sha256 of some bytes.
-pub fn sha256_hex(bytes: &[u8]) -> String {
-    let digest = Sha256::digest(bytes);
-    digest.iter().map(|b| format!("{b:02x}")).collect()
 }
 
 /// Names the field of a TOML parse error: toml's span points at the offending key or value, so

@@ -14,9 +14,9 @@ use arrow::datatypes::{Field, Schema};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
-use serde::Serialize;
 
-use crate::config::{sha256_hex, LoadedConfig};
+use crate::config::{LoadedConfig};
+use crate::provenance::sha256_hex;
 use crate::error::{Error, Result};
 use crate::model::device::ComputeDevice;
 use crate::model::input::InputEncoder;
@@ -26,12 +26,15 @@ use crate::output::{self, write_atomic};
 use crate::progress::{progress_bar, worker_pool};
 use crate::provenance;
 use crate::seed::episode_seed;
-use crate::simulate::{run_episode, EndReason, EpisodeRules, EpisodeSpec, EpisodeSummary};
+use crate::formats::episode_recorder::{McapRecorder, RecordingContext};
+use crate::formats::experience::DatasetProvenance;
+use crate::sim::episode::{run_episode, EndReason, EpisodeRules, EpisodeSpec, EpisodeSummary};
 use crate::sim::policy::{Choice, ExplorationPolicy, PolicyContext, PushPolicy, TowardBoxPolicy};
 
-pub const SCENARIOS_FILE: &str = "scenarios.parquet";
-pub const SUMMARY_FILE: &str = "summary.json";
-pub const ROLLOUTS_DIR: &str = "rollouts";
+pub use crate::formats::evaluation::{
+    EvaluationRules, EvaluationSummary, Metric, Metrics, ModelIdentity, Timing, ROLLOUTS_DIR, SCENARIOS_FILE,
+    SUMMARY_FILE, SUMMARY_FORMAT,
+};
 
 /// Who pushes.
 #[derive(Debug, Clone, PartialEq)]
@@ -80,82 +83,6 @@ pub struct EvaluateOptions {
     pub progress: bool,
 }
 
-/// Mean, share of the five blocks, and their bootstrap 95% intervals.
-#[derive(Debug, Clone, Serialize)]
-pub struct Metric {
-    pub mean: f64,
-    pub ci95: [f64; 2],
-    /// mean / blocks per scenario, in percent (not for N_Act).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub percent: Option<f64>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub percent_ci95: Option<[f64; 2]>,
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct Metrics {
-    pub n_obj_b: Metric,
-    pub n_obj_g: Metric,
-    pub n_obj_t: Metric,
-    pub n_act: Metric,
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct Timing {
-    pub wall_seconds: f64,
-    pub pushes: u64,
-    /// Summed over scenarios (they run in parallel): time choosing pushes (network inference for
-    /// a model) and time simulating them.
-    pub policy_seconds: f64,
-    pub simulation_seconds: f64,
-    pub pushes_per_s: f64,
-    pub policy_ms_per_push: f64,
-    pub simulation_ms_per_push: f64,
-    /// Where the network ran (`cpu`, `cuda:N`; `none` for a baseline).
-    pub device: String,
-}
-
-/// `summary.json`.
-#[derive(Debug, Clone, Serialize)]
-pub struct EvaluationSummary {
-    pub format: &'static str,
-    pub pushbox_version: &'static str,
-    pub git_revision: &'static str,
-    pub policy: String,
-    /// The model's identity and provenance (None for baselines).
-    pub model: Option<serde_json::Value>,
-    pub config_file: PathBuf,
-    pub config_file_sha256: String,
-    pub seed: u64,
-    pub scenarios: u32,
-    pub blocks_per_scenario: u32,
-    pub rules: serde_json::Value,
-    pub metrics: Metrics,
-    pub end_reasons: BTreeMap<String, u32>,
-    /// Scenarios stopped by the safety cap (`evaluate.max_pushes`).
-    pub push_cap_hits: u32,
-    pub settle_cap_hits: u32,
-    pub recorded: Vec<String>,
-    pub timing: Timing,
-}
-
-impl EvaluationSummary {
-    /// One line in the layout of the paper's Table II.
-    pub fn table_row(&self) -> String {
-        let m = &self.metrics;
-        let cell = |x: &Metric| format!("{:.2} ({:.0}%) [{:.2}, {:.2}]", x.mean, x.percent.unwrap_or(0.0), x.ci95[0], x.ci95[1]);
-        format!(
-            "{:<12} N_ObjB {}  N_ObjG {}  N_ObjT {}  N_Act {:.1} [{:.1}, {:.1}]",
-            self.policy,
-            cell(&m.n_obj_b),
-            cell(&m.n_obj_g),
-            cell(&m.n_obj_t),
-            m.n_act.mean,
-            m.n_act.ci95[0],
-            m.n_act.ci95[1]
-        )
-    }
-}
 
 fn is_owned_output(name: &str) -> bool {
     matches!(name, SCENARIOS_FILE | SUMMARY_FILE | ROLLOUTS_DIR)
@@ -179,29 +106,18 @@ impl PushPolicy for Timed {
 /// The scenario seeds a model's training data came from (its dataset's provenance).
 fn training_seeds(loaded: &LoadedModel) -> Result<BTreeMap<u64, String>> {
     let card_path = loaded.dir.join(CARD_FILE);
-    let inputs = loaded
-        .card
-        .data
-        .provenance
-        .as_ref()
-        .and_then(|p| p.get("inputs"))
-        .and_then(|i| i.as_array())
-        .ok_or_else(|| Error::Input {
-            path: card_path.clone(),
-            problem: "records no dataset provenance (data.provenance.inputs), so held-out scenarios cannot be checked".into(),
-        })?;
-    let mut seeds = BTreeMap::new();
-    for input in inputs {
-        let seed = input.get("seed").and_then(|s| s.as_u64()).ok_or_else(|| Error::Input {
-            path: card_path.clone(),
-            problem: "data.provenance.inputs lacks the scenario seeds (a dataset from an older extract?); re-extract \
-                      and retrain so held-out scenarios can be checked"
-                .into(),
-        })?;
-        let file = input.get("file").and_then(|f| f.as_str()).unwrap_or("?").to_string();
-        seeds.insert(seed, file);
-    }
-    Ok(seeds)
+    let provenance = loaded.card.data.provenance.clone().ok_or_else(|| Error::Input {
+        path: card_path.clone(),
+        problem: "records no dataset provenance (data.provenance), so held-out scenarios cannot be checked".into(),
+    })?;
+    let provenance: DatasetProvenance = serde_json::from_value(provenance).map_err(|e| Error::Input {
+        path: card_path.clone(),
+        problem: format!(
+            "data.provenance is not a dataset provenance ({e}; a dataset from an older extract?); re-extract and \
+             retrain so held-out scenarios can be checked"
+        ),
+    })?;
+    Ok(provenance.inputs.into_iter().map(|input| (input.seed, input.file)).collect())
 }
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
@@ -324,22 +240,28 @@ pub fn run(options: &EvaluateOptions) -> Result<EvaluationSummary> {
             .par_iter()
             .enumerate()
             .map(|(index, &seed)| {
-                let spec = EpisodeSpec {
-                    config,
-                    config_sha: &config_sha,
-                    config_toml: &config_toml,
-                    index: index as u32,
-                    seed,
-                    rules,
-                    extra_metadata: extra_metadata.clone(),
+                let spec = EpisodeSpec { config, index: index as u32, seed, rules };
+                let mut recorder = match index < rules_config.record as usize {
+                    true => Some(McapRecorder::create(
+                        &rollout_path(&options.out, index as u32),
+                        RecordingContext {
+                            config,
+                            config_sha: &config_sha,
+                            config_toml: &config_toml,
+                            extra_metadata: &extra_metadata,
+                        },
+                    )?),
+                    false => None,
                 };
-                let path = (index < rules_config.record as usize).then(|| rollout_path(&options.out, index as u32));
                 let mut policy = Timed {
                     inner: make_policy(),
                     elapsed: Duration::ZERO,
                 };
                 let scenario_started = Instant::now();
-                let summary = run_episode(&spec, &mut policy, path.as_deref())?;
+                let summary = match recorder.as_mut() {
+                    Some(recorder) => run_episode(&spec, &mut policy, recorder)?,
+                    None => run_episode(&spec, &mut policy, &mut ())?,
+                };
                 let wall = scenario_started.elapsed();
                 let b = in_box.fetch_add(summary.n_in_box as u64, Ordering::Relaxed) + summary.n_in_box as u64;
                 let done = finished.fetch_add(1, Ordering::Relaxed) + 1;
@@ -399,25 +321,25 @@ pub fn run(options: &EvaluateOptions) -> Result<EvaluationSummary> {
                 .map(|b| sha256_hex(&b))
                 .unwrap_or_default()
         };
-        serde_json::json!({
-            "dir": loaded.dir,
-            "variant": card.variant,
-            "encoding": card.network.encoding,
-            "kernel_sigma_px_224": card.train.kernel_sigma_px_224.map_or(serde_json::json!("none"), |s| serde_json::json!(s)),
-            "losses": card.train.effective_losses(),
-            "resolution": card.network.resolution,
-            "best_epoch": card.result.best_epoch,
-            "config_json_sha256": file_sha(CARD_FILE),
-            "weights_sha256": file_sha(WEIGHTS_FILE),
-            "data_sha256": card.data.sha256,
-            "data_path": card.data.path,
-            "train_seed": card.train.seed,
-        })
+        ModelIdentity {
+            dir: loaded.dir.clone(),
+            variant: card.variant,
+            encoding: card.network.encoding,
+            kernel_sigma_px_224: card.train.kernel_sigma_px_224,
+            losses: card.train.effective_losses(),
+            resolution: card.network.resolution,
+            best_epoch: card.result.best_epoch,
+            config_json_sha256: file_sha(CARD_FILE),
+            weights_sha256: file_sha(WEIGHTS_FILE),
+            data_sha256: card.data.sha256.clone(),
+            data_path: card.data.path.clone(),
+            train_seed: card.train.seed,
+        }
     });
     let summary = EvaluationSummary {
-        format: "pushbox.evaluation/1",
-        pushbox_version: provenance::VERSION,
-        git_revision: provenance::git_revision(),
+        format: SUMMARY_FORMAT.into(),
+        pushbox_version: provenance::VERSION.into(),
+        git_revision: provenance::git_revision().into(),
         policy: policy_name,
         model: model_identity,
         config_file: options.config.path.clone(),
@@ -425,12 +347,12 @@ pub fn run(options: &EvaluateOptions) -> Result<EvaluationSummary> {
         seed: rules_config.seed,
         scenarios: rules_config.scenarios,
         blocks_per_scenario: blocks,
-        rules: serde_json::json!({
-            "max_pushes": rules.max_pushes,
-            "no_change_limit": rules_config.no_change_limit,
-            "avoid_failed_repeats": rules.avoid_failed_repeats,
-            "bootstrap_samples": rules_config.bootstrap_samples,
-        }),
+        rules: EvaluationRules {
+            max_pushes: rules.max_pushes,
+            no_change_limit: rules_config.no_change_limit,
+            avoid_failed_repeats: rules.avoid_failed_repeats,
+            bootstrap_samples: rules_config.bootstrap_samples,
+        },
         metrics,
         push_cap_hits: end_reasons.get(EndReason::MaxPushes.name()).copied().unwrap_or(0),
         end_reasons,

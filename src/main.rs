@@ -19,19 +19,18 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
 
 /// Training frees and reallocates the same large activation buffers every step; mimalloc's
-/// default purge hands them back to the kernel after 10 ms, so each step paid about 60,000 page
-/// faults and the zeroing of fresh pages (17% of training's CPU time at 64 px, measured with
-/// `perf stat`). Never purging keeps them mapped: memory stays at the peak the run reached.
+/// default purge hands them back to the kernel after 10 ms, so each step would pay tens of
+/// thousands of page faults and the zeroing of fresh pages (`perf stat` shows them). Never
+/// purging keeps them mapped: memory stays at the peak the run reached.
 fn keep_freed_memory_mapped() {
     // SAFETY: sets one integer option; mimalloc reads it on every later purge decision.
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
 }
 
 /// mimalloc asks the kernel for transparent huge pages on the memory it maps, and a huge page is
-/// backed and zeroed whole on first touch, however little of it is used: extract's peak RSS was
-/// 87 MB at 64 px with them and 43 MB without (149 and 126 MB at 224 px), in the same time. Only
-/// extract opts out: training steps were about 9% slower without them (`bench net`, three
-/// alternating pairs).
+/// backed and zeroed whole on first touch, however little of it is used: extract's peak RSS
+/// about doubles with them, at no gain in time. Only extract opts out: training steps run
+/// faster with them (`bench net`).
 /// mimalloc's own option is read when it maps its first arena, before `main`, so the process
 /// opts out with the kernel instead.
 fn no_transparent_huge_pages() {
@@ -303,7 +302,7 @@ enum BenchCommand {
     #[command(after_help = "Example:\n  pushbox bench sim --config pipelines/paper.toml --resolutions 224,64")]
     Sim(BenchSimArgs),
     /// Training steps or inference passes of the reference MHead network, the twin of
-    /// ../shared/bench/torch_hourglass.py (same arguments).
+    /// benchmarks/torch_hourglass.py (same arguments).
     #[command(after_help = "Examples (beside `python torch_hourglass.py train 64 32 64 64 16 2 5 7` with OMP_NUM_THREADS=2):\n  pushbox bench net --mode train --resolution 64 --front 32 --channels 64 --batch 16 --warmup 2 --steps 5 --jobs 2\n  pushbox bench net --mode infer --resolution 224 --front 32 --channels 64 --batch 1 --warmup 2 --steps 10 --jobs 2")]
     Net(BenchNetArgs),
 }
@@ -533,7 +532,7 @@ fn evaluate(args: EvaluateArgs) -> Result<()> {
     let reasons: Vec<String> = summary.end_reasons.iter().map(|(k, v)| format!("{k} {v}")).collect();
     println!("ends: {}", reasons.join(", "));
     if summary.push_cap_hits > 0 {
-        println!("safety cap of {} pushes hit in {} scenarios", summary.rules["max_pushes"], summary.push_cap_hits);
+        println!("safety cap of {} pushes hit in {} scenarios", summary.rules.max_pushes, summary.push_cap_hits);
     }
     let t = &summary.timing;
     println!(

@@ -9,7 +9,7 @@ use arrow::datatypes::{Float32Type, UInt32Type, UInt8Type};
 use serde::Serialize;
 
 use crate::error::{Error, Result};
-use crate::extract::TableI;
+use crate::formats::experience::{column, TableI};
 use crate::formats::parquet_read::ProjectedTable;
 
 /// Summary of one reward column.
@@ -39,12 +39,12 @@ pub struct TableIPercent {
 }
 
 const REWARD_COLUMNS: [&str; 6] = [
-    "reward_change",
-    "reward_dist",
-    "reward_box",
-    "reward_push",
-    "mean_dist",
-    "next_mean_dist",
+    column::REWARD_CHANGE,
+    column::REWARD_DIST,
+    column::REWARD_BOX,
+    column::REWARD_PUSH,
+    column::MEAN_DIST,
+    column::NEXT_MEAN_DIST,
 ];
 
 #[derive(Default)]
@@ -88,7 +88,7 @@ impl Accumulator {
 
 /// Computes the statistics of an experiences.parquet file.
 pub fn dataset_stats(path: &Path) -> Result<DatasetStats> {
-    let mut wanted: Vec<&str> = vec!["episode_index", "new_in_box", "new_on_floor"];
+    let mut wanted: Vec<&str> = vec![column::EPISODE_INDEX, column::NEW_IN_BOX, column::NEW_ON_FLOOR];
     wanted.extend(REWARD_COLUMNS);
     let mut reader = ProjectedTable::open(path, &wanted)?;
     let input = |problem: String| Error::Input {
@@ -101,16 +101,16 @@ pub fn dataset_stats(path: &Path) -> Result<DatasetStats> {
     while let Some(batch) = reader.next_batch()? {
         let column = |name: &str| reader.column(&batch, name);
         let type_error = |name: &str| input(format!("column `{name}` has an unexpected type"));
-        let change = column("reward_change")?
+        let change = column(column::REWARD_CHANGE)?
             .as_primitive_opt::<Float32Type>()
-            .ok_or_else(|| type_error("reward_change"))?;
-        let in_box = column("new_in_box")?.as_primitive_opt::<UInt8Type>().ok_or_else(|| type_error("new_in_box"))?;
-        let on_floor = column("new_on_floor")?
+            .ok_or_else(|| type_error(column::REWARD_CHANGE))?;
+        let in_box = column(column::NEW_IN_BOX)?.as_primitive_opt::<UInt8Type>().ok_or_else(|| type_error(column::NEW_IN_BOX))?;
+        let on_floor = column(column::NEW_ON_FLOOR)?
             .as_primitive_opt::<UInt8Type>()
-            .ok_or_else(|| type_error("new_on_floor"))?;
-        let episode = column("episode_index")?
+            .ok_or_else(|| type_error(column::NEW_ON_FLOOR))?;
+        let episode = column(column::EPISODE_INDEX)?
             .as_primitive_opt::<UInt32Type>()
-            .ok_or_else(|| type_error("episode_index"))?;
+            .ok_or_else(|| type_error(column::EPISODE_INDEX))?;
         table.pushes += batch.num_rows() as u64;
         table.leading_to_changes += change.values().iter().filter(|&&v| v > 0.0).count() as u64;
         table.with_object_in_box += in_box.values().iter().filter(|&&v| v > 0).count() as u64;

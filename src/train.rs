@@ -463,7 +463,7 @@ impl<'o> Trainer<'o> {
         let episodes_of = |rows: &[usize]| rows.iter().map(|&r| table.episodes[r]).collect::<BTreeSet<u32>>();
         let (train_episodes, validation_episodes) = (episodes_of(&train_rows), episodes_of(&validation_rows));
         let data_sha256 = file_sha256(&options.data)?;
-        let fingerprint = crate::config::sha256_hex(
+        let fingerprint = crate::provenance::sha256_hex(
             serde_json::json!({
                 "train": train_config,
                 "world": config.world,

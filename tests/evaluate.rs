@@ -14,16 +14,7 @@ fn trained_model() -> &'static Path {
     static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
     DIR.get_or_init(|| {
         let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap();
-        let episodes = dir.path().join("episodes");
-        run_ok(
-            pushbox()
-                .args(["simulate", "--config"])
-                .arg(tiny_config())
-                .arg("--out")
-                .arg(&episodes)
-                .args(["--episodes", "3", "--seed", "5"]),
-        );
-        run_ok(pushbox().args(["extract", "--episodes"]).arg(&episodes).arg("--out").arg(dir.path()));
+        simulate_and_extract(dir.path(), 3, 5);
         run_ok(
             pushbox()
                 .args(["train", "--config"])
@@ -71,14 +62,6 @@ fn parquet_rows(path: &Path) -> serde_json::Value {
 
 fn summary(out: &Path) -> serde_json::Value {
     serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap()
-}
-
-fn assert_refused(output: &Output, wanted: &[&str]) {
-    let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(!output.status.success(), "expected a failure:\n{stderr}");
-    for text in wanted {
-        assert!(stderr.contains(text), "the error lacks `{text}`:\n{stderr}");
-    }
 }
 
 /// Checks the per-scenario rows against the five-block accounting and the summary's means.

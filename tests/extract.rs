@@ -8,17 +8,6 @@ use std::path::{Path, PathBuf};
 
 const OUTPUTS: [&str; 3] = ["experiences.parquet", "episodes.parquet", "dataset.json"];
 
-fn simulate(out: &Path, config: &Path, episodes: u32, seed: u32) {
-    run_ok(
-        pushbox()
-            .args(["simulate", "--config"])
-            .arg(config)
-            .arg("--out")
-            .arg(out)
-            .args(["--episodes", &episodes.to_string(), "--seed", &seed.to_string()]),
-    );
-}
-
 fn extract(episodes: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
     pushbox()
         .args(["extract", "--episodes"])
@@ -32,10 +21,8 @@ fn extract(episodes: &Path, out: &Path, extra: &[&str]) -> std::process::Output 
 
 /// Asserts a failed extract: non-zero exit, the message names `names`, and no output (final or
 /// temporary) was left in `out`.
-fn assert_refused(output: &std::process::Output, out: &Path, names: &str) {
-    let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(!output.status.success(), "extract succeeded:\n{stderr}");
-    assert!(stderr.contains(names), "the error does not name {names}:\n{stderr}");
+fn assert_refused_leaving_nothing(output: &std::process::Output, out: &Path, names: &str) {
+    assert_refused(output, &[names]);
     if out.exists() {
         for entry in std::fs::read_dir(out).unwrap() {
             let name = entry.unwrap().file_name().to_string_lossy().into_owned();
@@ -97,14 +84,9 @@ fn the_same_inputs_give_byte_identical_outputs() {
     assert!(dir_contents(&a) == dir_contents(&b), "two extractions of the same logs differ");
     // Existing outputs are refused without --force, replaced with it.
     let again = extract(&episodes, &a, &[]);
-    assert_refused_keeping(&again, "--force");
+    assert_refused(&again, &["--force"]);
     assert!(extract(&episodes, &a, &["--force"]).status.success());
     assert!(dir_contents(&a) == dir_contents(&b));
-}
-
-fn assert_refused_keeping(output: &std::process::Output, names: &str) {
-    assert!(!output.status.success());
-    assert!(String::from_utf8_lossy(&output.stderr).contains(names));
 }
 
 #[test]
@@ -125,7 +107,7 @@ fn damaged_or_mismatched_logs_are_refused_with_the_file_named() {
     // Truncated.
     let truncated = case("truncated", &pristine[..pristine.len() * 2 / 3]);
     let out = dir.path().join("out-truncated");
-    assert_refused(&extract(&truncated, &out, &[]), &out, "episode-000001.mcap");
+    assert_refused_leaving_nothing(&extract(&truncated, &out, &[]), &out, "episode-000001.mcap");
 
     // A corrupted chunk: flip bytes inside the compressed data.
     let mut corrupt = pristine.clone();
@@ -135,7 +117,7 @@ fn damaged_or_mismatched_logs_are_refused_with_the_file_named() {
     }
     let corrupted = case("corrupted", &corrupt);
     let out = dir.path().join("out-corrupted");
-    assert_refused(&extract(&corrupted, &out, &[]), &out, "episode-000001.mcap");
+    assert_refused_leaving_nothing(&extract(&corrupted, &out, &[]), &out, "episode-000001.mcap");
 
     // --skip-bad goes on without it and lists it.
     let out = dir.path().join("out-skip");
@@ -146,9 +128,16 @@ fn damaged_or_mismatched_logs_are_refused_with_the_file_named() {
     assert_eq!(info["provenance"]["skipped"][0]["file"], "episode-000001.mcap");
 
     // A log that lacks a required topic.
-    let no_push = case("no-push", &log_without_push_topic());
+    let no_push = case("no-push", &log_without_push_topic("pushbox.episode/1"));
     let out = dir.path().join("out-no-push");
-    assert_refused(&extract(&no_push, &out, &[]), &out, "/push");
+    assert_refused_leaving_nothing(&extract(&no_push, &out, &[]), &out, "/push");
+
+    // A log of another format version is refused with both tags named.
+    let other_format = case("other-format", &log_without_push_topic("pushbox.episode/0"));
+    let out = dir.path().join("out-other-format");
+    let output = extract(&other_format, &out, &[]);
+    assert_refused_leaving_nothing(&output, &out, "\"pushbox.episode/0\"");
+    assert_refused(&output, &["episode-000001.mcap", "\"pushbox.episode/1\""]);
 
     // Logs of two resolutions mixed.
     let config48 = dir.path().join("tiny48.toml");
@@ -158,17 +147,18 @@ fn damaged_or_mismatched_logs_are_refused_with_the_file_named() {
     simulate(&other, &config48, 2, 3);
     let mixed = case("mixed", &std::fs::read(other.join("episode-000001.mcap")).unwrap());
     let out = dir.path().join("out-mixed");
-    assert_refused(&extract(&mixed, &out, &[]), &out, "two resolutions");
+    assert_refused_leaving_nothing(&extract(&mixed, &out, &[]), &out, "two resolutions");
 
     // An empty directory.
     let empty = dir.path().join("empty");
     std::fs::create_dir_all(&empty).unwrap();
     let out = dir.path().join("out-empty");
-    assert_refused(&extract(&empty, &out, &[]), &out, "no episode logs");
+    assert_refused_leaving_nothing(&extract(&empty, &out, &[]), &out, "no episode logs");
 }
 
 /// A finished MCAP file with the episode metadata but no `/push` channel.
-fn log_without_push_topic() -> Vec<u8> {
+/// A hand-made log with only a `/heightmap` channel, whose `episode` metadata has `format`.
+fn log_without_push_topic(format: &str) -> Vec<u8> {
     let mut cursor = std::io::Cursor::new(Vec::new());
     {
         let mut writer = mcap::Writer::new(&mut cursor).unwrap();
@@ -176,7 +166,7 @@ fn log_without_push_topic() -> Vec<u8> {
         writer
             .add_channel(schema, "/heightmap", "protobuf", &Default::default())
             .unwrap();
-        let metadata = [("pushes", "0"), ("heightmap_resolution", "32"), ("episode_index", "1")]
+        let metadata = [("format", format), ("pushes", "0"), ("heightmap_resolution", "32"), ("episode_index", "1")]
             .into_iter()
             .map(|(k, v)| (k.to_string(), v.to_string()))
             .collect();

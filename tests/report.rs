@@ -11,9 +11,7 @@ use common::*;
 
 /// simulate -> extract -> train -> evaluate (the model and two baselines) on the tiny profile.
 fn tiny_run(dir: &Path) -> Vec<PathBuf> {
-    let episodes = dir.join("episodes");
-    run_ok(pushbox().args(["simulate", "--config"]).arg(tiny_config()).arg("--out").arg(&episodes).args(["--episodes", "3"]));
-    run_ok(pushbox().args(["extract", "--episodes"]).arg(&episodes).arg("--out").arg(dir));
+    simulate_and_extract(dir, 3, 1);
     let model = dir.join("models/mhead-visenc");
     run_ok(
         pushbox()

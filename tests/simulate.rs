@@ -5,7 +5,7 @@ mod common;
 use common::*;
 use std::path::Path;
 
-fn simulate(out: &Path, extra: &[&str]) -> std::process::Output {
+fn simulate_tiny(out: &Path, extra: &[&str]) -> std::process::Output {
     let mut command = pushbox();
     command
         .args(["simulate", "--config"])
@@ -32,7 +32,7 @@ fn mcap_files(dir: &Path) -> Vec<std::path::PathBuf> {
 fn tiny_logs_pass_the_official_mcap_and_rerun_readers() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("episodes");
-    let output = simulate(&out, &["--episodes", "3", "--seed", "5"]);
+    let output = simulate_tiny(&out, &["--episodes", "3", "--seed", "5"]);
     let stdout = String::from_utf8_lossy(&output.stdout);
     assert!(stdout.contains("leading to changes"), "closing summary missing:\n{stdout}");
     let files = mcap_files(&out);
@@ -72,15 +72,15 @@ fn tiny_logs_pass_the_official_mcap_and_rerun_readers() {
 fn the_same_seed_gives_byte_identical_files_whatever_the_jobs() {
     let dir = tempfile::tempdir().unwrap();
     let (a, b, c) = (dir.path().join("a"), dir.path().join("b"), dir.path().join("c"));
-    simulate(&a, &["--episodes", "4", "--seed", "11", "--jobs", "1"]);
-    simulate(&b, &["--episodes", "4", "--seed", "11", "--jobs", "1"]);
-    simulate(&c, &["--episodes", "4", "--seed", "11", "--jobs", "2"]);
+    simulate_tiny(&a, &["--episodes", "4", "--seed", "11", "--jobs", "1"]);
+    simulate_tiny(&b, &["--episodes", "4", "--seed", "11", "--jobs", "1"]);
+    simulate_tiny(&c, &["--episodes", "4", "--seed", "11", "--jobs", "2"]);
     let first = dir_contents(&a);
     assert_eq!(first.len(), 5);
     assert!(first == dir_contents(&b), "two runs with one seed differ");
     assert!(first == dir_contents(&c), "--jobs 1 and --jobs 2 differ");
     let d = dir.path().join("d");
-    simulate(&d, &["--episodes", "4", "--seed", "12"]);
+    simulate_tiny(&d, &["--episodes", "4", "--seed", "12"]);
     assert!(first[0].1 != dir_contents(&d)[0].1, "another seed gives the same episode");
 }
 
@@ -120,7 +120,7 @@ fn bad_configs_are_refused_with_the_field_named() {
 fn a_non_empty_out_is_refused_unless_forced() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("episodes");
-    simulate(&out, &["--episodes", "1"]);
+    simulate_tiny(&out, &["--episodes", "1"]);
     let before = dir_contents(&out);
     let output = pushbox()
         .args(["simulate", "--config"])
@@ -133,7 +133,7 @@ fn a_non_empty_out_is_refused_unless_forced() {
     assert!(!output.status.success());
     assert!(String::from_utf8_lossy(&output.stderr).contains("--force"));
     assert!(before == dir_contents(&out), "a refused run changed the directory");
-    simulate(&out, &["--episodes", "2", "--force"]);
+    simulate_tiny(&out, &["--episodes", "2", "--force"]);
     assert_eq!(mcap_files(&out).len(), 2);
 
     // --force never deletes files the stage did not write.
@@ -184,7 +184,7 @@ fn an_interrupted_run_leaves_nothing_that_looks_finished() {
         run_ok(pushbox().arg("inspect").arg(&path));
     }
     // The next start clears the temporary leftovers.
-    simulate(&out, &["--episodes", "2", "--force"]);
+    simulate_tiny(&out, &["--episodes", "2", "--force"]);
     let names: Vec<String> = dir_contents(&out).into_iter().map(|(n, _)| n).collect();
     assert_eq!(names, ["episode-000000.mcap", "episode-000001.mcap", "simulate.json"]);
 }
@@ -193,7 +193,7 @@ fn an_interrupted_run_leaves_nothing_that_looks_finished() {
 fn inspect_rejects_an_unfinished_log() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("episodes");
-    simulate(&out, &["--episodes", "1"]);
+    simulate_tiny(&out, &["--episodes", "1"]);
     let file = out.join("episode-000000.mcap");
     let bytes = std::fs::read(&file).unwrap();
     let cut = dir.path().join("cut.mcap");

@@ -15,16 +15,7 @@ fn dataset() -> &'static Path {
     static DATA: OnceLock<tempfile::TempDir> = OnceLock::new();
     DATA.get_or_init(|| {
         let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap();
-        let episodes = dir.path().join("episodes");
-        run_ok(
-            pushbox()
-                .args(["simulate", "--config"])
-                .arg(tiny_config())
-                .arg("--out")
-                .arg(&episodes)
-                .args(["--episodes", "4", "--seed", "5"]),
-        );
-        run_ok(pushbox().args(["extract", "--episodes"]).arg(&episodes).arg("--out").arg(dir.path()));
+        simulate_and_extract(dir.path(), 4, 5);
         dir
     })
     .path()
@@ -86,14 +77,6 @@ fn losses(view: &serde_json::Value) -> Vec<serde_json::Value> {
             serde_json::Value::Object(row.clone())
         })
         .collect()
-}
-
-fn assert_refused(output: &Output, wanted: &[&str]) {
-    let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(!output.status.success(), "expected a failure, got success:\n{stderr}");
-    for text in wanted {
-        assert!(stderr.contains(text), "the error lacks `{text}`:\n{stderr}");
-    }
 }
 
 #[test]

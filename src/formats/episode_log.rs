@@ -35,6 +35,9 @@ pub const TOPIC_SCORE: &str = "/policy/score";
 pub const TOPIC_SCORE_PREVIEW: &str = "/policy/score/preview";
 /// Name of the metadata record that describes the episode.
 pub const EPISODE_METADATA: &str = "episode";
+/// Format tag of an episode log (its `episode` metadata's `format`); readers refuse other tags, so
+/// a change of the log's layout bumps it.
+pub const EPISODE_FORMAT: &str = "pushbox.episode/1";
 pub const CONFIG_ATTACHMENT: &str = "config.toml";
 /// Heights mapped onto the preview colour map: floor (0) to a little above the tallest stack.
 const PREVIEW_MAX_M: f64 = 0.35;

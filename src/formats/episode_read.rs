@@ -11,7 +11,7 @@ use prost::Message;
 
 use crate::error::{Error, Result};
 use crate::formats::episode_log::{
-    CONFIG_ATTACHMENT, EPISODE_METADATA, TOPIC_HEIGHTMAP, TOPIC_OUTCOME, TOPIC_PUSH,
+    CONFIG_ATTACHMENT, EPISODE_FORMAT, EPISODE_METADATA, TOPIC_HEIGHTMAP, TOPIC_OUTCOME, TOPIC_PUSH,
 };
 use crate::formats::proto;
 
@@ -110,6 +110,16 @@ impl EpisodeLog {
         }
         let metadata =
             metadata.ok_or_else(|| Self::input_error(path, "has no `episode` metadata record (not a pushbox episode log?)"))?;
+        match metadata.get("format").map(String::as_str) {
+            Some(EPISODE_FORMAT) => {}
+            Some(other) => {
+                return Err(Self::input_error(
+                    path,
+                    format!("has metadata `episode`.format = {other:?}; this pushbox reads {EPISODE_FORMAT:?} logs"),
+                ))
+            }
+            None => return Err(Self::input_error(path, format!("metadata `episode` lacks `format` ({EPISODE_FORMAT:?})"))),
+        }
         let config_toml = Self::config_attachment(path, &bytes, &summary)?;
         for topic in [TOPIC_HEIGHTMAP, TOPIC_PUSH, TOPIC_OUTCOME] {
             if !summary.channels.values().any(|c| c.topic == topic) {
@@ -169,7 +179,7 @@ impl EpisodeLog {
         let heightmaps_len = heightmaps.len();
         let log = Self {
             path: path.to_path_buf(),
-            sha256: crate::config::sha256_hex(&bytes),
+            sha256: crate::provenance::sha256_hex(&bytes),
             bytes: bytes.len() as u64,
             resolution: resolution.unwrap_or(0),
             heightmaps: ScalarBuffer::new(heightmaps.into(), 0, heightmaps_len / 4),

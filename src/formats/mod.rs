@@ -1,8 +1,14 @@
-//! File formats shared by the stages: the MCAP episode log (writer and reader) and our
+//! File formats shared by the stages: the MCAP episode log (writer, recorder of the episode loop,
+//! reader), Parquet helpers and our
 //! protobuf messages.
 
+pub mod collection;
 pub mod episode_log;
+pub mod episode_recorder;
+pub mod evaluation;
+pub mod experience;
 pub mod episode_read;
+pub mod parquet_pages;
 pub mod parquet_read;
 pub mod parquet_write;
 

@@ -12,24 +12,25 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::error::{Error, Result};
+use crate::formats::experience::column;
 use crate::formats::parquet_read::ProjectedTable;
 use crate::model::input::BoxInfo;
 
 /// Columns read for training, in this order.
 pub const TRAINING_COLUMNS: [&str; 13] = [
-    "episode_index",
-    "terminated",
-    "box_u",
-    "box_v",
-    "action_rot",
-    "action_row",
-    "action_col",
-    "heightmap",
-    "next_heightmap",
-    "reward_change",
-    "reward_push",
-    "box_side",
-    "box_width_m",
+    column::EPISODE_INDEX,
+    column::TERMINATED,
+    column::BOX_U,
+    column::BOX_V,
+    column::ACTION_ROT,
+    column::ACTION_ROW,
+    column::ACTION_COL,
+    column::HEIGHTMAP,
+    column::NEXT_HEIGHTMAP,
+    column::REWARD_CHANGE,
+    column::REWARD_PUSH,
+    column::BOX_SIDE,
+    column::BOX_WIDTH_M,
 ];
 
 /// The experiences of a table (or of some of its row groups), column-wise.
@@ -132,15 +133,15 @@ impl Experiences {
                 column($name)?.as_primitive_opt::<$ty>().ok_or_else(|| wrong($name))?.values().to_vec()
             };
         }
-        self.episode.extend(primitive!("episode_index", UInt32Type));
-        let u: Vec<f32> = primitive!("box_u", Float32Type);
-        let v: Vec<f32> = primitive!("box_v", Float32Type);
+        self.episode.extend(primitive!(column::EPISODE_INDEX, UInt32Type));
+        let u: Vec<f32> = primitive!(column::BOX_U, Float32Type);
+        let v: Vec<f32> = primitive!(column::BOX_V, Float32Type);
         self.box_uv.extend(u.into_iter().zip(v).map(|(u, v)| [u, v]));
-        self.box_side.extend(primitive!("box_side", UInt8Type));
-        self.box_width_m.extend(primitive!("box_width_m", Float32Type));
-        let k: Vec<u8> = primitive!("action_rot", UInt8Type);
-        let r: Vec<u16> = primitive!("action_row", UInt16Type);
-        let c: Vec<u16> = primitive!("action_col", UInt16Type);
+        self.box_side.extend(primitive!(column::BOX_SIDE, UInt8Type));
+        self.box_width_m.extend(primitive!(column::BOX_WIDTH_M, Float32Type));
+        let k: Vec<u8> = primitive!(column::ACTION_ROT, UInt8Type);
+        let r: Vec<u16> = primitive!(column::ACTION_ROW, UInt16Type);
+        let c: Vec<u16> = primitive!(column::ACTION_COL, UInt16Type);
         for ((k, r), c) in k.into_iter().zip(r).zip(c) {
             if k as u32 >= crate::sim::ROTATIONS || r as usize >= resolution || c as usize >= resolution {
                 return Err(reader.error(format!(
@@ -149,15 +150,15 @@ impl Experiences {
             }
             self.action.push((k as u32, r as u32, c as u32));
         }
-        self.reward_change.extend(primitive!("reward_change", Float32Type));
-        self.reward_push.extend(primitive!("reward_push", Float32Type));
-        let terminated = column("terminated")?;
-        let terminated = terminated.as_boolean_opt().ok_or_else(|| wrong("terminated"))?;
+        self.reward_change.extend(primitive!(column::REWARD_CHANGE, Float32Type));
+        self.reward_push.extend(primitive!(column::REWARD_PUSH, Float32Type));
+        let terminated = column(column::TERMINATED)?;
+        let terminated = terminated.as_boolean_opt().ok_or_else(|| wrong(column::TERMINATED))?;
         self.terminated.extend((0..terminated.len()).map(|i| terminated.value(i)));
         self.heightmap
-            .extend(flat_heightmaps(column("heightmap")?.as_ref(), &path, "heightmap", resolution)?);
+            .extend(flat_heightmaps(column(column::HEIGHTMAP)?.as_ref(), &path, column::HEIGHTMAP, resolution)?);
         self.next_heightmap
-            .extend(flat_heightmaps(column("next_heightmap")?.as_ref(), &path, "next_heightmap", resolution)?);
+            .extend(flat_heightmaps(column(column::NEXT_HEIGHTMAP)?.as_ref(), &path, column::NEXT_HEIGHTMAP, resolution)?);
         Ok(())
     }
 }
@@ -221,7 +222,7 @@ impl ExperienceTable {
                 missing.join(", ")
             )));
         }
-        for name in ["heightmap", "next_heightmap"] {
+        for name in [column::HEIGHTMAP, column::NEXT_HEIGHTMAP] {
             let field = builder.schema().field_with_name(name).expect("checked above");
             match field.data_type() {
                 arrow::datatypes::DataType::FixedSizeList(_, length) if *length as usize == resolution * resolution => {}
@@ -244,10 +245,10 @@ impl ExperienceTable {
             .and_then(|kv| kv.value.as_deref())
             .and_then(|json| serde_json::from_str(json).ok());
         let row_group_rows = builder.metadata().row_groups().iter().map(|g| g.num_rows() as usize).collect();
-        let mut reader = ProjectedTable::open(path, &["episode_index"])?;
+        let mut reader = ProjectedTable::open(path, &[column::EPISODE_INDEX])?;
         let mut episodes = Vec::new();
         while let Some(batch) = reader.next_batch()? {
-            let column = reader.column(&batch, "episode_index")?;
+            let column = reader.column(&batch, column::EPISODE_INDEX)?;
             let values = column
                 .as_primitive_opt::<UInt32Type>()
                 .ok_or_else(|| reader.error("column `episode_index` is not uint32"))?;

@@ -1,5 +1,5 @@
 //! The hourglass push network of the paper (Sec. II-B, after its reference [4] and Newell et al.),
-//! layer for layer the twin of `../shared/bench/torch_hourglass.py`: a front (7x7 conv to F, three
+//! layer for layer the twin of `benchmarks/torch_hourglass.py`: a front (7x7 conv to F, three
 //! residual blocks, the last widening to C), four levels of three blocks each with a two-block
 //! skip branch from their output and a 2x2 max-pool, three blocks at the bottleneck, a decoder of
 //! bilinear x2 upsampling (align corners) + skip and one block per level, and a Q head and/or a
@@ -24,27 +24,8 @@ pub const LEVELS: usize = 4;
 /// Channels of the BotEnc target tensor.
 pub const TARGET_CHANNELS: usize = 8;
 
-/// How the target parameters p_box reach the network.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Encoding {
-    /// HM1 input, p_box through the bottleneck branch.
-    BotEnc,
-    /// HM2 input (the box painted in), no branch.
-    VisEnc,
-    /// HM2 input and the bottleneck branch.
-    Combined,
-}
+pub use crate::config::Encoding;
 
-impl Encoding {
-    pub fn uses_branch(&self) -> bool {
-        matches!(self, Encoding::BotEnc | Encoding::Combined)
-    }
-
-    pub fn uses_hm2(&self) -> bool {
-        matches!(self, Encoding::VisEnc | Encoding::Combined)
-    }
-}
 
 /// Everything needed to build one network (saved beside the weights).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -87,7 +68,7 @@ fn bn(channels: usize, device: &Device) -> BatchNorm {
 
 impl Residual {
     pub fn new(input: usize, output: usize, device: &Device) -> Self {
-        // Half the input width, as in the reference code (`../shared/bench/torch_hourglass.py`).
+        // Half the input width, as in the reference code (`benchmarks/torch_hourglass.py`).
         let mid = (input / 2).max(1);
         Self {
             reduce: conv(input, mid, 1, device),

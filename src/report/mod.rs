@@ -20,6 +20,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::error::{Error, Result};
 use crate::formats::episode_read::EpisodeLog;
+use crate::formats::evaluation::{EvaluationSummary, Metric, SCENARIOS_FILE};
 use crate::formats::parquet_read::ProjectedTable;
 use crate::model::input::{BoxInfo, InputEncoder};
 use crate::model::policy::LearnedPolicy;
@@ -98,18 +99,10 @@ struct ModelEntry {
 struct Evaluation {
     dir: PathBuf,
     name: String,
-    summary: serde_json::Value,
+    summary: EvaluationSummary,
     scenarios: Vec<Scenario>,
     model: Option<ModelEntry>,
     rollouts: Vec<PathBuf>,
-}
-
-fn read_json(path: &Path) -> Result<serde_json::Value> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    serde_json::from_slice(&bytes).map_err(|e| Error::Input {
-        path: path.to_path_buf(),
-        problem: format!("is not valid JSON: {e}"),
-    })
 }
 
 fn read_scenarios(path: &Path) -> Result<Vec<Scenario>> {
@@ -158,15 +151,14 @@ fn read_metrics(path: &Path) -> Result<Vec<(u32, f64, f64)>> {
 }
 
 fn load_evaluation(dir: &Path, gaps: &mut Vec<String>) -> Result<Evaluation> {
-    let summary = read_json(&dir.join(crate::evaluate::SUMMARY_FILE))?;
-    let scenarios = read_scenarios(&dir.join(crate::evaluate::SCENARIOS_FILE))?;
-    let policy = summary["policy"].as_str().unwrap_or("?").to_string();
-    let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or(policy.clone());
+    let summary = EvaluationSummary::read(dir)?;
+    let scenarios = read_scenarios(&dir.join(SCENARIOS_FILE))?;
+    let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or(summary.policy.clone());
     let mut model = None;
-    if policy == "model" {
-        match summary["model"]["dir"].as_str() {
+    if summary.is_model() {
+        match &summary.model {
             None => gaps.push(format!("{}: summary.json names no model directory", dir.display())),
-            Some(model_dir) => match load_model(Path::new(model_dir), &burn::tensor::Device::flex()) {
+            Some(identity) => match load_model(&identity.dir, &burn::tensor::Device::flex()) {
                 Err(e) => gaps.push(format!("{name}: its model is not reachable ({e}); score maps and learning curve left out")),
                 Ok(loaded) => {
                     let metrics = match read_metrics(&loaded.dir.join(METRICS_FILE)) {
@@ -181,10 +173,7 @@ fn load_evaluation(dir: &Path, gaps: &mut Vec<String>) -> Result<Evaluation> {
             },
         }
     }
-    let rollouts = summary["recorded"]
-        .as_array()
-        .map(|files| files.iter().filter_map(|f| f.as_str()).map(|f| dir.join(f)).collect())
-        .unwrap_or_default();
+    let rollouts = summary.recorded.iter().map(|f| dir.join(f)).collect();
     Ok(Evaluation {
         dir: dir.to_path_buf(),
         name,
@@ -278,14 +267,12 @@ impl Page {
     }
 }
 
-fn metric_cell(summary: &serde_json::Value, name: &str, percent: bool) -> String {
-    let m = &summary["metrics"][name];
-    let mean = m["mean"].as_f64().unwrap_or(f64::NAN);
-    let (lo, hi) = (m["ci95"][0].as_f64().unwrap_or(f64::NAN), m["ci95"][1].as_f64().unwrap_or(f64::NAN));
-    if percent {
-        format!("{mean:.2} ({:.1}%) [{lo:.2}, {hi:.2}]", m["percent"].as_f64().unwrap_or(f64::NAN))
-    } else {
-        format!("{mean:.1} [{lo:.1}, {hi:.1}]")
+fn metric_cell(m: &Metric, percent: bool) -> String {
+    let (mean, [lo, hi]) = (m.mean, m.ci95);
+    match (percent, m.percent) {
+        (true, Some(share)) => format!("{mean:.2} ({share:.1}%) [{lo:.2}, {hi:.2}]"),
+        (true, None) => format!("{mean:.2} [{lo:.2}, {hi:.2}]"),
+        (false, _) => format!("{mean:.1} [{lo:.1}, {hi:.1}]"),
     }
 }
 
@@ -313,10 +300,10 @@ fn interval_cell((mean, [lo, hi]): (f64, [f64; 2])) -> String {
 fn paired_differences(page: &mut Page, evaluations: &[Evaluation]) {
     let mut rng = ChaCha8Rng::seed_from_u64(0x5EED);
     page.section("paired", "Paired differences on shared scenarios");
-    let baselines: Vec<&Evaluation> = evaluations.iter().filter(|e| e.summary["policy"] != "model").collect();
+    let baselines: Vec<&Evaluation> = evaluations.iter().filter(|e| !e.summary.is_model()).collect();
     if evaluations.len() > ALL_PAIRS_UP_TO && !baselines.is_empty() {
         let mut rows = Vec::new();
-        for a in evaluations.iter().filter(|e| e.summary["policy"] == "model") {
+        for a in evaluations.iter().filter(|e| e.summary.is_model()) {
             let cells: Vec<String> = baselines
                 .iter()
                 .map(|b| paired_difference(a, b, 0, &mut rng).map_or_else(|| "other scenarios".into(), interval_cell))
@@ -536,7 +523,7 @@ pub fn run(options: &ReportOptions) -> Result<ReportSummary> {
                     t.effective_losses().iter().map(|l| l.name()).collect::<Vec<_>>().join(","),
                 )
             }
-            None => (s["policy"].as_str().unwrap_or("?").to_string(), "-".into(), None, "-".into()),
+            None => (s.policy.clone(), "-".into(), None, "-".into()),
         };
         let paper = e
             .model
@@ -550,11 +537,11 @@ pub fn run(options: &ReportOptions) -> Result<ReportSummary> {
             encoding,
             if e.model.is_some() { sigma.map_or("none".into(), |s| format!("{s}")) } else { "-".into() },
             losses,
-            metric_cell(s, "n_obj_b", true),
-            metric_cell(s, "n_obj_g", true),
-            metric_cell(s, "n_obj_t", true),
-            metric_cell(s, "n_act", false),
-            format!("{}", s["scenarios"]),
+            metric_cell(&s.metrics.n_obj_b, true),
+            metric_cell(&s.metrics.n_obj_g, true),
+            metric_cell(&s.metrics.n_obj_t, true),
+            metric_cell(&s.metrics.n_act, false),
+            s.scenarios.to_string(),
             paper,
         ]);
     }
@@ -573,7 +560,7 @@ pub fn run(options: &ReportOptions) -> Result<ReportSummary> {
     let mut deviations = Vec::new();
     for e in &evaluations {
         let mut what = Vec::new();
-        if e.summary["rules"]["avoid_failed_repeats"].as_bool() == Some(true) {
+        if e.summary.rules.avoid_failed_repeats {
             what.push("a push that changed nothing is not repeated until the scene changes (evaluate.avoid_failed_repeats)".to_string());
         }
         if let Some(m) = &e.model {
@@ -688,9 +675,9 @@ pub fn run(options: &ReportOptions) -> Result<ReportSummary> {
         rows.push(vec![
             e.name.clone(),
             e.dir.display().to_string(),
-            format!("pushbox {} ({})", s["pushbox_version"].as_str().unwrap_or("?"), s["git_revision"].as_str().unwrap_or("?")),
-            format!("{} (sha256 {})", s["config_file"].as_str().unwrap_or("?"), s["config_file_sha256"].as_str().unwrap_or("?")),
-            format!("{}", s["seed"]),
+            format!("pushbox {} ({})", s.pushbox_version, s.git_revision),
+            format!("{} (sha256 {})", s.config_file.display(), s.config_file_sha256),
+            s.seed.to_string(),
             match &e.model {
                 Some(m) => {
                     let c = &m.loaded.card;

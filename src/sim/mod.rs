@@ -1,6 +1,7 @@
 //! The simulated world shared by `simulate` and `evaluate`: heightmap frame, block shapes, exact
-//! heightmap rendering, the rapier3d tabletop and the exploration policy.
+//! heightmap rendering, the rapier3d tabletop, the episode loop and the policies that push in it.
 
+pub mod episode;
 pub mod explore;
 pub mod frame;
 pub mod policy;

@@ -63,3 +63,32 @@ pub fn dir_contents(dir: &Path) -> Vec<(String, Vec<u8>)> {
     files.sort();
     files
 }
+
+/// Asserts a refused command: a non-zero exit and an error that contains every one of `wanted`.
+pub fn assert_refused(output: &Output, wanted: &[&str]) {
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success(), "expected a failure, got success:\n{stderr}");
+    for text in wanted {
+        assert!(stderr.contains(text), "the error lacks `{text}`:\n{stderr}");
+    }
+}
+
+/// Simulates `episodes` tiny-profile (or `config`) episodes with `seed` into `out`.
+pub fn simulate(out: &Path, config: &Path, episodes: u32, seed: u32) {
+    run_ok(
+        pushbox()
+            .args(["simulate", "--config"])
+            .arg(config)
+            .arg("--out")
+            .arg(out)
+            .args(["--episodes", &episodes.to_string(), "--seed", &seed.to_string()]),
+    );
+}
+
+/// Simulates tiny episodes into `dir/episodes` and extracts them into `dir`
+/// (`experiences.parquet`, `episodes.parquet`, `dataset.json`).
+pub fn simulate_and_extract(dir: &Path, episodes: u32, seed: u32) {
+    let logs = dir.join("episodes");
+    simulate(&logs, &tiny_config(), episodes, seed);
+    run_ok(pushbox().args(["extract", "--episodes"]).arg(&logs).arg("--out").arg(dir));
+}

@@ -27,43 +27,13 @@ use burn::nn::pool::MaxPool2d;
 use burn::nn::{BatchNorm, PaddingConfig2d};
 use burn::tensor::activation::relu as burn_relu;
 use burn::tensor::{Tensor, TensorData};
-use serde::{Deserialize, Serialize};
 
 use self::conv::SameConv;
 use self::norm::ChannelLayout;
 use self::resample::Planes;
 
-/// Which implementation runs the network's hot operations.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Kernels {
-    /// pushbox's CPU kernels (`model::fast`).
-    #[default]
-    Fast,
-    /// burn's own operations, the reference.
-    Burn,
-}
+pub use crate::config::Kernels;
 
-impl std::str::FromStr for Kernels {
-    type Err = String;
-
-    fn from_str(text: &str) -> Result<Self, Self::Err> {
-        match text {
-            "fast" => Ok(Kernels::Fast),
-            "burn" => Ok(Kernels::Burn),
-            other => Err(format!("unknown kernels {other:?}: expected \"fast\" or \"burn\"")),
-        }
-    }
-}
-
-impl std::fmt::Display for Kernels {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Kernels::Fast => "fast",
-            Kernels::Burn => "burn",
-        })
-    }
-}
 
 /// The custom operations, dispatched to Flex and to autodiff over Flex.
 #[backend_extension(Flex, Autodiff)]

@@ -1,0 +1,85 @@
+//! Golden outputs: the tiny profile's deterministic outputs (logs, manifests, experience tables,
+//! baseline evaluations and their rollouts) against the sha256 sums in
+//! `fixtures/golden/tiny.sha256`, so that any drift in what pushbox writes shows at once.
+//!
+//! An intended change of an output updates the sums in the same commit, with the reason in its
+//! message: run this test with `PUSHBOX_UPDATE_GOLDEN=1` to rewrite the file, then review the
+//! diff. Trained weights are not among the sums: their float order depends on the CPU's vector
+//! kernels (see docs/reproducibility.md).
+
+mod common;
+
+use std::path::Path;
+
+use common::*;
+use sha2::{Digest, Sha256};
+
+const GOLDEN: &str = "fixtures/golden/tiny.sha256";
+
+/// Runs the tiny profile's deterministic stages in `dir`, with paths relative to it, so the
+/// outputs do not depend on where the test runs or which revision built the binary.
+fn run_tiny_profile(dir: &Path) {
+    std::fs::copy(tiny_config(), dir.join("tiny.toml")).unwrap();
+    let stage = |args: &[&str]| {
+        run_ok(pushbox().current_dir(dir).env("PUSHBOX_RECORDED_REVISION", "golden").args(args));
+    };
+    stage(&["simulate", "--config", "tiny.toml", "--out", "episodes"]);
+    stage(&["extract", "--episodes", "episodes", "--out", "data"]);
+    for policy in ["toward-box", "random"] {
+        let out = format!("eval/{policy}");
+        stage(&["evaluate", "--config", "tiny.toml", "--policy", policy, "--out", &out]);
+    }
+}
+
+/// `sha256  path` lines, sorted by path, of every deterministic output under `dir`.
+fn sums(dir: &Path) -> String {
+    let mut lines: Vec<String> = dir_contents(dir)
+        .into_iter()
+        .filter(|(name, _)| name != "tiny.toml" && !name.ends_with("summary.json"))
+        .map(|(name, bytes)| format!("{:x}  {name}", Sha256::digest(&bytes)))
+        .collect();
+    lines.sort_by(|a, b| a[66..].cmp(&b[66..]));
+    lines.join("\n") + "\n"
+}
+
+#[test]
+fn the_tiny_profile_writes_the_golden_bytes() {
+    let dir = tempfile::tempdir().unwrap();
+    run_tiny_profile(dir.path());
+    let got = sums(dir.path());
+    let golden_path = repo_root().join(GOLDEN);
+    if std::env::var_os("PUSHBOX_UPDATE_GOLDEN").is_some() {
+        std::fs::write(&golden_path, &got).unwrap();
+        return;
+    }
+    let want = std::fs::read_to_string(&golden_path).unwrap_or_else(|e| panic!("{}: {e}", golden_path.display()));
+    let listed = |text: &str| text.lines().filter(|l| !l.starts_with('#')).map(str::to_string).collect::<Vec<_>>();
+    let (want_lines, got_lines) = (listed(&want), listed(&got));
+    let differing: Vec<&String> = got_lines.iter().filter(|line| !want_lines.contains(line)).collect();
+    let missing: Vec<&String> = want_lines.iter().filter(|line| !got_lines.contains(line)).collect();
+    assert!(
+        differing.is_empty() && missing.is_empty(),
+        "the tiny profile's outputs drifted from {GOLDEN}.\nnew or changed:\n{}\nexpected but not written:\n{}\n\
+         If the change is intended, rerun with PUSHBOX_UPDATE_GOLDEN=1 and commit the new sums with the reason.",
+        differing.iter().map(|s| s.as_str()).collect::<Vec<_>>().join("\n"),
+        missing.iter().map(|s| s.as_str()).collect::<Vec<_>>().join("\n"),
+    );
+}
+
+#[test]
+fn summaries_differ_from_the_golden_run_only_in_timing() {
+    // summary.json is left out of the sums because it holds wall-clock timing; everything else in
+    // it must be the same in two runs.
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    run_tiny_profile(a.path());
+    run_tiny_profile(b.path());
+    for policy in ["toward-box", "random"] {
+        let read = |dir: &Path| -> serde_json::Value {
+            let mut value: serde_json::Value =
+                serde_json::from_slice(&std::fs::read(dir.join(format!("eval/{policy}/summary.json"))).unwrap()).unwrap();
+            value.as_object_mut().unwrap().remove("timing");
+            value
+        };
+        assert_eq!(read(a.path()), read(b.path()), "{policy}: summary.json differs beyond its timing");
+    }
+}
