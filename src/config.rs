@@ -97,18 +97,6 @@ pub enum Kernels {
     Burn,
 }
 
-impl std::str::FromStr for Kernels {
-    type Err = String;
-
-    fn from_str(text: &str) -> Result<Self, Self::Err> {
-        match text {
-            "fast" => Ok(Kernels::Fast),
-            "burn" => Ok(Kernels::Burn),
-            other => Err(format!("unknown kernels {other:?}: expected \"fast\" or \"burn\"")),
-        }
-    }
-}
-
 impl std::fmt::Display for Kernels {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(match self {
@@ -172,15 +160,6 @@ impl LossTerm {
         }
     }
 
-    pub fn parse(text: &str) -> Option<Self> {
-        match text.trim() {
-            "q" => Some(LossTerm::Q),
-            "qm" => Some(LossTerm::Qm),
-            "m" => Some(LossTerm::M),
-            _ => None,
-        }
-    }
-
     /// Index into `train.loss_weights` (w1, w2, w3).
     pub fn index(&self) -> usize {
         match self {
@@ -201,18 +180,6 @@ pub enum LearningRateSchedule {
     /// Half a cosine from `learning_rate` at the first step down to zero after the last planned
     /// one. A short CPU budget ends on small steps instead of stopping mid-stride.
     Cosine,
-}
-
-impl std::str::FromStr for LearningRateSchedule {
-    type Err = String;
-
-    fn from_str(text: &str) -> Result<Self, Self::Err> {
-        match text {
-            "constant" => Ok(LearningRateSchedule::Constant),
-            "cosine" => Ok(LearningRateSchedule::Cosine),
-            other => Err(format!("unknown learning rate schedule {other:?}: expected \"constant\" or \"cosine\"")),
-        }
-    }
 }
 
 impl LearningRateSchedule {

@@ -243,7 +243,7 @@ fn bad_input_is_refused_with_a_clear_error_and_no_output() {
     assert!(!out.exists());
 
     // An unknown policy, and neither a model nor a policy.
-    assert_refused(&evaluate(&out, &["--policy", "greedy"]), &["greedy", "random, edge or toward-box"]);
+    assert_refused(&evaluate(&out, &["--policy", "greedy"]), &["greedy", "--policy", "possible values: random, edge, toward-box"]);
     assert_refused(&evaluate(&out, &[]), &["--model"]);
     // A device this binary has no backend for.
     if !cfg!(feature = "wgpu") {

@@ -429,7 +429,7 @@ fn bad_input_is_refused_with_a_clear_error_and_no_output() {
 
     // Flags that do not fit the variant, and unknown values.
     assert_refused(&train(&out, &["--model", "shead", "--losses", "q,m"]), &["train.losses", "shead"]);
-    assert_refused(&train(&out, &["--losses", "q,x"]), &["--losses", "q, qm, m"]);
+    assert_refused(&train(&out, &["--losses", "q,x"]), &["--losses", "possible values: q, qm, m"]);
     assert_refused(&train(&out, &["--kernel-sigma=-3"]), &["--kernel-sigma"]);
     assert_refused(&train(&out, &["--model", "dqn"]), &["dqn"]);
     assert_refused(&train(&out, &["--free-space-weight=-1"]), &["train.free_space_weight", ">= 0"]);

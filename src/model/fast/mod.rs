@@ -566,12 +566,4 @@ mod tests {
         assert!(fast_on(Kernels::Fast, &Tensor::<4>::zeros([1, 1, 2, 2], &Device::flex().autodiff())));
         assert!(!fast_on(Kernels::Burn, &x));
     }
-
-    #[test]
-    fn kernels_parse_and_print() {
-        for kernels in [Kernels::Fast, Kernels::Burn] {
-            assert_eq!(kernels.to_string().parse::<Kernels>(), Ok(kernels));
-        }
-        assert!("gpu".parse::<Kernels>().unwrap_err().contains("\"fast\" or \"burn\""));
-    }
 }

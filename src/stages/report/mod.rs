@@ -283,7 +283,7 @@ fn paired_difference(a: &Evaluation, b: &Evaluation, metric: usize, rng: &mut Ch
         return None;
     }
     let differences: Vec<f64> = a.scenarios.iter().zip(&b.scenarios).map(|(x, y)| x.n[metric] - y.n[metric]).collect();
-    Some(crate::evaluate::bootstrap(&differences, 2000, rng))
+    Some(crate::stages::evaluate::bootstrap(&differences, 2000, rng))
 }
 
 /// Up to this many evaluations, the report lists the paired difference of every pair; beyond
@@ -480,7 +480,7 @@ pub fn run(options: &ReportOptions) -> Result<ReportSummary> {
         .filter_map(|e| e.model.as_ref())
         .map(|m| m.loaded.card.data.path.clone())
         .next();
-    match dataset.as_ref().map(|p| (p, crate::stats::dataset_stats(p))) {
+    match dataset.as_ref().map(|p| (p, crate::tools::stats::dataset_stats(p))) {
         Some((path, Ok(stats))) => {
             let t = &stats.table_i;
             let pct = |n: u64| format!("{n} ({:.1}%)", 100.0 * n as f64 / t.pushes.max(1) as f64);

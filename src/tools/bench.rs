@@ -130,8 +130,8 @@ pub fn bench_sim(options: &SimBenchOptions) -> Result<Vec<SimBenchResult>> {
             pushes = 0;
             let t = Instant::now();
             for index in 0..options.episodes {
-                let path = dir.join(crate::simulate::episode_file_name(index));
-                let summary = crate::simulate::simulate_episode(&run_config, &sha, &toml, index, &path)?;
+                let path = dir.join(crate::stages::simulate::episode_file_name(index));
+                let summary = crate::stages::simulate::simulate_episode(&run_config, &sha, &toml, index, &path)?;
                 pushes += summary.pushes as u64;
             }
             rates.push(pushes as f64 / t.elapsed().as_secs_f64());

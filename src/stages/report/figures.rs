@@ -9,7 +9,7 @@ use plotters::prelude::*;
 
 use crate::error::{Error, Result};
 
-static FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
+static FONT: &[u8] = include_bytes!("../../../assets/fonts/DejaVuSans.ttf");
 
 /// Registers the embedded font once for every family name plotters asks for.
 pub fn ensure_font() {

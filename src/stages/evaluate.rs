@@ -50,15 +50,6 @@ pub enum PolicyChoice {
 }
 
 impl PolicyChoice {
-    pub fn parse(name: &str) -> Option<Self> {
-        match name {
-            "random" => Some(Self::Random),
-            "edge" => Some(Self::Edge),
-            "toward-box" => Some(Self::TowardBox),
-            _ => None,
-        }
-    }
-
     pub fn name(&self) -> String {
         match self {
             Self::Model(_) => "model".into(),

@@ -1,0 +1,135 @@
+//! `pushbox bench`: speed of the simulator and of the network, printed as medians.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use clap::{Args, Subcommand};
+
+use pushbox::model::device::ComputeDevice;
+
+use super::{load_config, parse_device, BenchModeArg, KernelsArg};
+
+#[derive(Subcommand, Debug)]
+pub enum BenchCommand {
+    /// Heightmap rendering, physics per push and end-to-end simulation throughput.
+    #[command(after_help = "Example:\n  pushbox bench sim --config pipelines/paper.toml --resolutions 224,64")]
+    Sim(BenchSimArgs),
+    /// Training steps or inference passes of the reference MHead network, the twin of
+    /// benchmarks/torch_hourglass.py (same arguments).
+    #[command(after_help = "Examples (beside `python torch_hourglass.py train 64 32 64 64 16 2 5 7` with OMP_NUM_THREADS=2):\n  pushbox bench net --mode train --resolution 64 --front 32 --channels 64 --batch 16 --warmup 2 --steps 5 --jobs 2\n  pushbox bench net --mode infer --resolution 224 --front 32 --channels 64 --batch 1 --warmup 2 --steps 10 --jobs 2")]
+    Net(BenchNetArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct BenchNetArgs {
+    #[arg(long, value_enum, default_value = "train")]
+    pub mode: BenchModeArg,
+    #[arg(long, default_value_t = 64)]
+    pub resolution: usize,
+    /// F
+    #[arg(long, default_value_t = 32)]
+    pub front: usize,
+    /// C
+    #[arg(long, default_value_t = 64)]
+    pub channels: usize,
+    #[arg(long, default_value_t = 7)]
+    pub head_kernel: usize,
+    #[arg(long, default_value_t = 16)]
+    pub batch: usize,
+    #[arg(long, default_value_t = 2)]
+    pub warmup: usize,
+    #[arg(long, default_value_t = 5)]
+    pub steps: usize,
+    /// fast (pushbox's CPU kernels) or burn (burn's own ops, the reference).
+    #[arg(long, value_enum, default_value = "fast")]
+    pub kernels: KernelsArg,
+    /// Where the network runs: cpu (the reference, bit for bit), cuda / cuda:N (a binary built
+    /// with `--features cuda`) or wgpu (`--features wgpu`).
+    #[arg(long, default_value = "cpu", value_parser = parse_device)]
+    pub device: ComputeDevice,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    pub jobs: Option<usize>,
+}
+
+#[derive(Args, Debug)]
+pub struct BenchSimArgs {
+    /// Configuration whose world is measured (its resolution is replaced by --resolutions).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Heightmap resolutions to measure.
+    #[arg(long, value_delimiter = ',', default_value = "224,64")]
+    pub resolutions: Vec<u32>,
+    /// Episodes simulated end to end per resolution (single thread).
+    #[arg(long, default_value_t = 8)]
+    pub episodes: u32,
+    /// Renders timed per resolution.
+    #[arg(long, default_value_t = 300)]
+    pub renders: usize,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Also write the figures as JSON to this file.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+pub fn run(command: BenchCommand) -> Result<()> {
+    match command {
+        BenchCommand::Net(args) => net(args),
+        BenchCommand::Sim(args) => sim(args),
+    }
+}
+
+fn net(args: BenchNetArgs) -> Result<()> {
+    let options = pushbox::tools::bench::NetBenchOptions {
+        train: args.mode == BenchModeArg::Train,
+        resolution: args.resolution,
+        front_channels: args.front,
+        channels: args.channels,
+        head_kernel: args.head_kernel,
+        batch: args.batch,
+        warmup: args.warmup,
+        steps: args.steps.max(1),
+        kernels: args.kernels.into(),
+        device: args.device,
+    };
+    let result = pushbox::progress::worker_pool(args.jobs)?.install(|| pushbox::tools::bench::bench_net(&options))?;
+    let tag = format!(
+        "pushbox-{} device={} kernels={} threads={} mode={} res={} F={} C={} head_k={} batch={} params={}",
+        pushbox::provenance::VERSION,
+        options.device,
+        options.kernels,
+        result.threads,
+        if options.train { "train" } else { "infer" },
+        options.resolution,
+        options.front_channels,
+        options.channels,
+        options.head_kernel,
+        options.batch,
+        result.parameters
+    );
+    if options.train {
+        println!("RESULT {tag} train median_step_s={:.4} samples_per_s={:.3} steps={}", result.median, result.samples_per_s, options.steps);
+    } else {
+        println!("RESULT {tag} infer median_ms={:.2} steps={}", result.median, options.steps);
+    }
+    Ok(())
+}
+
+fn sim(args: BenchSimArgs) -> Result<()> {
+    let config = load_config(&args.config)?;
+    let options = pushbox::tools::bench::SimBenchOptions {
+        config: config.config,
+        resolutions: args.resolutions,
+        episodes: args.episodes,
+        renders: args.renders,
+        seed: args.seed,
+    };
+    let results = pushbox::tools::bench::bench_sim(&options)?;
+    print!("{}", pushbox::tools::bench::render_sim_table(&results));
+    if let Some(path) = args.json {
+        let json = serde_json::to_vec_pretty(&results)?;
+        pushbox::output::write_atomic(&path, &json)?;
+    }
+    Ok(())
+}
