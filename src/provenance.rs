@@ -34,3 +34,11 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
     let digest = Sha256::digest(bytes);
     digest.iter().map(|b| format!("{b:02x}")).collect()
 }
+
+/// Lowercase hex sha256 of a file, read in a stream (tables can be large).
+pub fn file_sha256(path: &std::path::Path) -> crate::error::Result<String> {
+    let mut file = std::fs::File::open(path).map_err(|e| crate::error::Error::io(path, e))?;
+    let mut hasher = Sha256::new();
+    std::io::copy(&mut file, &mut hasher).map_err(|e| crate::error::Error::io(path, e))?;
+    Ok(hasher.finalize().iter().map(|b| format!("{b:02x}")).collect())
+}

@@ -4,47 +4,43 @@
 //! after every epoch (`--resume` continues bit for bit), and the model directory
 //! (`config.json`, `weights.safetensors`, `metrics.parquet`).
 
+mod batches;
+mod checkpoint;
+mod losses;
+mod model_dir;
+
+pub use model_dir::metrics_parquet;
+
 use std::collections::BTreeSet;
-use std::path::{Path, PathBuf};
-use std::sync::Arc;
+use std::path::PathBuf;
 use std::time::Instant;
 
-use arrow::array::{ArrayRef, BooleanArray, Float64Array, RecordBatch, UInt32Array, UInt64Array};
-use arrow::datatypes::{DataType, Field, Schema};
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
-use burn::store::{BurnpackStore, ModuleSnapshot};
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use self::batches::{Batch, Batches, Source, StartHeights};
+use self::checkpoint::{CheckpointModels, CheckpointState};
+use self::losses::LossAssembly;
 use crate::config::{LoadedConfig, LossTerm, TrainConfig};
 use crate::error::{Error, Result};
 use crate::model::data::{split_by_episode, ExperienceTable, Experiences};
 use crate::model::device::ComputeDevice;
 use crate::model::fast::Kernels;
 use crate::model::free_space::FreeSpace;
-use crate::model::input::{BoxInfo, InputEncoder};
+use crate::model::input::InputEncoder;
 use crate::model::symmetry::Symmetry;
-use crate::model::loss::{action_weights, weighted_bce_with_logits, weighted_mse};
-use crate::model::network::Outputs;
 use crate::model::saved::{
-    check_complete, network_configs, tensor_naming, DataInfo, ModelCard, PushModel, TrainResult, CARD_FILE,
-    CARD_FORMAT, CARD_FORMAT_VERSION, METRICS_FILE, WEIGHTS_FILE,
+    network_configs, tensor_naming, DataInfo, ModelCard, PushModel, TrainResult, CARD_FILE, CARD_FORMAT,
+    CARD_FORMAT_VERSION, METRICS_FILE, WEIGHTS_FILE,
 };
-use crate::output::{temp_path, write_atomic};
 use crate::provenance;
 use crate::seed::splitmix64;
 use crate::sim::frame::HeightmapFrame;
 
-const CHECKPOINT_DIR: &str = "checkpoint";
-const STATE_FILE: &str = "state.json";
-const MODEL_CHECKPOINT: &str = "model.bpk";
-const BEST_CHECKPOINT: &str = "best.bpk";
-const AVERAGE_CHECKPOINT: &str = "average.bpk";
-const TARGET_CHECKPOINT: &str = "target.bpk";
-const OPTIMIZER_CHECKPOINT: &str = "optimizer.bpk";
 /// Mixed into the epoch seed for the augmentation stream.
 const AUGMENT_STREAM: u64 = 0x5379_6D6D_6574_7279;
 
@@ -114,19 +110,6 @@ pub struct EpochMetrics {
     pub improved: bool,
 }
 
-/// What is saved after every epoch to resume from.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-struct CheckpointState {
-    fingerprint: String,
-    epochs_done: u32,
-    optimizer_steps: u64,
-    best_epoch: u32,
-    best_validation_loss: f64,
-    epochs_without_improvement: u32,
-    train_seconds: f64,
-    metrics: Vec<EpochMetrics>,
-}
-
 /// The outcome of one invocation.
 #[derive(Debug, Clone)]
 pub struct TrainSummary {
@@ -135,13 +118,40 @@ pub struct TrainSummary {
     pub finished: bool,
     pub best_epoch: u32,
     pub best_validation_loss: f64,
-    pub stop_reason: String,
+    pub stop_reason: StopReason,
     pub train_rows: usize,
     pub validation_rows: usize,
 }
 
+/// Why a run stopped; the card records its name (`result.stop_reason`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StopReason {
+    /// All of `train.epochs` ran.
+    MaxEpochs,
+    /// `train.patience` epochs passed without a lower validation loss.
+    EarlyStopping,
+    /// `--stop-after` paused the run; `--resume` continues it.
+    Paused,
+}
+
+impl StopReason {
+    pub fn name(&self) -> &'static str {
+        match self {
+            StopReason::MaxEpochs => "max_epochs",
+            StopReason::EarlyStopping => "early_stopping",
+            StopReason::Paused => "paused",
+        }
+    }
+}
+
+impl std::fmt::Display for StopReason {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 fn output_owned(name: &str) -> bool {
-    matches!(name, CARD_FILE | WEIGHTS_FILE | METRICS_FILE | CHECKPOINT_DIR) || name == format!("{CHECKPOINT_DIR}.tmp")
+    matches!(name, CARD_FILE | WEIGHTS_FILE | METRICS_FILE) || checkpoint::is_checkpoint_entry(name)
 }
 
 /// Runs `train` on a pool of `options.jobs` threads.
@@ -149,251 +159,12 @@ pub fn run(options: &TrainOptions) -> Result<TrainSummary> {
     crate::progress::worker_pool(options.jobs)?.install(|| Trainer::start(options)?.train())
 }
 
-/// One minibatch as tensors' raw data.
-struct Batch {
-    size: usize,
-    input: Vec<f32>,
-    next_input: Option<Vec<f32>>,
-    p_box: Vec<f32>,
-    actions: Vec<(u32, u32, u32)>,
-    reward_push: Vec<f32>,
-    reward_change: Vec<f32>,
-    bootstrap: Vec<f32>,
-    /// [batch, 16, res, res]: each experience's free-space pushes, weighted 1 / their count.
-    free_weights: Option<Vec<f32>>,
-    /// [batch, res, res]: each experience's fingertip start height per pixel, for the kernel's
-    /// start-height tolerance.
-    start_heights: Option<Vec<f32>>,
-}
-
-/// The fingertip start heights of every pixel, as the simulator reads them (train.
-/// kernel_start_height_tolerance_m).
-#[derive(Debug, Clone, Copy)]
-struct StartHeights {
-    frame: HeightmapFrame,
-    window_m: f64,
-    tolerance: f32,
-}
-
-impl StartHeights {
-    /// Each row's map under its symmetry, [rows, res, res]; rows are independent, so the
-    /// parallel fill is exact.
-    fn maps(&self, rows: &Experiences, symmetry: &(dyn Fn(usize) -> Symmetry + Sync)) -> Vec<f32> {
-        use rayon::prelude::*;
-        let plane = rows.resolution * rows.resolution;
-        let mut out = vec![0.0f32; rows.len() * plane];
-        out.par_chunks_mut(plane).enumerate().for_each(|(row, dst)| {
-            let heights = self.frame.window_maxima(rows.heightmap(row), self.window_m);
-            // The window is a square centred on the pixel, so it commutes with the symmetries.
-            symmetry(row).plane_into(&heights, rows.resolution, dst);
-        });
-        out
-    }
-}
-
-impl Batch {
-    /// `symmetries`: one per row, applied to everything the row contributes (training's
-    /// augmentation); None leaves the rows as recorded.
-    fn new(
-        rows: &Experiences,
-        encoder: &InputEncoder,
-        with_next: bool,
-        free_space: Option<&FreeSpace>,
-        start_heights: Option<&StartHeights>,
-        symmetries: Option<&[Symmetry]>,
-    ) -> Self {
-        let n = rows.len();
-        let res = rows.resolution;
-        let plane = res * res;
-        let symmetry = |row: usize| symmetries.map_or(Symmetry::IDENTITY, |s| s[row]);
-        let mut input = Vec::with_capacity(n * plane);
-        let mut next_input = with_next.then(|| Vec::with_capacity(n * plane));
-        let mut p_box = Vec::with_capacity(2 * n);
-        let mut scratch = vec![0.0f32; plane];
-        let transform_last = |data: &mut Vec<f32>, g: Symmetry, scratch: &mut Vec<f32>| {
-            if g != Symmetry::IDENTITY {
-                let start = data.len() - plane;
-                g.plane_into(&data[start..], res, scratch);
-                data[start..].copy_from_slice(scratch);
-            }
-        };
-        for row in 0..n {
-            let g = symmetry(row);
-            let info = rows.box_info(row);
-            encoder.push_input(&mut input, rows.heightmap(row), &info);
-            transform_last(&mut input, g, &mut scratch);
-            if let Some(next) = next_input.as_mut() {
-                encoder.push_input(next, rows.next_heightmap(row), &info);
-                transform_last(next, g, &mut scratch);
-            }
-            let (u, v) = g.uv(info.uv[0], info.uv[1], res);
-            let moved = BoxInfo { uv: [u, v], side: g.side(info.side), ..info };
-            p_box.extend(encoder.normalized_p_box(&moved));
-        }
-        Self {
-            size: n,
-            input,
-            next_input,
-            p_box,
-            actions: (0..n).map(|row| symmetry(row).action(rows.action[row], res)).collect(),
-            reward_push: rows.reward_push.clone(),
-            reward_change: rows.reward_change.clone(),
-            bootstrap: rows.terminated.iter().map(|&t| if t { 0.0 } else { 1.0 }).collect(),
-            free_weights: free_space.map(|space| free_space_weights(space, rows, &symmetry)),
-            start_heights: start_heights.map(|heights| heights.maps(rows, &symmetry)),
-        }
-    }
-
-    fn heightmaps(&self, data: &[f32], resolution: usize, device: &Device) -> Tensor<4> {
-        Tensor::from_data(TensorData::new(data.to_vec(), [self.size, 1, resolution, resolution]), device)
-    }
-
-    fn p_box(&self, device: &Device) -> Tensor<2> {
-        Tensor::from_data(TensorData::new(self.p_box.clone(), [self.size, 2]), device)
-    }
-}
-
-/// Each row's free-space map, normalized so that an experience's weights sum to one (all zero
-/// when no push of its state is free). Rows are independent, so the parallel fill is exact.
-fn free_space_weights(space: &FreeSpace, rows: &Experiences, symmetry: &(dyn Fn(usize) -> Symmetry + Sync)) -> Vec<f32> {
-    use rayon::prelude::*;
-    let per_row = crate::sim::ROTATIONS as usize * rows.resolution * rows.resolution;
-    let mut weights = vec![0.0f32; rows.len() * per_row];
-    weights.par_chunks_mut(per_row).enumerate().for_each(|(row, out)| {
-        let g = symmetry(row);
-        if g == Symmetry::IDENTITY {
-            space.map_into(rows.heightmap(row), out);
-        } else {
-            g.action_map_into(&space.map(rows.heightmap(row)), rows.resolution, out);
-        }
-        let free = out.iter().filter(|&&v| v > 0.0).count();
-        if free > 0 {
-            let w = 1.0 / free as f32;
-            out.iter_mut().for_each(|v| *v *= w);
-        }
-    });
-    weights
-}
-
-/// Where batches come from: the whole table in memory, or its row groups streamed through a
-/// shuffle buffer.
-enum Source {
-    Memory(Experiences),
-    Stream(ExperienceTable),
-}
-
-/// Yields the batches of one pass over one split.
-struct Batches<'a> {
-    source: &'a Source,
-    keep: &'a BTreeSet<u32>,
-    batch_size: usize,
-    rng: ChaCha8Rng,
-    /// Memory: the rows of the split in visiting order.
-    order: Vec<usize>,
-    position: usize,
-    /// Stream: row groups in visiting order, the one being read, and the shuffle buffer.
-    groups: Vec<usize>,
-    next_group: usize,
-    current: Option<(Experiences, usize)>,
-    buffer: Experiences,
-    capacity: usize,
-}
-
-impl<'a> Batches<'a> {
-    /// `shuffle`: visit rows in a random order drawn from `rng` (training); else in table order.
-    fn new(source: &'a Source, keep: &'a BTreeSet<u32>, rows: &[usize], batch_size: usize, capacity: usize, shuffle: bool, mut rng: ChaCha8Rng) -> Self {
-        let mut order = Vec::new();
-        let mut groups = Vec::new();
-        let resolution;
-        match source {
-            Source::Memory(all) => {
-                resolution = all.resolution;
-                order = rows.to_vec();
-                if shuffle {
-                    rand::seq::SliceRandom::shuffle(order.as_mut_slice(), &mut rng);
-                }
-            }
-            Source::Stream(table) => {
-                resolution = table.resolution;
-                groups = (0..table.row_group_rows.len()).collect();
-                if shuffle {
-                    rand::seq::SliceRandom::shuffle(groups.as_mut_slice(), &mut rng);
-                }
-            }
-        }
-        Self {
-            source,
-            keep,
-            batch_size,
-            rng,
-            order,
-            position: 0,
-            groups,
-            next_group: 0,
-            current: None,
-            buffer: Experiences::empty(resolution),
-            capacity: if shuffle { capacity.max(1) } else { 1 },
-        }
-    }
-
-    fn next_batch(&mut self) -> Result<Option<Experiences>> {
-        match self.source {
-            Source::Memory(all) => {
-                if self.position >= self.order.len() {
-                    return Ok(None);
-                }
-                let end = (self.position + self.batch_size).min(self.order.len());
-                let mut batch = Experiences::empty(all.resolution);
-                for &row in &self.order[self.position..end] {
-                    batch.push_row(all, row);
-                }
-                self.position = end;
-                Ok(Some(batch))
-            }
-            Source::Stream(table) => {
-                let mut batch = Experiences::empty(table.resolution);
-                while batch.len() < self.batch_size {
-                    self.fill_buffer(table)?;
-                    if self.buffer.is_empty() {
-                        break;
-                    }
-                    let pick = self.rng.random_range(0..self.buffer.len());
-                    batch.push_row(&self.buffer, pick);
-                    self.buffer.swap_remove(pick);
-                }
-                Ok((!batch.is_empty()).then_some(batch))
-            }
-        }
-    }
-
-    fn fill_buffer(&mut self, table: &ExperienceTable) -> Result<()> {
-        while self.buffer.len() < self.capacity {
-            if self.current.as_ref().is_none_or(|(group, next)| *next >= group.len()) {
-                if self.next_group >= self.groups.len() {
-                    return Ok(());
-                }
-                let group = self.groups[self.next_group];
-                self.next_group += 1;
-                self.current = Some((table.load(Some(vec![group]))?, 0));
-                continue;
-            }
-            let (group, next) = self.current.as_mut().expect("checked above");
-            if self.keep.contains(&group.episode[*next]) {
-                self.buffer.push_row(group, *next);
-            }
-            *next += 1;
-        }
-        Ok(())
-    }
-}
-
 struct Trainer<'o> {
     options: &'o TrainOptions,
     train_config: TrainConfig,
-    losses: Vec<LossTerm>,
+    loss: LossAssembly,
     encoder: InputEncoder,
     resolution: usize,
-    sigma_px: Option<f64>,
     /// Set when train.free_space_weight > 0.
     free_space: Option<FreeSpace>,
     /// Set when the kernel is on and train.kernel_start_height_tolerance_m is set.
@@ -417,34 +188,6 @@ struct Trainer<'o> {
     state: CheckpointState,
 }
 
-fn file_sha256(path: &Path) -> Result<String> {
-    use sha2::{Digest, Sha256};
-    let mut file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let mut hasher = Sha256::new();
-    std::io::copy(&mut file, &mut hasher).map_err(|e| Error::io(path, e))?;
-    Ok(hasher.finalize().iter().map(|b| format!("{b:02x}")).collect())
-}
-
-fn burnpack_bytes(model: &PushModel) -> Result<Vec<u8>> {
-    let mut store = BurnpackStore::from_bytes(None);
-    model
-        .save_into(&mut store)
-        .map_err(|e| Error::Invalid(format!("cannot serialize a checkpoint: {e}")))?;
-    let bytes = store
-        .get_bytes()
-        .map_err(|e| Error::Invalid(format!("cannot serialize a checkpoint: {e}")))?;
-    Ok(bytes.to_vec())
-}
-
-fn load_burnpack(model: &mut PushModel, path: &Path) -> Result<()> {
-    let mut store = BurnpackStore::from_file(path);
-    let result = model.load_from(&mut store).map_err(|e| Error::Input {
-        path: path.to_path_buf(),
-        problem: format!("is not a readable checkpoint: {e}"),
-    })?;
-    check_complete(path, &result)
-}
-
 impl<'o> Trainer<'o> {
     fn start(options: &'o TrainOptions) -> Result<Self> {
         // Before anything is read or written: a device this binary cannot use is a usage error.
@@ -462,40 +205,10 @@ impl<'o> Trainer<'o> {
             })?;
         let episodes_of = |rows: &[usize]| rows.iter().map(|&r| table.episodes[r]).collect::<BTreeSet<u32>>();
         let (train_episodes, validation_episodes) = (episodes_of(&train_rows), episodes_of(&validation_rows));
-        let data_sha256 = file_sha256(&options.data)?;
-        let fingerprint = crate::provenance::sha256_hex(
-            serde_json::json!({
-                "train": train_config,
-                "world": config.world,
-                "data_sha256": data_sha256,
-            })
-            .to_string()
-            .as_bytes(),
-        );
-
-        let checkpoint = options.out.join(CHECKPOINT_DIR);
+        let data_sha256 = provenance::file_sha256(&options.data)?;
+        let fingerprint = checkpoint::fingerprint(&train_config, &config.world, &data_sha256);
         let resume_from = if options.resume {
-            let dir = [checkpoint.clone(), options.out.join(format!("{CHECKPOINT_DIR}.tmp"))]
-                .into_iter()
-                .find(|dir| dir.join(STATE_FILE).is_file())
-                .ok_or_else(|| Error::Output {
-                    path: options.out.clone(),
-                    problem: "holds no checkpoint to resume from (checkpoint/state.json); start without --resume".into(),
-                })?;
-            let text = std::fs::read_to_string(dir.join(STATE_FILE)).map_err(|e| Error::io(dir.join(STATE_FILE), e))?;
-            let state: CheckpointState = serde_json::from_str(&text).map_err(|e| Error::Input {
-                path: dir.join(STATE_FILE),
-                problem: format!("is not a pushbox checkpoint: {e}"),
-            })?;
-            if state.fingerprint != fingerprint {
-                return Err(Error::Output {
-                    path: options.out.clone(),
-                    problem: "holds a checkpoint of a run with other data or [train]/[world] settings; resume with the \
-                              same --data, config and flags, or start over with --force"
-                        .into(),
-                });
-            }
-            Some((dir, state))
+            Some(checkpoint::find(&options.out, &fingerprint)?)
         } else {
             crate::output::prepare_dir(&options.out, options.force, output_owned)?;
             None
@@ -532,15 +245,8 @@ impl<'o> Trainer<'o> {
         let mut optimizer = AdamConfig::new().init();
         let state = match resume_from {
             Some((dir, state)) => {
-                load_burnpack(&mut model, &dir.join(MODEL_CHECKPOINT))?;
-                load_burnpack(&mut best, &dir.join(BEST_CHECKPOINT))?;
-                if let Some(target) = target.as_mut() {
-                    load_burnpack(target, &dir.join(TARGET_CHECKPOINT))?;
-                }
-                if let Some(average) = average.as_mut() {
-                    load_burnpack(average, &dir.join(AVERAGE_CHECKPOINT))?;
-                }
-                let path = dir.join(OPTIMIZER_CHECKPOINT);
+                checkpoint::load_models(&dir, &mut model, &mut best, target.as_mut(), average.as_mut())?;
+                let path = checkpoint::optimizer_path(&dir);
                 optimizer = optimizer.load(&path).map_err(|e| Error::Input {
                     path: path.clone(),
                     problem: format!("is not a readable optimizer checkpoint: {e}"),
@@ -561,17 +267,17 @@ impl<'o> Trainer<'o> {
         };
         let frame = HeightmapFrame::new(resolution, config.world.workspace_side_m);
         let sigma_px = train_config.kernel_sigma_px_224.map(|sigma| frame.from_paper_px(sigma));
+        let start_heights = train_config
+            .kernel_start_height_tolerance_m
+            .filter(|_| sigma_px.is_some())
+            .map(|tolerance| StartHeights { frame, window_m: config.world.push_height_window_m, tolerance: tolerance as f32 });
         Ok(Self {
             options,
-            losses: train_config.effective_losses(),
+            loss: LossAssembly::new(&train_config, resolution, sigma_px, start_heights.map(|h| h.tolerance)),
             encoder: InputEncoder::new(&config.world, &train_config, train_config.encoding),
             resolution,
-            sigma_px,
             free_space: (train_config.free_space_weight > 0.0).then(|| FreeSpace::new(&config.world)),
-            start_heights: train_config
-                .kernel_start_height_tolerance_m
-                .filter(|_| sigma_px.is_some())
-                .map(|tolerance| StartHeights { frame, window_m: config.world.push_height_window_m, tolerance: tolerance as f32 }),
+            start_heights,
             train_config,
             table,
             source,
@@ -610,23 +316,23 @@ impl<'o> Trainer<'o> {
     fn train(mut self) -> Result<TrainSummary> {
         let epochs = self.train_config.epochs;
         let mut run_this_time = 0u32;
-        let mut stop_reason = "max_epochs".to_string();
+        let mut stop_reason = StopReason::MaxEpochs;
         if self.state.epochs_without_improvement >= self.train_config.patience {
-            stop_reason = "early_stopping".into();
+            stop_reason = StopReason::EarlyStopping;
         }
         tracing::info!(
             "training {} ({:?}, losses {}) on {} rows / {} episodes, validating on {} rows / {} episodes",
             self.train_config.model.name(),
             self.train_config.encoding,
-            self.losses.iter().map(|t| t.name()).collect::<Vec<_>>().join(","),
+            self.loss.losses.iter().map(|t| t.name()).collect::<Vec<_>>().join(","),
             self.train_rows.len(),
             self.train_episodes.len(),
             self.validation_rows.len(),
             self.validation_episodes.len()
         );
-        while self.state.epochs_done < epochs && stop_reason != "early_stopping" {
+        while self.state.epochs_done < epochs && stop_reason != StopReason::EarlyStopping {
             if self.options.stop_after.is_some_and(|n| run_this_time >= n) {
-                let summary = self.summary(false, "paused".into());
+                let summary = self.summary(false, StopReason::Paused);
                 tracing::info!(
                     "paused after epoch {} (--stop-after); continue with --resume",
                     self.state.epochs_done
@@ -672,7 +378,7 @@ impl<'o> Trainer<'o> {
             self.state.epochs_done = epoch;
             self.state.train_seconds += seconds;
             if self.state.epochs_without_improvement >= self.train_config.patience {
-                stop_reason = "early_stopping".into();
+                stop_reason = StopReason::EarlyStopping;
                 tracing::info!(
                     "early stopping: no lower validation loss for {} epochs; keeping epoch {}",
                     self.train_config.patience,
@@ -682,11 +388,11 @@ impl<'o> Trainer<'o> {
             run_this_time += 1;
             self.save_checkpoint()?;
         }
-        self.write_outputs(&stop_reason)?;
+        self.write_outputs(stop_reason)?;
         Ok(self.summary(true, stop_reason))
     }
 
-    fn summary(&self, finished: bool, stop_reason: String) -> TrainSummary {
+    fn summary(&self, finished: bool, stop_reason: StopReason) -> TrainSummary {
         TrainSummary {
             metrics: self.state.metrics.clone(),
             finished,
@@ -696,73 +402,6 @@ impl<'o> Trainer<'o> {
             train_rows: self.train_rows.len(),
             validation_rows: self.validation_rows.len(),
         }
-    }
-
-    /// The regression target y = R^p + gamma (1 - terminated) Q_target(s', argmax_a' score(s', a')),
-    /// the double-DQN target of Eq. 4 with the variant's own score map choosing a'.
-    fn targets(&self, batch: &Batch) -> Vec<f32> {
-        let gamma = self.train_config.gamma as f32;
-        let (Some(target), Some(next)) = (self.target.as_ref(), batch.next_input.as_ref()) else {
-            return batch.reward_push.clone();
-        };
-        let device = &self.inference_device;
-        let next_hm = batch.heightmaps(next, self.resolution, device);
-        let p_box = batch.p_box(device);
-        let plane = crate::sim::ROTATIONS as usize * self.resolution * self.resolution;
-        let online = self.model.valid();
-        let choice: Tensor<2, Int> = online
-            .forward(next_hm.clone(), p_box.clone())
-            .score()
-            .reshape([batch.size, plane])
-            .argmax(1);
-        let q_target = target.forward(next_hm, p_box).q.expect("every variant's `net` has a Q head");
-        let values: Vec<f32> = q_target
-            .reshape([batch.size, plane])
-            .gather(1, choice)
-            .into_data()
-            .try_to_vec::<f32>()
-            .expect("float data");
-        (0..batch.size)
-            .map(|i| batch.reward_push[i] + gamma * batch.bootstrap[i] * values[i])
-            .collect()
-    }
-
-    /// The loss terms on one batch's outputs; `kernel` applies the Gaussian kernel where configured.
-    fn loss_terms(&self, outputs: &Outputs, batch: &Batch, y: Vec<f32>, kernel: bool, device: &Device) -> Vec<(LossTerm, Tensor<1>)> {
-        let plain = action_weights(&batch.actions, self.resolution, None, None, device);
-        let same_start = match (&batch.start_heights, &self.start_heights) {
-            (Some(maps), Some(heights)) => Some((maps.as_slice(), heights.tolerance)),
-            _ => None,
-        };
-        let kernel_weights = (kernel && self.sigma_px.is_some())
-            .then(|| action_weights(&batch.actions, self.resolution, self.sigma_px, same_start, device));
-        let weights_for = |term: LossTerm| match &kernel_weights {
-            Some(w) if self.train_config.kernel_terms.contains(&term) => w.clone(),
-            _ => plain.clone(),
-        };
-        let y = Tensor::<1>::from_data(TensorData::new(y, [batch.size]), device);
-        let change = Tensor::<1>::from_data(TensorData::new(batch.reward_change.clone(), [batch.size]), device);
-        let term_loss = |term: LossTerm, target: Tensor<1>, label: Tensor<1>, weights: Tensor<4>| match term {
-            LossTerm::Q => weighted_mse(outputs.q.clone().expect("Q head"), target, weights),
-            LossTerm::Qm => weighted_mse(outputs.q_masked().expect("both heads"), target, weights),
-            LossTerm::M => weighted_bce_with_logits(outputs.mask_logits.clone().expect("mask head"), label, weights),
-        };
-        // Free-space pushes have the exact labels y = 0 and R^c = 0.
-        let free = batch.free_weights.as_ref().map(|w| {
-            let shape = [batch.size, crate::sim::ROTATIONS as usize, self.resolution, self.resolution];
-            (Tensor::<4>::from_data(TensorData::new(w.clone(), shape), device), Tensor::<1>::zeros([batch.size], device))
-        });
-        let free_weight = self.train_config.free_space_weight as f32;
-        self.losses
-            .iter()
-            .map(|&term| {
-                let mut value = term_loss(term, y.clone(), change.clone(), weights_for(term));
-                if let Some((weights, zeros)) = &free {
-                    value = value + term_loss(term, zeros.clone(), zeros.clone(), weights.clone()).mul_scalar(free_weight);
-                }
-                (term, value)
-            })
-            .collect()
     }
 
     fn train_epoch(&mut self, epoch: u32) -> Result<(TermLosses, u64)> {
@@ -800,13 +439,13 @@ impl<'o> Trainer<'o> {
                     self.start_heights.as_ref(),
                     symmetries.as_deref(),
                 );
-                let y = self.targets(&batch);
+                let y = self.loss.targets(&self.model, self.target.as_ref(), &batch, &self.inference_device);
                 let device = self.device.clone();
                 let outputs = self.model.forward(
                     batch.heightmaps(&batch.input, self.resolution, &device),
                     batch.p_box(&device),
                 );
-                let terms = self.loss_terms(&outputs, &batch, y, true, &device);
+                let terms = self.loss.terms(&outputs, &batch, y, true, &device);
                 let mut loss: Option<Tensor<1>> = None;
                 for (term, value) in &terms {
                     let scalar: f32 = value.clone().into_scalar();
@@ -910,9 +549,9 @@ impl<'o> Trainer<'o> {
                 let Some(rows) = batches.next_batch()? else { break };
                 done += 1;
                 let batch = Batch::new(&rows, &self.encoder, self.target.is_some(), None, None, None);
-                let y = self.targets(&batch);
+                let y = self.loss.targets(&self.model, self.target.as_ref(), &batch, &self.inference_device);
                 let outputs = model.forward(batch.heightmaps(&batch.input, self.resolution, &device), batch.p_box(&device));
-                for (term, value) in self.loss_terms(&outputs, &batch, y, false, &device) {
+                for (term, value) in self.loss.terms(&outputs, &batch, y, false, &device) {
                     let scalar: f32 = value.into_scalar();
                     let weighted = scalar as f64 * batch.size as f64;
                     *sums.term_mut(term) = Some(sums.term(term).unwrap_or(0.0) + weighted);
@@ -947,37 +586,23 @@ impl<'o> Trainer<'o> {
         Ok(losses)
     }
 
-    /// Writes the checkpoint into `checkpoint.tmp/` and swaps it in, so a kill at any moment
-    /// leaves one complete checkpoint.
     fn save_checkpoint(&self) -> Result<()> {
-        let dir = self.options.out.join(CHECKPOINT_DIR);
-        let temp = temp_path(&dir);
-        if temp.exists() {
-            std::fs::remove_dir_all(&temp).map_err(|e| Error::io(&temp, e))?;
-        }
-        std::fs::create_dir_all(&temp).map_err(|e| Error::io(&temp, e))?;
-        let write = |name: &str, bytes: &[u8]| std::fs::write(temp.join(name), bytes).map_err(|e| Error::io(temp.join(name), e));
-        write(MODEL_CHECKPOINT, &burnpack_bytes(&self.model.valid())?)?;
-        write(BEST_CHECKPOINT, &burnpack_bytes(&self.best)?)?;
-        if let Some(target) = &self.target {
-            write(TARGET_CHECKPOINT, &burnpack_bytes(target)?)?;
-        }
-        if let Some(average) = &self.average {
-            write(AVERAGE_CHECKPOINT, &burnpack_bytes(average)?)?;
-        }
         let optimizer = self
             .optimizer
             .into_bytes()
             .map_err(|e| Error::Invalid(format!("cannot serialize the optimizer state: {e}")))?;
-        write(OPTIMIZER_CHECKPOINT, &optimizer)?;
-        write(STATE_FILE, &serde_json::to_vec_pretty(&self.state).expect("state serializes"))?;
-        if dir.exists() {
-            std::fs::remove_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
-        }
-        std::fs::rename(&temp, &dir).map_err(|e| Error::io(&dir, e))
+        let live = self.model.valid();
+        let models = CheckpointModels {
+            live: &live,
+            best: &self.best,
+            target: self.target.as_ref(),
+            average: self.average.as_ref(),
+        };
+        checkpoint::save(&self.options.out, models, &optimizer, &self.state)
     }
 
-    fn write_outputs(&self, stop_reason: &str) -> Result<()> {
+    /// Writes the model directory and removes the checkpoint.
+    fn write_outputs(&self, stop_reason: StopReason) -> Result<()> {
         let out = &self.options.out;
         let config = &self.options.config;
         let (network, mask_network) = network_configs(&self.train_config, self.resolution);
@@ -990,7 +615,7 @@ impl<'o> Trainer<'o> {
             network,
             mask_network,
             train: self.train_config.clone(),
-            kernel_sigma_px: self.sigma_px,
+            kernel_sigma_px: self.loss.sigma_px,
             world: config.config.world.clone(),
             config_file: config.path.clone(),
             config_file_sha256: config.file_sha256.clone(),
@@ -1012,29 +637,21 @@ impl<'o> Trainer<'o> {
                 epochs_run: self.state.epochs_done,
                 best_epoch: self.state.best_epoch,
                 best_validation_loss: self.state.best_validation_loss,
-                stop_reason: stop_reason.into(),
+                stop_reason: stop_reason.name().into(),
                 optimizer_steps: self.state.optimizer_steps,
                 train_seconds: self.state.train_seconds,
                 device: self.options.device.to_string(),
             },
             tensors: tensor_naming(self.train_config.model),
         };
-        let card_json = serde_json::to_string_pretty(&card).expect("the model card serializes");
-        let weights = self.best.safetensors_bytes(&serde_json::json!({
+        let weights_metadata = serde_json::json!({
             "variant": self.train_config.model.name(),
             "encoding": self.train_config.encoding,
             "resolution": self.resolution,
             "run_fingerprint": self.fingerprint,
             "producer": format!("pushbox {} (burn 0.22)", provenance::VERSION),
-        }))?;
-        write_atomic(&out.join(WEIGHTS_FILE), &weights)?;
-        write_atomic(&out.join(METRICS_FILE), &metrics_parquet(&self.state.metrics, &card_json)?)?;
-        // The card goes last: a directory with config.json is a complete model.
-        write_atomic(&out.join(CARD_FILE), card_json.as_bytes())?;
-        let checkpoint = out.join(CHECKPOINT_DIR);
-        if checkpoint.exists() {
-            std::fs::remove_dir_all(&checkpoint).map_err(|e| Error::io(&checkpoint, e))?;
-        }
+        });
+        model_dir::write(out, &card, &self.best, &weights_metadata, &self.state.metrics)?;
         tracing::info!(
             "best epoch {} (validation loss {:.5}); model in {}",
             self.state.best_epoch,
@@ -1045,35 +662,3 @@ impl<'o> Trainer<'o> {
     }
 }
 
-/// metrics.parquet: one row per epoch; loss columns are null for terms not trained.
-pub fn metrics_parquet(metrics: &[EpochMetrics], card_json: &str) -> Result<Vec<u8>> {
-    let mut fields = vec![Field::new("epoch", DataType::UInt32, false)];
-    let mut columns: Vec<ArrayRef> = vec![Arc::new(UInt32Array::from_iter_values(metrics.iter().map(|m| m.epoch)))];
-    for (split, pick) in [
-        ("train", (|m: &EpochMetrics| m.train) as fn(&EpochMetrics) -> TermLosses),
-        ("val", |m: &EpochMetrics| m.validation),
-    ] {
-        fields.push(Field::new(format!("{split}_loss"), DataType::Float64, false));
-        columns.push(Arc::new(Float64Array::from_iter_values(metrics.iter().map(|m| pick(m).total))));
-        for term in LossTerm::ALL {
-            fields.push(Field::new(format!("{split}_loss_{}", term.name()), DataType::Float64, true));
-            columns.push(Arc::new(Float64Array::from_iter(metrics.iter().map(|m| pick(m).term(term)))));
-        }
-    }
-    fields.push(Field::new("learning_rate", DataType::Float64, false));
-    columns.push(Arc::new(Float64Array::from_iter_values(metrics.iter().map(|m| m.learning_rate))));
-    fields.push(Field::new("train_samples", DataType::UInt64, false));
-    columns.push(Arc::new(UInt64Array::from_iter_values(metrics.iter().map(|m| m.train_samples))));
-    fields.push(Field::new("seconds", DataType::Float64, false));
-    columns.push(Arc::new(Float64Array::from_iter_values(metrics.iter().map(|m| m.seconds))));
-    fields.push(Field::new("train_seconds", DataType::Float64, false));
-    columns.push(Arc::new(Float64Array::from_iter_values(metrics.iter().map(|m| m.train_seconds))));
-    fields.push(Field::new("samples_per_s", DataType::Float64, false));
-    columns.push(Arc::new(Float64Array::from_iter_values(metrics.iter().map(|m| m.samples_per_s))));
-    fields.push(Field::new("improved", DataType::Boolean, false));
-    columns.push(Arc::new(BooleanArray::from_iter(metrics.iter().map(|m| Some(m.improved)))));
-    let schema = Arc::new(Schema::new(fields));
-    let batch = RecordBatch::try_new(schema, columns)
-        .map_err(|e| Error::Invalid(format!("cannot build the metrics table: {e}")))?;
-    crate::formats::parquet_write::single_batch_parquet(&batch, card_json, "metrics table")
-}

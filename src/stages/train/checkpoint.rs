@@ -1,0 +1,231 @@
+//! Training's checkpoint: after every epoch the live, best, averaged and target weights, the
+//! optimizer and the loop's state go into `checkpoint.tmp/`, which is then swapped in for
+//! `checkpoint/`, so a kill at any moment leaves one complete checkpoint; `--resume` reads it back
+//! only when the run's fingerprint (data, [train], [world]) matches.
+
+use std::path::{Path, PathBuf};
+
+use burn::store::{BurnpackStore, ModuleSnapshot};
+use serde::{Deserialize, Serialize};
+
+use super::EpochMetrics;
+use crate::error::{Error, Result};
+use crate::model::saved::{check_complete, PushModel};
+
+const CHECKPOINT_DIR: &str = "checkpoint";
+const STATE_FILE: &str = "state.json";
+const MODEL_CHECKPOINT: &str = "model.bpk";
+const BEST_CHECKPOINT: &str = "best.bpk";
+const AVERAGE_CHECKPOINT: &str = "average.bpk";
+const TARGET_CHECKPOINT: &str = "target.bpk";
+const OPTIMIZER_CHECKPOINT: &str = "optimizer.bpk";
+
+/// What is saved after every epoch to resume from.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub(super) struct CheckpointState {
+    pub(super) fingerprint: String,
+    pub(super) epochs_done: u32,
+    pub(super) optimizer_steps: u64,
+    pub(super) best_epoch: u32,
+    pub(super) best_validation_loss: f64,
+    pub(super) epochs_without_improvement: u32,
+    pub(super) train_seconds: f64,
+    pub(super) metrics: Vec<EpochMetrics>,
+}
+
+/// The weights a checkpoint holds besides the optimizer.
+pub(super) struct CheckpointModels<'a> {
+    /// The live weights (an inference copy).
+    pub(super) live: &'a PushModel,
+    pub(super) best: &'a PushModel,
+    pub(super) target: Option<&'a PushModel>,
+    pub(super) average: Option<&'a PushModel>,
+}
+
+/// Whether a name in a model directory belongs to the checkpoint (a finished or a half-written one).
+pub(super) fn is_checkpoint_entry(name: &str) -> bool {
+    name == CHECKPOINT_DIR || name == format!("{CHECKPOINT_DIR}.tmp")
+}
+
+/// What identifies a run for `--resume`: its data and every setting that shapes the weights.
+pub(super) fn fingerprint(train: &crate::config::TrainConfig, world: &crate::config::WorldConfig, data_sha256: &str) -> String {
+    crate::provenance::sha256_hex(
+        serde_json::json!({
+            "train": train,
+            "world": world,
+            "data_sha256": data_sha256,
+        })
+        .to_string()
+        .as_bytes(),
+    )
+}
+
+/// The checkpoint to resume from in model directory `out` (the finished one, else a complete
+/// `checkpoint.tmp/` a kill left), refused when its run's fingerprint differs.
+pub(super) fn find(out: &Path, fingerprint: &str) -> Result<(PathBuf, CheckpointState)> {
+    let dir = [out.join(CHECKPOINT_DIR), out.join(format!("{CHECKPOINT_DIR}.tmp"))]
+        .into_iter()
+        .find(|dir| dir.join(STATE_FILE).is_file())
+        .ok_or_else(|| Error::Output {
+            path: out.to_path_buf(),
+            problem: "holds no checkpoint to resume from (checkpoint/state.json); start without --resume".into(),
+        })?;
+    let text = std::fs::read_to_string(dir.join(STATE_FILE)).map_err(|e| Error::io(dir.join(STATE_FILE), e))?;
+    let state: CheckpointState = serde_json::from_str(&text).map_err(|e| Error::Input {
+        path: dir.join(STATE_FILE),
+        problem: format!("is not a pushbox checkpoint: {e}"),
+    })?;
+    if state.fingerprint != fingerprint {
+        return Err(Error::Output {
+            path: out.to_path_buf(),
+            problem: "holds a checkpoint of a run with other data or [train]/[world] settings; resume with the \
+                      same --data, config and flags, or start over with --force"
+                .into(),
+        });
+    }
+    Ok((dir, state))
+}
+
+/// Loads a checkpoint's weights into the models (target and average where the run has them).
+pub(super) fn load_models(
+    dir: &Path,
+    live: &mut PushModel,
+    best: &mut PushModel,
+    target: Option<&mut PushModel>,
+    average: Option<&mut PushModel>,
+) -> Result<()> {
+    load_burnpack(live, &dir.join(MODEL_CHECKPOINT))?;
+    load_burnpack(best, &dir.join(BEST_CHECKPOINT))?;
+    if let Some(target) = target {
+        load_burnpack(target, &dir.join(TARGET_CHECKPOINT))?;
+    }
+    if let Some(average) = average {
+        load_burnpack(average, &dir.join(AVERAGE_CHECKPOINT))?;
+    }
+    Ok(())
+}
+
+/// The optimizer's file in a checkpoint directory.
+pub(super) fn optimizer_path(dir: &Path) -> PathBuf {
+    dir.join(OPTIMIZER_CHECKPOINT)
+}
+
+/// Writes the checkpoint into `checkpoint.tmp/` and swaps it in, so a kill at any moment leaves
+/// one complete checkpoint.
+pub(super) fn save(out: &Path, models: CheckpointModels, optimizer: &[u8], state: &CheckpointState) -> Result<()> {
+    let dir = out.join(CHECKPOINT_DIR);
+    let temp = crate::output::temp_path(&dir);
+    if temp.exists() {
+        std::fs::remove_dir_all(&temp).map_err(|e| Error::io(&temp, e))?;
+    }
+    std::fs::create_dir_all(&temp).map_err(|e| Error::io(&temp, e))?;
+    let write = |name: &str, bytes: &[u8]| std::fs::write(temp.join(name), bytes).map_err(|e| Error::io(temp.join(name), e));
+    write(MODEL_CHECKPOINT, &burnpack_bytes(models.live)?)?;
+    write(BEST_CHECKPOINT, &burnpack_bytes(models.best)?)?;
+    if let Some(target) = models.target {
+        write(TARGET_CHECKPOINT, &burnpack_bytes(target)?)?;
+    }
+    if let Some(average) = models.average {
+        write(AVERAGE_CHECKPOINT, &burnpack_bytes(average)?)?;
+    }
+    write(OPTIMIZER_CHECKPOINT, optimizer)?;
+    write(STATE_FILE, &serde_json::to_vec_pretty(state).expect("state serializes"))?;
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+    }
+    std::fs::rename(&temp, &dir).map_err(|e| Error::io(&dir, e))
+}
+
+/// Removes the checkpoint once the model directory is complete.
+pub(super) fn remove(out: &Path) -> Result<()> {
+    let checkpoint = out.join(CHECKPOINT_DIR);
+    if checkpoint.exists() {
+        std::fs::remove_dir_all(&checkpoint).map_err(|e| Error::io(&checkpoint, e))?;
+    }
+    Ok(())
+}
+
+
+fn burnpack_bytes(model: &PushModel) -> Result<Vec<u8>> {
+    let mut store = BurnpackStore::from_bytes(None);
+    model
+        .save_into(&mut store)
+        .map_err(|e| Error::Invalid(format!("cannot serialize a checkpoint: {e}")))?;
+    let bytes = store
+        .get_bytes()
+        .map_err(|e| Error::Invalid(format!("cannot serialize a checkpoint: {e}")))?;
+    Ok(bytes.to_vec())
+}
+
+fn load_burnpack(model: &mut PushModel, path: &Path) -> Result<()> {
+    let mut store = BurnpackStore::from_file(path);
+    let result = model.load_from(&mut store).map_err(|e| Error::Input {
+        path: path.to_path_buf(),
+        problem: format!("is not a readable checkpoint: {e}"),
+    })?;
+    check_complete(path, &result)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn state(fingerprint: &str, epochs_done: u32) -> CheckpointState {
+        CheckpointState {
+            fingerprint: fingerprint.into(),
+            epochs_done,
+            optimizer_steps: 0,
+            best_epoch: 1,
+            // Saved checkpoints always hold a finite loss: one is written after an epoch's
+            // validation, which fails on a non-finite loss (JSON has no infinity).
+            best_validation_loss: 1.5,
+            epochs_without_improvement: 0,
+            train_seconds: 0.0,
+            metrics: Vec::new(),
+        }
+    }
+
+    fn write_state(dir: &Path, state: &CheckpointState) {
+        std::fs::create_dir_all(dir).unwrap();
+        std::fs::write(dir.join(STATE_FILE), serde_json::to_vec(state).unwrap()).unwrap();
+    }
+
+    #[test]
+    fn resume_finds_the_checkpoint_of_the_same_run_only() {
+        let out = tempfile::tempdir().unwrap();
+        let missing = find(out.path(), "abc").unwrap_err().to_string();
+        assert!(missing.contains("no checkpoint to resume from"), "{missing}");
+
+        // A kill between writing checkpoint.tmp/ and swapping it in leaves only the temporary one.
+        write_state(&out.path().join("checkpoint.tmp"), &state("abc", 2));
+        let (dir, found) = find(out.path(), "abc").unwrap();
+        assert_eq!((dir.file_name().unwrap().to_str().unwrap(), found.epochs_done), ("checkpoint.tmp", 2));
+
+        // The finished checkpoint wins over a leftover temporary one.
+        write_state(&out.path().join(CHECKPOINT_DIR), &state("abc", 3));
+        let (dir, found) = find(out.path(), "abc").unwrap();
+        assert_eq!((dir.file_name().unwrap().to_str().unwrap(), found.epochs_done), ("checkpoint", 3));
+
+        let other = find(out.path(), "xyz").unwrap_err().to_string();
+        assert!(other.contains("other data or [train]/[world] settings"), "{other}");
+
+        std::fs::write(out.path().join(CHECKPOINT_DIR).join(STATE_FILE), b"{").unwrap();
+        let broken = find(out.path(), "abc").unwrap_err().to_string();
+        assert!(broken.contains("is not a pushbox checkpoint"), "{broken}");
+
+        remove(out.path()).unwrap();
+        assert!(!out.path().join(CHECKPOINT_DIR).exists());
+        assert!(is_checkpoint_entry("checkpoint") && is_checkpoint_entry("checkpoint.tmp") && !is_checkpoint_entry("config.json"));
+    }
+
+    #[test]
+    fn the_fingerprint_follows_data_and_settings() {
+        let train = crate::config::TrainConfig::default();
+        let world = crate::config::WorldConfig::default();
+        let base = fingerprint(&train, &world, "data-a");
+        assert_eq!(base, fingerprint(&train, &world, "data-a"));
+        assert_ne!(base, fingerprint(&train, &world, "data-b"));
+        let other = crate::config::TrainConfig { seed: train.seed + 1, ..train.clone() };
+        assert_ne!(base, fingerprint(&other, &world, "data-a"));
+    }
+}
