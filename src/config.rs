@@ -675,11 +675,20 @@ impl Config {
         Ok(crate::provenance::sha256_hex(text.as_bytes()))
     }
 
-    /// Checks every value; on failure returns the dotted field name and what was expected.
+    /// Checks every section; on failure returns the dotted field name and what was expected.
     pub fn validate(&self) -> std::result::Result<(), (String, String)> {
-        let w = &self.world;
-        let s = &self.simulation;
-        let field = |name: &str, problem: String| Err((name.to_string(), problem));
+        self.world.validate()?;
+        self.simulation.validate()?;
+        self.rewards.validate()?;
+        self.train.validate()?;
+        self.evaluate.validate()
+    }
+}
+
+impl WorldConfig {
+    /// Checks `[world]`; the error names the field.
+    pub fn validate(&self) -> std::result::Result<(), (String, String)> {
+        let w = self;
         if w.heightmap_resolution == 0 || w.heightmap_resolution % 16 != 0 {
             return field(
                 "world.heightmap_resolution",
@@ -689,7 +698,7 @@ impl Config {
                 ),
             );
         }
-        let positive = [
+        for (name, value) in [
             ("world.workspace_side_m", w.workspace_side_m),
             ("world.table_side_m", w.table_side_m),
             ("world.table_height_m", w.table_height_m),
@@ -704,31 +713,10 @@ impl Config {
             ("world.push_length_m", w.push_length_m),
             ("world.push_speed_m_s", w.push_speed_m_s),
             ("world.floor_drop_m", w.floor_drop_m),
-            ("simulation.settle_max_s", s.settle_max_s),
-            ("simulation.edge_rise_px_224", s.edge_rise_px_224),
-            ("simulation.edge_push_offset_m", s.edge_push_offset_m),
-        ];
-        for (name, value) in positive {
-            if !(value.is_finite() && value > 0.0) {
-                return field(name, format!("is {value}; expected a positive number"));
-            }
-        }
-        let r = &self.rewards;
-        for (name, value) in [
-            ("rewards.change_threshold_m", r.change_threshold_m),
-            ("rewards.tau_mask_px_224", r.tau_mask_px_224),
-            ("rewards.distance_unit_m", r.distance_unit_m),
         ] {
-            if !(value.is_finite() && value > 0.0) {
-                return field(name, format!("is {value}; expected a positive number"));
-            }
+            positive(name, value)?;
         }
-        for (name, value) in [("rewards.object_threshold_m", r.object_threshold_m), ("rewards.box_reward", r.box_reward)] {
-            if !(value.is_finite() && value >= 0.0) {
-                return field(name, format!("is {value}; expected a number >= 0"));
-            }
-        }
-        let non_negative = [
+        for (name, value) in [
             ("world.block_friction", w.block_friction),
             ("world.block_angular_damping", w.block_angular_damping),
             ("world.block_linear_damping", w.block_linear_damping),
@@ -736,25 +724,11 @@ impl Config {
             ("world.drop_margin_m", w.drop_margin_m),
             ("world.push_clearance_m", w.push_clearance_m),
             ("world.push_height_window_m", w.push_height_window_m),
-            ("simulation.edge_clearance_m", s.edge_clearance_m),
-        ];
-        for (name, value) in non_negative {
-            if !(value.is_finite() && value >= 0.0) {
-                return field(name, format!("is {value}; expected a number >= 0"));
-            }
+        ] {
+            non_negative(name, value)?;
         }
-        let counts = [
-            ("world.blocks_per_scenario", w.blocks_per_scenario as u64),
-            ("simulation.physics_rate_hz", s.physics_rate_hz as u64),
-            ("simulation.solver_iterations", s.solver_iterations as u64),
-            ("simulation.max_pushes", s.max_pushes as u64),
-            ("simulation.tf_rate_hz", s.tf_rate_hz as u64),
-            ("simulation.mcap_chunk_bytes", s.mcap_chunk_bytes),
-        ];
-        for (name, value) in counts {
-            if value == 0 {
-                return field(name, "is 0; expected a positive count".into());
-            }
+        if w.blocks_per_scenario == 0 {
+            return field("world.blocks_per_scenario", "is 0; expected a positive count".into());
         }
         if w.table_side_m >= w.workspace_side_m {
             return field(
@@ -807,6 +781,33 @@ impl Config {
         if 2.0 * w.drop_margin_m >= w.table_side_m {
             return field("world.drop_margin_m", "leaves no room to drop blocks on the table".into());
         }
+        Ok(())
+    }
+}
+
+impl SimulationConfig {
+    /// Checks `[simulation]`; the error names the field.
+    pub fn validate(&self) -> std::result::Result<(), (String, String)> {
+        let s = self;
+        for (name, value) in [
+            ("simulation.settle_max_s", s.settle_max_s),
+            ("simulation.edge_rise_px_224", s.edge_rise_px_224),
+            ("simulation.edge_push_offset_m", s.edge_push_offset_m),
+        ] {
+            positive(name, value)?;
+        }
+        non_negative("simulation.edge_clearance_m", s.edge_clearance_m)?;
+        for (name, value) in [
+            ("simulation.physics_rate_hz", s.physics_rate_hz as u64),
+            ("simulation.solver_iterations", s.solver_iterations as u64),
+            ("simulation.max_pushes", s.max_pushes as u64),
+            ("simulation.tf_rate_hz", s.tf_rate_hz as u64),
+            ("simulation.mcap_chunk_bytes", s.mcap_chunk_bytes),
+        ] {
+            if value == 0 {
+                return field(name, "is 0; expected a positive count".into());
+            }
+        }
         if !(0.0..=1.0).contains(&s.random_push_fraction) {
             return field(
                 "simulation.random_push_fraction",
@@ -822,8 +823,37 @@ impl Config {
                 ),
             );
         }
-        self.train.validate()?;
-        let e = &self.evaluate;
+        if s.tf_rate_hz > s.physics_rate_hz {
+            return field(
+                "simulation.tf_rate_hz",
+                format!("is {}; expected at most simulation.physics_rate_hz", s.tf_rate_hz),
+            );
+        }
+        Ok(())
+    }
+}
+
+impl RewardConfig {
+    /// Checks `[rewards]`; the error names the field.
+    pub fn validate(&self) -> std::result::Result<(), (String, String)> {
+        let r = self;
+        for (name, value) in [
+            ("rewards.change_threshold_m", r.change_threshold_m),
+            ("rewards.tau_mask_px_224", r.tau_mask_px_224),
+            ("rewards.distance_unit_m", r.distance_unit_m),
+        ] {
+            positive(name, value)?;
+        }
+        non_negative("rewards.object_threshold_m", r.object_threshold_m)?;
+        non_negative("rewards.box_reward", r.box_reward)?;
+        Ok(())
+    }
+}
+
+impl EvaluateConfig {
+    /// Checks `[evaluate]`; the error names the field.
+    pub fn validate(&self) -> std::result::Result<(), (String, String)> {
+        let e = self;
         for (name, value) in [
             ("evaluate.scenarios", e.scenarios),
             ("evaluate.max_pushes", e.max_pushes),
@@ -834,13 +864,30 @@ impl Config {
                 return field(name, "is 0; expected a positive count".into());
             }
         }
-        if s.tf_rate_hz > s.physics_rate_hz {
-            return field(
-                "simulation.tf_rate_hz",
-                format!("is {}; expected at most simulation.physics_rate_hz", s.tf_rate_hz),
-            );
-        }
         Ok(())
+    }
+}
+
+/// `Err((field, problem))` for a section's validation.
+fn field(name: &str, problem: String) -> std::result::Result<(), (String, String)> {
+    Err((name.to_string(), problem))
+}
+
+/// A finite number above 0.
+fn positive(name: &str, value: f64) -> std::result::Result<(), (String, String)> {
+    if value.is_finite() && value > 0.0 {
+        Ok(())
+    } else {
+        field(name, format!("is {value}; expected a positive number"))
+    }
+}
+
+/// A finite number at or above 0.
+fn non_negative(name: &str, value: f64) -> std::result::Result<(), (String, String)> {
+    if value.is_finite() && value >= 0.0 {
+        Ok(())
+    } else {
+        field(name, format!("is {value}; expected a number >= 0"))
     }
 }
 

@@ -221,3 +221,59 @@ fn shards_simulated_as_separate_jobs_extract_to_the_same_dataset() {
     let bad = pushbox().args(["simulate", "--config"]).arg(tiny_config()).arg("--out").arg(dir.path().join("x")).args(["--shard", "2/2"]).output().unwrap();
     assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("--shard"));
 }
+
+/// A copy of a log with one entry of its `episode` metadata replaced (messages and attachments
+/// as they were), written with the official mcap crate.
+fn log_with_metadata(bytes: &[u8], key: &str, value: &str) -> Vec<u8> {
+    let summary = mcap::read::Summary::read(bytes).unwrap().expect("a summary section");
+    let mut cursor = std::io::Cursor::new(Vec::new());
+    {
+        let mut writer = mcap::Writer::new(&mut cursor).unwrap();
+        for message in mcap::MessageStream::new(bytes).unwrap() {
+            writer.write(&message.unwrap()).unwrap();
+        }
+        for index in &summary.metadata_indexes {
+            let mut record = mcap::read::metadata(bytes, index).unwrap();
+            if record.name == "episode" {
+                record.metadata.insert(key.to_string(), value.to_string());
+            }
+            writer.write_metadata(&record).unwrap();
+        }
+        for index in &summary.attachment_indexes {
+            writer.attach(&mcap::read::attachment(bytes, index).unwrap()).unwrap();
+        }
+        writer.finish().unwrap();
+    }
+    cursor.into_inner()
+}
+
+#[test]
+fn a_log_with_an_unknown_block_shape_is_refused_or_skipped_with_the_field_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let episodes = tiny_episodes(dir.path(), 3);
+    let pristine = std::fs::read(episodes.join("episode-000001.mcap")).unwrap();
+    // The unchanged copy still extracts: the rewrite itself is not what is refused.
+    let same = dir.path().join("same");
+    std::fs::create_dir_all(&same).unwrap();
+    std::fs::write(same.join("episode-000001.mcap"), log_with_metadata(&pristine, "format", "pushbox.episode/1")).unwrap();
+    let output = extract(&same, &dir.path().join("out-same"), &[]);
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+
+    let bad = dir.path().join("bad");
+    std::fs::create_dir_all(&bad).unwrap();
+    for f in ["episode-000000.mcap", "episode-000002.mcap"] {
+        std::fs::copy(episodes.join(f), bad.join(f)).unwrap();
+    }
+    std::fs::write(bad.join("episode-000001.mcap"), log_with_metadata(&pristine, "block_shapes", "0,1,9,2,3")).unwrap();
+    let out = dir.path().join("out-bad");
+    let output = extract(&bad, &out, &[]);
+    assert_refused_leaving_nothing(&output, &out, "episode-000001.mcap");
+    assert_refused(&output, &["block_shapes", "\"9\"", "0 to 7"]);
+
+    let out = dir.path().join("out-skip");
+    let output = extract(&bad, &out, &["--skip-bad"]);
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let info: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("dataset.json")).unwrap()).unwrap();
+    assert_eq!(info["total_episodes"], 2);
+    assert_eq!(info["provenance"]["skipped"][0]["file"], "episode-000001.mcap");
+}

@@ -66,6 +66,24 @@ impl EpisodeLog {
         })
     }
 
+    /// The block shapes of the scenario (metadata `block_shapes`: comma-separated shape indices).
+    pub fn block_shapes(&self) -> Result<Vec<u8>> {
+        let raw: String = self.meta("block_shapes")?;
+        raw.split(',')
+            .filter(|s| !s.is_empty())
+            .map(|s| match s.trim().parse::<u8>() {
+                Ok(shape) if (shape as usize) < crate::sim::shapes::SHAPE_COUNT => Ok(shape),
+                _ => Err(Self::input_error(
+                    &self.path,
+                    format!(
+                        "metadata `episode`.block_shapes = {raw:?} holds {s:?}; expected shape indices 0 to {}",
+                        crate::sim::shapes::SHAPE_COUNT - 1
+                    ),
+                )),
+            })
+            .collect()
+    }
+
     /// The `config.toml` attached to a log, read without decoding its messages.
     pub fn read_attached_config(path: &Path) -> Result<String> {
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;

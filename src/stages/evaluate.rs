@@ -130,81 +130,120 @@ pub fn bootstrap(values: &[f64], resamples: u32, rng: &mut ChaCha8Rng) -> (f64, 
 
 /// Runs the stage.
 pub fn run(options: &EvaluateOptions) -> Result<EvaluationSummary> {
-    let config = &options.config.config;
-    let rules_config = &config.evaluate;
-    let resolution = config.world.heightmap_resolution;
+    let rules_config = &options.config.config.evaluate;
     // Baselines run no network, so any device will do for them.
     let device = match options.policy {
         PolicyChoice::Model(_) => options.device.burn()?,
         _ => burn::tensor::Device::flex(),
     };
-    let model = match &options.policy {
-        PolicyChoice::Model(dir) => {
-            let loaded = load_model(dir, &device)?;
-            let trained = loaded.card.world.heightmap_resolution;
-            if trained != resolution {
-                return Err(Error::Input {
-                    path: dir.join(CARD_FILE),
-                    problem: format!(
-                        "describes a model trained on {trained} x {trained} heightmaps, but {} sets \
-                         world.heightmap_resolution = {resolution}; evaluate with the config the model was trained with",
-                        options.config.path.display()
-                    ),
-                });
-            }
-            if loaded.card.world != config.world {
-                tracing::warn!(
-                    "the [world] of {} differs from the model's training world; the model meets scenes it was not trained on",
-                    options.config.path.display()
-                );
-            }
-            Some(loaded)
-        }
-        _ => None,
-    };
+    let model = load_evaluated_model(options, &device)?;
     let seeds: Vec<u64> = (0..rules_config.scenarios)
         .map(|i| episode_seed(rules_config.seed, i as u64))
         .collect();
     if let Some(loaded) = &model {
-        let trained = training_seeds(loaded)?;
-        let overlap: Vec<(usize, u64)> = seeds
-            .iter()
-            .enumerate()
-            .filter(|(_, s)| trained.contains_key(s))
-            .map(|(i, &s)| (i, s))
-            .collect();
-        if let Some(&(i, seed)) = overlap.first() {
-            return Err(Error::Input {
-                path: loaded.dir.join(CARD_FILE),
-                problem: format!(
-                    "was trained on {} of the {} evaluation scenarios (e.g. scenario {i}, seed {seed}, is {} of its \
-                     training data); choose another evaluation seed (--seed or evaluate.seed)",
-                    overlap.len(),
-                    seeds.len(),
-                    trained[&seed]
-                ),
-            });
-        }
+        check_held_out(loaded, &seeds)?;
     }
     output::prepare_dir(&options.out, options.force, is_owned_output)?;
     let rollouts = options.out.join(ROLLOUTS_DIR);
     if rules_config.record > 0 {
         std::fs::create_dir_all(&rollouts).map_err(|e| Error::io(&rollouts, e))?;
     }
-
     let rules = EpisodeRules {
         max_pushes: rules_config.max_pushes,
         no_change_limit: Some(rules_config.no_change_limit),
         avoid_failed_repeats: rules_config.avoid_failed_repeats,
     };
+    let started = Instant::now();
+    let results = roll_out(options, model.as_ref(), &device, &seeds, rules)?;
+    let wall_seconds = started.elapsed().as_secs_f64();
+    let summary = summarize(options, model.as_ref(), rules, &results, wall_seconds)?;
+    if summary.push_cap_hits > 0 {
+        tracing::warn!(
+            "{} scenarios hit the safety cap of {} pushes",
+            summary.push_cap_hits,
+            rules.max_pushes
+        );
+    }
+    write_evaluation(&options.out, &summary, &results)?;
+    Ok(summary)
+}
+
+/// One rolled-out scenario and where its time went.
+struct ScenarioResult {
+    episode: EpisodeSummary,
+    /// Choosing pushes (network inference for a model).
+    policy_time: Duration,
+    /// Everything else: simulation, rendering, recording.
+    simulation_time: Duration,
+}
+
+/// The model of `--model`, checked against the evaluation's world.
+fn load_evaluated_model(options: &EvaluateOptions, device: &burn::tensor::Device) -> Result<Option<LoadedModel>> {
+    let PolicyChoice::Model(dir) = &options.policy else {
+        return Ok(None);
+    };
+    let config = &options.config.config;
+    let resolution = config.world.heightmap_resolution;
+    let loaded = load_model(dir, device)?;
+    let trained = loaded.card.world.heightmap_resolution;
+    if trained != resolution {
+        return Err(Error::Input {
+            path: dir.join(CARD_FILE),
+            problem: format!(
+                "describes a model trained on {trained} x {trained} heightmaps, but {} sets \
+                 world.heightmap_resolution = {resolution}; evaluate with the config the model was trained with",
+                options.config.path.display()
+            ),
+        });
+    }
+    if loaded.card.world != config.world {
+        tracing::warn!(
+            "the [world] of {} differs from the model's training world; the model meets scenes it was not trained on",
+            options.config.path.display()
+        );
+    }
+    Ok(Some(loaded))
+}
+
+/// Refuses an evaluation that would meet scenarios the model was trained on.
+fn check_held_out(loaded: &LoadedModel, seeds: &[u64]) -> Result<()> {
+    let trained = training_seeds(loaded)?;
+    let overlap: Vec<(usize, u64)> = seeds
+        .iter()
+        .enumerate()
+        .filter(|(_, s)| trained.contains_key(s))
+        .map(|(i, &s)| (i, s))
+        .collect();
+    if let Some(&(i, seed)) = overlap.first() {
+        return Err(Error::Input {
+            path: loaded.dir.join(CARD_FILE),
+            problem: format!(
+                "was trained on {} of the {} evaluation scenarios (e.g. scenario {i}, seed {seed}, is {} of its \
+                 training data); choose another evaluation seed (--seed or evaluate.seed)",
+                overlap.len(),
+                seeds.len(),
+                trained[&seed]
+            ),
+        });
+    }
+    Ok(())
+}
+
+/// Rolls the policy out on every scenario in parallel, recording the first `evaluate.record`.
+fn roll_out(
+    options: &EvaluateOptions,
+    model: Option<&LoadedModel>,
+    device: &burn::tensor::Device,
+    seeds: &[u64],
+    rules: EpisodeRules,
+) -> Result<Vec<ScenarioResult>> {
+    let config = &options.config.config;
+    let rules_config = &config.evaluate;
     let config_toml = config.to_toml();
     let config_sha = sha256_hex(config_toml.as_bytes());
-    let policy_name = options.policy.name();
-    let encoder = model
-        .as_ref()
-        .map(|m| InputEncoder::new(&m.card.world, &m.card.train, m.card.network.encoding));
+    let encoder = model.map(|m| InputEncoder::new(&m.card.world, &m.card.train, m.card.network.encoding));
     let make_policy = || -> Box<dyn PushPolicy> {
-        match (&options.policy, &model, &encoder) {
+        match (&options.policy, model, &encoder) {
             (PolicyChoice::Model(_), Some(loaded), Some(encoder)) => {
                 Box::new(LearnedPolicy::new(
                     loaded.model.clone().with_kernels(rules_config.kernels),
@@ -217,16 +256,15 @@ pub fn run(options: &EvaluateOptions) -> Result<EvaluationSummary> {
             _ => Box::new(ExplorationPolicy::new(Some(0.0))),
         }
     };
-    let mut extra_metadata = vec![("policy".to_string(), policy_name.clone())];
-    if let Some(loaded) = &model {
+    let mut extra_metadata = vec![("policy".to_string(), options.policy.name())];
+    if let Some(loaded) = model {
         extra_metadata.push(("model".to_string(), loaded.dir.display().to_string()));
     }
 
     let progress = progress_bar("evaluate", "scenarios", seeds.len() as u64, options.progress);
     let in_box = AtomicU64::new(0);
     let finished = AtomicU64::new(0);
-    let started = Instant::now();
-    let results: Vec<Result<(EpisodeSummary, Duration, Duration)>> = worker_pool(options.jobs)?.install(|| {
+    let results: Vec<Result<ScenarioResult>> = worker_pool(options.jobs)?.install(|| {
         seeds
             .par_iter()
             .enumerate()
@@ -249,26 +287,64 @@ pub fn run(options: &EvaluateOptions) -> Result<EvaluationSummary> {
                     elapsed: Duration::ZERO,
                 };
                 let scenario_started = Instant::now();
-                let summary = match recorder.as_mut() {
+                let episode = match recorder.as_mut() {
                     Some(recorder) => run_episode(&spec, &mut policy, recorder)?,
                     None => run_episode(&spec, &mut policy, &mut ())?,
                 };
                 let wall = scenario_started.elapsed();
-                let b = in_box.fetch_add(summary.n_in_box as u64, Ordering::Relaxed) + summary.n_in_box as u64;
+                let b = in_box.fetch_add(episode.n_in_box as u64, Ordering::Relaxed) + episode.n_in_box as u64;
                 let done = finished.fetch_add(1, Ordering::Relaxed) + 1;
                 progress.set_message(format!("N_ObjB {:.2}", b as f64 / done as f64));
                 progress.inc(1);
-                Ok((summary, policy.elapsed, wall.saturating_sub(policy.elapsed)))
+                Ok(ScenarioResult {
+                    episode,
+                    policy_time: policy.elapsed,
+                    simulation_time: wall.saturating_sub(policy.elapsed),
+                })
             })
             .collect()
     });
     progress.finish_and_clear();
-    let wall_seconds = started.elapsed().as_secs_f64();
-    let results = results.into_iter().collect::<Result<Vec<_>>>()?;
+    results.into_iter().collect()
+}
 
+/// The identity and provenance of an evaluated model, with the sha256 of its card and weights.
+fn model_identity(loaded: &LoadedModel) -> Result<ModelIdentity> {
+    let card = &loaded.card;
+    let file_sha = |name: &str| -> Result<String> {
+        let path = loaded.dir.join(name);
+        std::fs::read(&path).map(|b| sha256_hex(&b)).map_err(|e| Error::io(&path, e))
+    };
+    Ok(ModelIdentity {
+        dir: loaded.dir.clone(),
+        variant: card.variant,
+        encoding: card.network.encoding,
+        kernel_sigma_px_224: card.train.kernel_sigma_px_224,
+        losses: card.train.effective_losses(),
+        resolution: card.network.resolution,
+        best_epoch: card.result.best_epoch,
+        config_json_sha256: file_sha(CARD_FILE)?,
+        weights_sha256: file_sha(WEIGHTS_FILE)?,
+        data_sha256: card.data.sha256.clone(),
+        data_path: card.data.path.clone(),
+        train_seed: card.train.seed,
+    })
+}
+
+/// `summary.json` of the rolled-out scenarios: means with bootstrap intervals, end reasons, the
+/// policy's identity and the timing.
+fn summarize(
+    options: &EvaluateOptions,
+    model: Option<&LoadedModel>,
+    rules: EpisodeRules,
+    results: &[ScenarioResult],
+    wall_seconds: f64,
+) -> Result<EvaluationSummary> {
+    let config = &options.config.config;
+    let rules_config = &config.evaluate;
     let blocks = config.world.blocks_per_scenario;
     let mut end_reasons = BTreeMap::new();
-    for (s, ..) in &results {
+    for s in results.iter().map(|r| &r.episode) {
         *end_reasons.entry(s.end_reason.name().to_string()).or_insert(0u32) += 1;
         if s.n_in_box + s.n_on_floor + s.n_left_on_table != blocks {
             return Err(Error::Invalid(format!(
@@ -280,7 +356,7 @@ pub fn run(options: &EvaluateOptions) -> Result<EvaluationSummary> {
     }
     let mut rng = ChaCha8Rng::seed_from_u64(crate::seed::splitmix64(rules_config.seed ^ 0xB007));
     let mut metric = |f: fn(&EpisodeSummary) -> u32, share: bool| {
-        let values: Vec<f64> = results.iter().map(|(s, ..)| f(s) as f64).collect();
+        let values: Vec<f64> = results.iter().map(|r| f(&r.episode) as f64).collect();
         let (mean, ci95) = bootstrap(&values, rules_config.bootstrap_samples, &mut rng);
         let pct = |x: f64| 100.0 * x / blocks as f64;
         Metric {
@@ -296,43 +372,21 @@ pub fn run(options: &EvaluateOptions) -> Result<EvaluationSummary> {
         n_obj_t: metric(|s| s.n_left_on_table, true),
         n_act: metric(|s| s.pushes, false),
     };
-    let pushes: u64 = results.iter().map(|(s, ..)| s.pushes as u64).sum();
-    let policy_seconds: f64 = results.iter().map(|(_, p, _)| p.as_secs_f64()).sum();
-    let simulation_seconds: f64 = results.iter().map(|(_, _, s)| s.as_secs_f64()).sum();
+    let pushes: u64 = results.iter().map(|r| r.episode.pushes as u64).sum();
+    let policy_seconds: f64 = results.iter().map(|r| r.policy_time.as_secs_f64()).sum();
+    let simulation_seconds: f64 = results.iter().map(|r| r.simulation_time.as_secs_f64()).sum();
     let per_push = |seconds: f64| 1000.0 * seconds / pushes.max(1) as f64;
     let recorded: Vec<String> = results
         .iter()
-        .filter(|(s, ..)| !s.file.is_empty())
-        .map(|(s, ..)| format!("{ROLLOUTS_DIR}/{}", s.file))
+        .filter(|r| !r.episode.file.is_empty())
+        .map(|r| format!("{ROLLOUTS_DIR}/{}", r.episode.file))
         .collect();
-    let model_identity = model.as_ref().map(|loaded| {
-        let card = &loaded.card;
-        let file_sha = |name: &str| {
-            std::fs::read(loaded.dir.join(name))
-                .map(|b| sha256_hex(&b))
-                .unwrap_or_default()
-        };
-        ModelIdentity {
-            dir: loaded.dir.clone(),
-            variant: card.variant,
-            encoding: card.network.encoding,
-            kernel_sigma_px_224: card.train.kernel_sigma_px_224,
-            losses: card.train.effective_losses(),
-            resolution: card.network.resolution,
-            best_epoch: card.result.best_epoch,
-            config_json_sha256: file_sha(CARD_FILE),
-            weights_sha256: file_sha(WEIGHTS_FILE),
-            data_sha256: card.data.sha256.clone(),
-            data_path: card.data.path.clone(),
-            train_seed: card.train.seed,
-        }
-    });
-    let summary = EvaluationSummary {
+    Ok(EvaluationSummary {
         format: SUMMARY_FORMAT.into(),
         pushbox_version: provenance::VERSION.into(),
         git_revision: provenance::git_revision().into(),
-        policy: policy_name,
-        model: model_identity,
+        policy: options.policy.name(),
+        model: model.map(model_identity).transpose()?,
         config_file: options.config.path.clone(),
         config_file_sha256: options.config.file_sha256.clone(),
         seed: rules_config.seed,
@@ -347,7 +401,7 @@ pub fn run(options: &EvaluateOptions) -> Result<EvaluationSummary> {
         metrics,
         push_cap_hits: end_reasons.get(EndReason::MaxPushes.name()).copied().unwrap_or(0),
         end_reasons,
-        settle_cap_hits: results.iter().map(|(s, ..)| s.settle_cap_hits).sum(),
+        settle_cap_hits: results.iter().map(|r| r.episode.settle_cap_hits).sum(),
         recorded,
         timing: Timing {
             wall_seconds,
@@ -359,16 +413,14 @@ pub fn run(options: &EvaluateOptions) -> Result<EvaluationSummary> {
             simulation_ms_per_push: per_push(simulation_seconds),
             device: if model.is_some() { options.device.to_string() } else { "none".into() },
         },
-    };
-    if summary.push_cap_hits > 0 {
-        tracing::warn!(
-            "{} scenarios hit the safety cap of {} pushes",
-            summary.push_cap_hits,
-            rules.max_pushes
-        );
-    }
-    let summaries: Vec<&EpisodeSummary> = results.iter().map(|(s, ..)| s).collect();
-    let summary_json = serde_json::to_string_pretty(&summary).expect("the summary serializes");
+    })
+}
+
+/// Writes `scenarios.parquet` and, last, `summary.json` (a directory with it is a complete
+/// evaluation).
+fn write_evaluation(out: &Path, summary: &EvaluationSummary, results: &[ScenarioResult]) -> Result<()> {
+    let episodes: Vec<&EpisodeSummary> = results.iter().map(|r| &r.episode).collect();
+    let summary_json = serde_json::to_string_pretty(summary).expect("the summary serializes");
     // The table's provenance leaves out the timing, so equal runs give equal bytes.
     let provenance_json = serde_json::json!({
         "format": summary.format,
@@ -382,10 +434,8 @@ pub fn run(options: &EvaluateOptions) -> Result<EvaluationSummary> {
         "rules": summary.rules,
     })
     .to_string();
-    write_atomic(&options.out.join(SCENARIOS_FILE), &scenarios_parquet(&summaries, &provenance_json)?)?;
-    // The summary goes last: a directory with summary.json is a complete evaluation.
-    write_atomic(&options.out.join(SUMMARY_FILE), summary_json.as_bytes())?;
-    Ok(summary)
+    write_atomic(&out.join(SCENARIOS_FILE), &scenarios_parquet(&episodes, &provenance_json)?)?;
+    write_atomic(&out.join(SUMMARY_FILE), summary_json.as_bytes())
 }
 
 /// scenarios.parquet: one row per scenario.

@@ -298,9 +298,9 @@ impl Drop for TempFiles {
     }
 }
 
-/// Runs the whole stage.
-pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
-    let files = list_logs(&options.episodes_dir)?;
+/// The three output paths, after removing an interrupted run's temporary files; existing
+/// outputs are refused without `--force`.
+fn prepare_outputs(options: &ExtractOptions) -> Result<[PathBuf; 3]> {
     let outputs = [EXPERIENCES, EPISODES, DATASET].map(|name| options.out.join(name));
     std::fs::create_dir_all(&options.out).map_err(|e| Error::io(&options.out, e))?;
     for path in &outputs {
@@ -315,32 +315,86 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
             });
         }
     }
+    Ok(outputs)
+}
 
-    // The reference configuration: --config, or the first readable log's attached config.
-    let mut skipped = Vec::new();
-    let (config, config_origin) = match &options.config {
-        Some(loaded) => (loaded.config.clone(), loaded.path.display().to_string()),
-        None => {
-            let mut found = None;
-            for path in &files {
-                // Only the attachment: the log is decoded, and checked whole, with the others.
-                match EpisodeLog::read_attached_config(path).and_then(|text| parse_attached_config(path, &text)) {
-                    Ok(config) => {
-                        found = Some((config, format!("{} (attached config.toml)", path.file_name().map(|n| n.to_string_lossy()).unwrap_or_default())));
-                        break;
-                    }
-                    Err(e) if options.skip_bad => {
-                        tracing::warn!("skipping {}: {e}", path.display());
-                    }
-                    Err(e) => return Err(e),
-                }
+/// The reference configuration and where it came from: `--config`, or the first readable log's
+/// attached config.
+fn reference_config(options: &ExtractOptions, files: &[PathBuf]) -> Result<(Config, String)> {
+    if let Some(loaded) = &options.config {
+        return Ok((loaded.config.clone(), loaded.path.display().to_string()));
+    }
+    for path in files {
+        // Only the attachment: the log is decoded, and checked whole, with the others.
+        match EpisodeLog::read_attached_config(path).and_then(|text| parse_attached_config(path, &text)) {
+            Ok(config) => {
+                let name = path.file_name().map(|n| n.to_string_lossy()).unwrap_or_default();
+                return Ok((config, format!("{name} (attached config.toml)")));
             }
-            found.ok_or_else(|| Error::Input {
-                path: options.episodes_dir.clone(),
-                problem: "holds no readable episode log".into(),
-            })?
+            Err(e) if options.skip_bad => {
+                tracing::warn!("skipping {}: {e}", path.display());
+            }
+            Err(e) => return Err(e),
         }
-    };
+    }
+    Err(Error::Input {
+        path: options.episodes_dir.clone(),
+        problem: "holds no readable episode log".into(),
+    })
+}
+
+/// A decoded log that belongs in the dataset: the dataset's resolution, the reference world
+/// and rewards (unless `--config` overrides them), a valid episode description.
+fn check_log(rows: EpisodeRows, options: &ExtractOptions, resolution: usize, key: &str, config_origin: &str) -> Result<EpisodeRows> {
+    let path = &rows.log.path;
+    if rows.log.resolution != resolution {
+        return Err(Error::Input {
+            path: path.clone(),
+            problem: format!(
+                "has {0} x {0} heightmaps but the dataset is {resolution} x {resolution} (logs of two resolutions are mixed)",
+                rows.log.resolution
+            ),
+        });
+    }
+    let attached = attached_config(&rows.log)?;
+    if options.config.is_none() && dataset_key(&attached) != key {
+        return Err(Error::Input {
+            path: path.clone(),
+            problem: format!("was simulated with another world or reward configuration than {config_origin}"),
+        });
+    }
+    rows.log.block_shapes()?;
+    Ok(rows)
+}
+
+/// The `episodes.parquet` row of an episode whose pushes start at global index `first_index`.
+fn episode_row(name: &str, rows: &EpisodeRows, episode_index: u32, first_index: u64) -> Result<EpisodeRow> {
+    Ok(EpisodeRow {
+        episode_index,
+        seed: rows.log.meta("seed")?,
+        first_index,
+        length: rows.rewards.len() as u32,
+        box_side: rows.box_side,
+        box_offset_m: rows.box_offset_m,
+        box_width_m: rows.box_width_m,
+        box_u: rows.box_u as f32,
+        box_v: rows.box_v as f32,
+        block_shapes: rows.log.block_shapes()?,
+        end_reason: rows.log.meta("end_reason")?,
+        n_in_box: rows.log.meta("n_in_box")?,
+        n_on_floor: rows.log.meta("n_on_floor")?,
+        n_left_on_table: rows.log.meta("n_left_on_table")?,
+        source_file: name.to_string(),
+        source_sha256: rows.log.sha256.clone(),
+    })
+}
+
+/// Runs the whole stage.
+pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
+    let files = list_logs(&options.episodes_dir)?;
+    let outputs = prepare_outputs(options)?;
+    let mut skipped = Vec::new();
+    let (config, config_origin) = reference_config(options, &files)?;
     let model = RewardModel::new(&config.rewards, &config.world);
     let resolution = config.world.heightmap_resolution as usize;
     let key = dataset_key(&config);
@@ -377,25 +431,7 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
         let mut good = Vec::with_capacity(decoded.len());
         for ((name, path), result) in chunk.iter().zip(decoded) {
             progress.inc(1);
-            let checked = result.and_then(|rows| {
-                if rows.log.resolution != resolution {
-                    return Err(Error::Input {
-                        path: path.clone(),
-                        problem: format!(
-                            "has {0} x {0} heightmaps but the dataset is {resolution} x {resolution} (logs of two resolutions are mixed)",
-                            rows.log.resolution
-                        ),
-                    });
-                }
-                let attached = attached_config(&rows.log)?;
-                if options.config.is_none() && dataset_key(&attached) != key {
-                    return Err(Error::Input {
-                        path: path.clone(),
-                        problem: format!("was simulated with another world or reward configuration than {config_origin}"),
-                    });
-                }
-                Ok(rows)
-            });
+            let checked = result.and_then(|rows| check_log(rows, options, resolution, &key, &config_origin));
             match checked {
                 Ok(rows) => good.push((name.clone(), rows)),
                 Err(e) if options.skip_bad => {
@@ -419,36 +455,13 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
                 }
             }
             last_episode = Some((ep, name.clone()));
+            episode_rows.push(episode_row(name, rows, ep, table_i.pushes)?);
             let n = rows.rewards.len() as u64;
             table_i.pushes += n;
             table_i.leading_to_changes += rows.rewards.iter().filter(|r| r.reward_change > 0.0).count() as u64;
             table_i.with_object_on_floor += rows.log.outcomes.iter().filter(|o| o.new_on_floor > 0).count() as u64;
             table_i.with_object_in_box += rows.log.outcomes.iter().filter(|o| o.new_in_box > 0).count() as u64;
             input_bytes += rows.log.bytes;
-            episode_rows.push(EpisodeRow {
-                episode_index: ep,
-                seed: rows.log.meta("seed")?,
-                first_index: table_i.pushes - n,
-                length: n as u32,
-                box_side: rows.box_side,
-                box_offset_m: rows.box_offset_m,
-                box_width_m: rows.box_width_m,
-                box_u: rows.box_u as f32,
-                box_v: rows.box_v as f32,
-                block_shapes: rows
-                    .log
-                    .meta::<String>("block_shapes")?
-                    .split(',')
-                    .filter(|s| !s.is_empty())
-                    .map(|s| s.parse::<u8>().unwrap_or(u8::MAX))
-                    .collect(),
-                end_reason: rows.log.meta("end_reason")?,
-                n_in_box: rows.log.meta("n_in_box")?,
-                n_on_floor: rows.log.meta("n_on_floor")?,
-                n_left_on_table: rows.log.meta("n_left_on_table")?,
-                source_file: name.clone(),
-                source_sha256: rows.log.sha256.clone(),
-            });
             used_inputs.push((name.clone(), rows.log.sha256.clone(), ep, rows.log.meta("seed")?));
         }
         // One record batch per episode, built in parallel; their global indices follow in order.
@@ -525,35 +538,7 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
     }
 
     let heightmap_bytes = table_i.pushes * row_bytes as u64;
-    let info = DatasetInfo {
-        format: FORMAT.into(),
-        pushbox_version: provenance::VERSION.into(),
-        git_revision: provenance::git_revision().into(),
-        resolution,
-        pixel_size_m: model.frame().pixel_m(),
-        workspace_side_m: config.world.workspace_side_m,
-        table_side_m: config.world.table_side_m,
-        table_height_m: config.world.table_height_m,
-        hm2_box_height_m: config.world.hm2_box_height_m,
-        rewards: rewards_record(&model),
-        total_episodes: episode_rows.len() as u64,
-        total_pushes: table_i.pushes,
-        table_i: table_i.clone(),
-        files: DatasetFiles {
-            experiences: EXPERIENCES.into(),
-            episodes: EPISODES.into(),
-        },
-        columns: schema
-            .fields()
-            .iter()
-            .map(|f| ColumnRecord {
-                name: f.name().clone(),
-                r#type: format!("{}", f.data_type()),
-                shape: matches!(f.data_type(), DataType::FixedSizeList(..)).then(|| vec![resolution, resolution]),
-            })
-            .collect(),
-        provenance,
-    };
+    let info = dataset_info(&config, &model, &schema, episode_rows.len() as u64, &table_i, provenance);
     let dataset_tmp = temp_path(&outputs[2]);
     std::fs::write(&dataset_tmp, serde_json::to_vec_pretty(&info).expect("dataset info serializes"))
         .map_err(|e| Error::io(&dataset_tmp, e))?;
@@ -580,6 +565,47 @@ fn parse_attached_config(path: &Path, toml_text: &str) -> Result<Config> {
         path: path.to_path_buf(),
         problem: format!("its attached config.toml does not parse: {}", e.message()),
     })
+}
+
+/// `dataset.json`: geometry, rewards, Table I, the columns and the provenance.
+fn dataset_info(
+    config: &Config,
+    model: &RewardModel,
+    schema: &SchemaRef,
+    episodes: u64,
+    table_i: &TableI,
+    provenance: DatasetProvenance,
+) -> DatasetInfo {
+    let resolution = config.world.heightmap_resolution as usize;
+    DatasetInfo {
+        format: FORMAT.into(),
+        pushbox_version: provenance::VERSION.into(),
+        git_revision: provenance::git_revision().into(),
+        resolution,
+        pixel_size_m: model.frame().pixel_m(),
+        workspace_side_m: config.world.workspace_side_m,
+        table_side_m: config.world.table_side_m,
+        table_height_m: config.world.table_height_m,
+        hm2_box_height_m: config.world.hm2_box_height_m,
+        rewards: rewards_record(model),
+        total_episodes: episodes,
+        total_pushes: table_i.pushes,
+        table_i: table_i.clone(),
+        files: DatasetFiles {
+            experiences: EXPERIENCES.into(),
+            episodes: EPISODES.into(),
+        },
+        columns: schema
+            .fields()
+            .iter()
+            .map(|f| ColumnRecord {
+                name: f.name().clone(),
+                r#type: format!("{}", f.data_type()),
+                shape: matches!(f.data_type(), DataType::FixedSizeList(..)).then(|| vec![resolution, resolution]),
+            })
+            .collect(),
+        provenance,
+    }
 }
 
 /// The reward parameters a dataset was computed with.

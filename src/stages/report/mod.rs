@@ -473,7 +473,48 @@ pub fn run(options: &ReportOptions) -> Result<ReportSummary> {
         figures: Vec::new(),
     };
 
-    // Table I: the dataset of the first model that names a reachable one.
+    table_i_section(&mut page, &evaluations, &mut gaps)?;
+    policies_section(&mut page, &evaluations)?;
+    learning_curves_section(&mut page, &evaluations)?;
+    score_maps_section(&mut page, &evaluations, &mut gaps)?;
+    rollouts_section(&mut page, &evaluations, &mut gaps, options.rollouts_per_evaluation)?;
+    provenance_section(&mut page, &evaluations, &gaps)?;
+
+    write_report(&options.out, &page)?;
+    Ok(ReportSummary {
+        evaluations: evaluations.len(),
+        models: evaluations.iter().filter(|e| e.model.is_some()).count(),
+        figures: page.figures.iter().map(|(n, _)| n.clone()).collect(),
+        gaps,
+    })
+}
+
+/// Writes the figures, then `report.md`, then `index.html` last (a directory with it is a
+/// complete report).
+fn write_report(out: &Path, page: &Page) -> Result<()> {
+    let figures_dir = out.join(FIGURES_DIR);
+    std::fs::create_dir_all(&figures_dir).map_err(|e| Error::io(&figures_dir, e))?;
+    for (name, bytes) in &page.figures {
+        write_atomic(&figures_dir.join(name), bytes)?;
+    }
+    let title = "pushbox report";
+    let markdown = format!("# {title}\n{}", page.markdown);
+    write_atomic(&out.join(MARKDOWN_FILE), markdown.as_bytes())?;
+    let html = format!(
+        "<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n<title>{title}</title>\n<style>\n\
+         body {{ font-family: sans-serif; margin: 2em; color: #222; max-width: 1400px; }}\n\
+         table {{ border-collapse: collapse; margin: 1em 0; }}\n\
+         th, td {{ border: 1px solid #bbb; padding: 4px 8px; text-align: left; font-size: 14px; }}\n\
+         th {{ background: #eee; }}\n figure {{ margin: 1em 0; }}\n img, svg {{ max-width: 100%; height: auto; }}\n\
+         figcaption {{ font-size: 13px; color: #555; }}\n</style>\n</head>\n<body>\n<h1>{title}</h1>\n{}\n</body>\n</html>\n",
+        page.html
+    );
+    write_atomic(&out.join(INDEX_FILE), html.as_bytes())?;
+    Ok(())
+}
+
+/// Table I: the dataset of the first model that names a reachable one, beside the paper's.
+fn table_i_section(page: &mut Page, evaluations: &[Evaluation], gaps: &mut Vec<String>) -> Result<()> {
     page.section("table-i", "Table I: the dataset");
     let dataset = evaluations
         .iter()
@@ -507,11 +548,14 @@ pub fn run(options: &ReportOptions) -> Result<ReportSummary> {
             gaps.push(gap);
         }
     }
+    Ok(())
+}
 
-    // Table II / III: every policy.
+/// Tables II and III: every policy, the settings that differ from the paper, and the paired differences.
+fn policies_section(page: &mut Page, evaluations: &[Evaluation]) -> Result<()> {
     page.section("policies", "Tables II and III: policies on held-out scenarios");
     let mut rows = Vec::new();
-    for e in &evaluations {
+    for e in evaluations {
         let s = &e.summary;
         let (variant, encoding, sigma, losses) = match &e.model {
             Some(m) => {
@@ -558,7 +602,7 @@ pub fn run(options: &ReportOptions) -> Result<ReportSummary> {
         rows,
     });
     let mut deviations = Vec::new();
-    for e in &evaluations {
+    for e in evaluations {
         let mut what = Vec::new();
         if e.summary.rules.avoid_failed_repeats {
             what.push("a push that changed nothing is not repeated until the scene changes (evaluate.avoid_failed_repeats)".to_string());
@@ -594,9 +638,12 @@ pub fn run(options: &ReportOptions) -> Result<ReportSummary> {
     if !deviations.is_empty() {
         page.paragraph(&format!("Settings that differ from the paper's method: {}.", deviations.join(". ")));
     }
-    paired_differences(&mut page, &evaluations);
+    paired_differences(page, evaluations);
+    Ok(())
+}
 
-    // Fig. 5: learning curves.
+/// Fig. 5: learning curves of the evaluated models.
+fn learning_curves_section(page: &mut Page, evaluations: &[Evaluation]) -> Result<()> {
     page.section("learning-curves", "Learning curves (Fig. 5)");
     let with_metrics: Vec<&Evaluation> = evaluations.iter().filter(|e| e.model.as_ref().is_some_and(|m| !m.metrics.is_empty())).collect();
     if with_metrics.is_empty() {
@@ -622,11 +669,14 @@ pub fn run(options: &ReportOptions) -> Result<ReportSummary> {
             figures::line_chart("Training loss", "loss (Eq. 8 terms, as trained)", &curves(|m| m.1))?,
         );
     }
+    Ok(())
+}
 
-    // Fig. 4: score maps.
+/// Fig. 4: score maps of one recorded state per model.
+fn score_maps_section(page: &mut Page, evaluations: &[Evaluation], gaps: &mut Vec<String>) -> Result<()> {
     page.section("score-maps", "Score maps (Fig. 4)");
     let mut any_maps = false;
-    for e in &evaluations {
+    for e in evaluations {
         let (Some(model), Some(rollout)) = (&e.model, e.rollouts.first()) else { continue };
         match score_map_figure(model, rollout) {
             Ok((caption, png)) => {
@@ -643,12 +693,15 @@ pub fn run(options: &ReportOptions) -> Result<ReportSummary> {
     if !any_maps {
         page.paragraph("No evaluated model with a recorded rollout (evaluate with --record K).");
     }
+    Ok(())
+}
 
-    // Fig. 6: rollouts.
+/// Fig. 6: drawings of the first recorded rollouts of each evaluation.
+fn rollouts_section(page: &mut Page, evaluations: &[Evaluation], gaps: &mut Vec<String>, rollouts_per_evaluation: usize) -> Result<()> {
     page.section("rollouts", "Rollouts (Fig. 6)");
     let mut any_rollout = false;
-    for e in &evaluations {
-        for rollout in e.rollouts.iter().take(options.rollouts_per_evaluation) {
+    for e in evaluations {
+        for rollout in e.rollouts.iter().take(rollouts_per_evaluation) {
             match rollout_figure(rollout, &e.name) {
                 Ok((caption, png)) => {
                     let stem = rollout.file_stem().unwrap_or_default().to_string_lossy().into_owned();
@@ -666,11 +719,14 @@ pub fn run(options: &ReportOptions) -> Result<ReportSummary> {
     if !any_rollout {
         page.paragraph("No recorded rollouts (evaluate with --record K).");
     }
+    Ok(())
+}
 
-    // Provenance.
+/// Where every evaluation, model and dataset came from, and the gaps.
+fn provenance_section(page: &mut Page, evaluations: &[Evaluation], gaps: &[String]) -> Result<()> {
     page.section("provenance", "Provenance");
     let mut rows = Vec::new();
-    for e in &evaluations {
+    for e in evaluations {
         let s = &e.summary;
         rows.push(vec![
             e.name.clone(),
@@ -704,34 +760,9 @@ pub fn run(options: &ReportOptions) -> Result<ReportSummary> {
     page.paragraph(&format!("Report built by pushbox {} ({}).", provenance::VERSION, provenance::git_revision()));
     if !gaps.is_empty() {
         page.section("gaps", "Gaps");
-        for gap in &gaps {
+        for gap in gaps {
             page.paragraph(gap);
         }
     }
-
-    // Assemble and write: figures, then report.md, then index.html last.
-    let figures_dir = options.out.join(FIGURES_DIR);
-    std::fs::create_dir_all(&figures_dir).map_err(|e| Error::io(&figures_dir, e))?;
-    for (name, bytes) in &page.figures {
-        write_atomic(&figures_dir.join(name), bytes)?;
-    }
-    let title = "pushbox report";
-    let markdown = format!("# {title}\n{}", page.markdown);
-    write_atomic(&options.out.join(MARKDOWN_FILE), markdown.as_bytes())?;
-    let html = format!(
-        "<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n<title>{title}</title>\n<style>\n\
-         body {{ font-family: sans-serif; margin: 2em; color: #222; max-width: 1400px; }}\n\
-         table {{ border-collapse: collapse; margin: 1em 0; }}\n\
-         th, td {{ border: 1px solid #bbb; padding: 4px 8px; text-align: left; font-size: 14px; }}\n\
-         th {{ background: #eee; }}\n figure {{ margin: 1em 0; }}\n img, svg {{ max-width: 100%; height: auto; }}\n\
-         figcaption {{ font-size: 13px; color: #555; }}\n</style>\n</head>\n<body>\n<h1>{title}</h1>\n{}\n</body>\n</html>\n",
-        page.html
-    );
-    write_atomic(&options.out.join(INDEX_FILE), html.as_bytes())?;
-    Ok(ReportSummary {
-        evaluations: evaluations.len(),
-        models: evaluations.iter().filter(|e| e.model.is_some()).count(),
-        figures: page.figures.iter().map(|(n, _)| n.clone()).collect(),
-        gaps,
-    })
+    Ok(())
 }
