@@ -313,6 +313,34 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
+    /// What this section trains beyond the paper's method (Sec. II-D), one phrase per setting that
+    /// is on, naming its field; the report lists them. A new addition to training is listed here.
+    pub fn additions_to_the_paper(&self) -> Vec<String> {
+        let mut what = Vec::new();
+        if self.free_space_weight > 0.0 {
+            what.push(format!("trained with the free-space term, weight {} (train.free_space_weight)", self.free_space_weight));
+        }
+        if let (Some(tolerance), Some(_)) = (self.kernel_start_height_tolerance_m, self.kernel_sigma_px_224) {
+            what.push(format!(
+                "the kernel window kept only starts within {} mm of the performed push's fingertip height (train.kernel_start_height_tolerance_m)",
+                tolerance * 1000.0
+            ));
+        }
+        if self.ema_decay > 0.0 {
+            what.push(format!("validated and kept an exponential moving average of the weights, decay {} (train.ema_decay)", self.ema_decay));
+        }
+        if self.symmetry_augmentation {
+            what.push("trained on the table's eight symmetries (train.symmetry_augmentation)".to_string());
+        }
+        if !self.learning_rate_schedule.is_constant() {
+            what.push(format!(
+                "the step size fell along a cosine from {} to zero over the planned steps (train.learning_rate_schedule)",
+                self.learning_rate
+            ));
+        }
+        what
+    }
+
     /// The loss terms this run trains on.
     pub fn effective_losses(&self) -> Vec<LossTerm> {
         let mut terms = self.losses.clone().unwrap_or_else(|| self.model.default_losses());
@@ -920,6 +948,22 @@ mod tests {
         let config: Config = toml::from_str(text).map_err(|e| e.to_string())?;
         config.validate().map_err(|(f, p)| format!("{f} {p}"))?;
         Ok(config)
+    }
+
+    #[test]
+    fn the_paper_profile_trains_the_paper_method_and_the_quick_one_lists_its_additions() {
+        let profile = |name: &str| {
+            let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines").join(name);
+            parse(&std::fs::read_to_string(path).unwrap()).unwrap()
+        };
+        assert_eq!(profile("paper.toml").train.additions_to_the_paper(), Vec::<String>::new());
+        let quick = profile("quick.toml").train.additions_to_the_paper();
+        let fields: Vec<&str> = quick.iter().map(|w| w.rsplit('(').next().unwrap().trim_end_matches(')')).collect();
+        assert_eq!(
+            fields,
+            ["train.free_space_weight", "train.kernel_start_height_tolerance_m", "train.ema_decay", "train.learning_rate_schedule"],
+            "{quick:?}"
+        );
     }
 
     #[test]

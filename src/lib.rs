@@ -6,9 +6,9 @@
 //!
 //! The stages share a core: `sim` (the world and the episode loop), `formats` (every file's
 //! contract: MCAP logs, Parquet tables, manifests and summaries), `rewards` (the paper's rewards),
-//! `model` (the networks, their losses, data and kernels), `config`, `provenance`, `output` (atomic
-//! writes) and `progress`. `tools` holds `inspect`, `stats` and `bench`. The `pushbox` binary is a
-//! thin CLI over this library.
+//! `model` (the networks, their losses, data and kernels), `stats` (Table I of a dataset), `config`,
+//! `provenance`, `output` (atomic writes) and `progress`. `tools` holds `inspect` and `bench`.
+//! The `pushbox` binary is a thin CLI over this library.
 
 pub mod config;
 pub mod error;
@@ -21,6 +21,7 @@ pub mod rewards;
 pub mod seed;
 pub mod sim;
 pub mod stages;
+pub mod stats;
 pub mod tools;
 
 pub use error::{Error, Result};

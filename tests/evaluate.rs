@@ -9,18 +9,17 @@ use std::sync::OnceLock;
 
 use common::*;
 
-/// A tiny dataset (simulate seed 5) and a model trained on it, made once for this file.
+/// A model trained on the committed tiny dataset (run seed 1), made once for this file.
 fn trained_model() -> &'static Path {
     static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
     DIR.get_or_init(|| {
         let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap();
-        simulate_and_extract(dir.path(), 3, 5);
         run_ok(
             pushbox()
                 .args(["train", "--config"])
                 .arg(tiny_config())
                 .arg("--data")
-                .arg(dir.path().join("experiences.parquet"))
+                .arg(tiny_dataset().join("experiences.parquet"))
                 .arg("--out")
                 .arg(dir.path().join("model"))
                 .args(["--epochs", "1"]),
@@ -235,9 +234,9 @@ fn bad_input_is_refused_with_a_clear_error_and_no_output() {
     assert_refused(&output, &["config.json", "trained on 32 x 32", "heightmap_resolution = 64"]);
     assert!(!out.exists());
 
-    // Scenarios the model was trained on (the dataset was simulated with seed 5).
+    // Scenarios the model was trained on (the dataset was simulated with seed 1).
     assert_refused(
-        &evaluate(&out, &["--model", model.to_str().unwrap(), "--seed", "5"]),
+        &evaluate(&out, &["--model", model.to_str().unwrap(), "--seed", "1"]),
         &["was trained on 3 of the 3 evaluation scenarios", "--seed"],
     );
     assert!(!out.exists());

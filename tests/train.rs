@@ -5,20 +5,12 @@ mod common;
 
 use std::path::{Path, PathBuf};
 use std::process::Output;
-use std::sync::OnceLock;
 
 use common::*;
 
-/// A tiny dataset simulated and extracted once for all tests of this file (under cargo's
-/// target tmp directory: a static is never dropped, so it is not cleaned up).
-fn dataset() -> &'static Path {
-    static DATA: OnceLock<tempfile::TempDir> = OnceLock::new();
-    DATA.get_or_init(|| {
-        let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap();
-        simulate_and_extract(dir.path(), 4, 5);
-        dir
-    })
-    .path()
+/// The committed tiny dataset, shared with the other test files.
+fn dataset() -> PathBuf {
+    tiny_dataset()
 }
 
 fn experiences() -> PathBuf {
@@ -150,11 +142,11 @@ fn mhead_training_writes_a_model_that_python_reads_and_lowers_the_loss() {
     assert_eq!(card["train"]["kernel_sigma_px_224"], 5.0);
     assert_eq!(card["world"]["heightmap_resolution"], 32);
     assert_eq!(card["data"]["provenance"]["format"], "pushbox.dataset/1");
-    assert_eq!(card["data"]["provenance"]["inputs"].as_array().unwrap().len(), 4, "the four episode logs");
+    assert_eq!(card["data"]["provenance"]["inputs"].as_array().unwrap().len(), 3, "the three episode logs");
     assert_eq!(card["data"]["sha256"].as_str().unwrap().len(), 64);
     let train_eps = card["data"]["train_episodes"].as_array().unwrap();
     let val_eps = card["data"]["validation_episodes"].as_array().unwrap();
-    assert_eq!(train_eps.len() + val_eps.len(), 4);
+    assert_eq!(train_eps.len() + val_eps.len(), 3);
     assert!(val_eps.iter().all(|e| !train_eps.contains(e)));
 
     // The library reads the model back and it gives finite Q_m maps.

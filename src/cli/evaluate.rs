@@ -5,9 +5,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::Args;
 
-use pushbox::model::device::ComputeDevice;
-
-use super::{load_config, parse_device, BaselineArg, KernelsArg};
+use super::{load_config, BaselineArg, NetworkArgs};
 
 #[derive(Args, Debug)]
 pub struct EvaluateArgs {
@@ -35,14 +33,8 @@ pub struct EvaluateArgs {
     /// Never repeat a push that changed nothing since the scene last changed.
     #[arg(long)]
     pub avoid_failed_repeats: bool,
-    /// Kernels that run the network: fast (pushbox's CPU kernels) or burn (burn's own ops, the
-    /// reference) (default: the config's).
-    #[arg(long, value_enum)]
-    pub kernels: Option<KernelsArg>,
-    /// Where the network runs: cpu (the reference, bit for bit), cuda / cuda:N (a binary built
-    /// with `--features cuda`) or wgpu (`--features wgpu`).
-    #[arg(long, default_value = "cpu", value_parser = parse_device)]
-    pub device: ComputeDevice,
+    #[command(flatten)]
+    pub network: NetworkArgs,
     /// Worker threads (default: all cores). Outputs do not depend on it.
     #[arg(long)]
     pub jobs: Option<usize>,
@@ -68,7 +60,7 @@ pub fn run(args: EvaluateArgs) -> Result<()> {
     if args.avoid_failed_repeats {
         e.avoid_failed_repeats = true;
     }
-    if let Some(kernels) = args.kernels {
+    if let Some(kernels) = args.network.kernels {
         e.kernels = kernels.into();
     }
     let policy = match (&args.model, &args.policy) {
@@ -81,7 +73,7 @@ pub fn run(args: EvaluateArgs) -> Result<()> {
         policy,
         out: args.out.clone(),
         jobs: args.jobs,
-        device: args.device,
+        device: args.network.device,
         force: args.force,
         progress: true,
     };

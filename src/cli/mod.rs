@@ -15,7 +15,7 @@ pub mod train;
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use clap::ValueEnum;
+use clap::{Args, ValueEnum};
 
 use pushbox::config::{Config, Encoding, Kernels, LearningRateSchedule, LoadedConfig, LossTerm, Variant};
 use pushbox::model::device::ComputeDevice;
@@ -37,6 +37,19 @@ pub fn positive_or_none(flag: &str, text: &str, expected: &str) -> Result<Option
     }
     let value = text.parse::<f64>().ok().filter(|v| v.is_finite() && *v > 0.0);
     Ok(Some(value.with_context(|| format!("{flag} {text}: expected {expected} or `none`"))?))
+}
+
+/// Where and on which kernels a network runs (`train`, `evaluate`).
+#[derive(Args, Debug)]
+pub struct NetworkArgs {
+    /// Kernels that run the network: fast (pushbox's CPU kernels) or burn (burn's own ops, the
+    /// reference) (default: the config's).
+    #[arg(long, value_enum)]
+    pub kernels: Option<KernelsArg>,
+    /// Where the network runs: cpu (the reference, bit for bit), cuda / cuda:N (a binary built
+    /// with `--features cuda`) or wgpu (`--features wgpu`).
+    #[arg(long, default_value = "cpu", value_parser = parse_device)]
+    pub device: ComputeDevice,
 }
 
 /// `--model`: the networks of Table II.

@@ -15,7 +15,7 @@ pub struct StatsArgs {
 }
 
 pub fn run(args: StatsArgs) -> Result<()> {
-    let stats = pushbox::tools::stats::dataset_stats(&args.file)?;
+    let stats = pushbox::stats::dataset_stats(&args.file)?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&stats)?);
     } else {

@@ -5,9 +5,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::Args;
 
-use pushbox::model::device::ComputeDevice;
-
-use super::{load_config, parse_device, positive_or_none, EncodingArg, KernelsArg, LossTermArg, ScheduleArg, VariantArg};
+use super::{load_config, positive_or_none, EncodingArg, LossTermArg, NetworkArgs, ScheduleArg, VariantArg};
 
 #[derive(Args, Debug)]
 pub struct TrainArgs {
@@ -62,14 +60,8 @@ pub struct TrainArgs {
     /// down to zero (default: train.learning_rate_schedule).
     #[arg(long, value_enum)]
     pub learning_rate_schedule: Option<ScheduleArg>,
-    /// Kernels that run the network: fast (pushbox's CPU kernels) or burn (burn's own ops, the
-    /// reference) (default: the config's).
-    #[arg(long, value_enum)]
-    pub kernels: Option<KernelsArg>,
-    /// Where the network runs: cpu (the reference, bit for bit), cuda / cuda:N (a binary built
-    /// with `--features cuda`) or wgpu (`--features wgpu`).
-    #[arg(long, default_value = "cpu", value_parser = parse_device)]
-    pub device: ComputeDevice,
+    #[command(flatten)]
+    pub network: NetworkArgs,
     /// Worker threads (default: all cores).
     #[arg(long)]
     pub jobs: Option<usize>,
@@ -129,7 +121,7 @@ fn train_config(args: &TrainArgs) -> Result<pushbox::config::LoadedConfig> {
     if let Some(schedule) = args.learning_rate_schedule {
         train.learning_rate_schedule = schedule.into();
     }
-    if let Some(kernels) = args.kernels {
+    if let Some(kernels) = args.network.kernels {
         train.kernels = kernels.into();
     }
     if let Err((field, problem)) = train.validate() {
@@ -147,7 +139,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         resume: args.resume,
         stop_after: args.stop_after,
         jobs: args.jobs,
-        device: args.device,
+        device: args.network.device,
         progress: true,
     };
     let summary = pushbox::stages::train::run(&options).with_context(|| format!("train into {} failed", args.out.display()))?;

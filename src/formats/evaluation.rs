@@ -7,10 +7,8 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::LossTerm;
-use crate::config::Variant;
+use crate::config::{Encoding, LossTerm, Variant};
 use crate::error::{Error, Result};
-use crate::model::network::Encoding;
 
 pub const SCENARIOS_FILE: &str = "scenarios.parquet";
 pub const SUMMARY_FILE: &str = "summary.json";

@@ -7,6 +7,7 @@ pub mod episode_log;
 pub mod episode_recorder;
 pub mod evaluation;
 pub mod experience;
+pub mod metrics;
 pub mod episode_read;
 pub mod parquet_pages;
 pub mod parquet_read;

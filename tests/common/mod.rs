@@ -92,3 +92,10 @@ pub fn simulate_and_extract(dir: &Path, episodes: u32, seed: u32) {
     simulate(&logs, &tiny_config(), episodes, seed);
     run_ok(pushbox().args(["extract", "--episodes"]).arg(&logs).arg("--out").arg(dir));
 }
+
+/// The committed tiny dataset (`fixtures/tiny/data`: three episodes of the tiny profile, run seed
+/// 1), shared by the tests that only need a dataset, so they do not each simulate their own.
+/// Tests read it and never write into it.
+pub fn tiny_dataset() -> PathBuf {
+    repo_root().join("fixtures/tiny/data")
+}

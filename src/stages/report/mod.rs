@@ -12,7 +12,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use arrow::array::AsArray;
-use arrow::datatypes::{Float64Type, UInt32Type, UInt64Type, UInt8Type};
+use arrow::datatypes::{UInt32Type, UInt64Type, UInt8Type};
 use base64::Engine as _;
 use plotters::style::RGBColor;
 use rand::SeedableRng;
@@ -133,23 +133,6 @@ fn read_scenarios(path: &Path) -> Result<Vec<Scenario>> {
     Ok(out)
 }
 
-fn read_metrics(path: &Path) -> Result<Vec<(u32, f64, f64)>> {
-    let mut table = ProjectedTable::open(path, &["epoch", "train_loss", "val_loss"])?;
-    let mut out = Vec::new();
-    while let Some(batch) = table.next_batch()? {
-        let epoch = table.column(&batch, "epoch")?.as_primitive_opt::<UInt32Type>().cloned();
-        let train = table.column(&batch, "train_loss")?.as_primitive_opt::<Float64Type>().cloned();
-        let val = table.column(&batch, "val_loss")?.as_primitive_opt::<Float64Type>().cloned();
-        let (Some(epoch), Some(train), Some(val)) = (epoch, train, val) else {
-            return Err(table.error("has unexpected column types"));
-        };
-        for i in 0..epoch.len() {
-            out.push((epoch.value(i), train.value(i), val.value(i)));
-        }
-    }
-    Ok(out)
-}
-
 fn load_evaluation(dir: &Path, gaps: &mut Vec<String>) -> Result<Evaluation> {
     let summary = EvaluationSummary::read(dir)?;
     let scenarios = read_scenarios(&dir.join(SCENARIOS_FILE))?;
@@ -161,7 +144,7 @@ fn load_evaluation(dir: &Path, gaps: &mut Vec<String>) -> Result<Evaluation> {
             Some(identity) => match load_model(&identity.dir, &burn::tensor::Device::flex()) {
                 Err(e) => gaps.push(format!("{name}: its model is not reachable ({e}); score maps and learning curve left out")),
                 Ok(loaded) => {
-                    let metrics = match read_metrics(&loaded.dir.join(METRICS_FILE)) {
+                    let metrics = match crate::formats::metrics::read_learning_curve(&loaded.dir.join(METRICS_FILE)) {
                         Ok(m) => m,
                         Err(e) => {
                             gaps.push(format!("{name}: the training metrics are not readable ({e})"));
@@ -521,7 +504,7 @@ fn table_i_section(page: &mut Page, evaluations: &[Evaluation], gaps: &mut Vec<S
         .filter_map(|e| e.model.as_ref())
         .map(|m| m.loaded.card.data.path.clone())
         .next();
-    match dataset.as_ref().map(|p| (p, crate::tools::stats::dataset_stats(p))) {
+    match dataset.as_ref().map(|p| (p, crate::stats::dataset_stats(p))) {
         Some((path, Ok(stats))) => {
             let t = &stats.table_i;
             let pct = |n: u64| format!("{n} ({:.1}%)", 100.0 * n as f64 / t.pushes.max(1) as f64);
@@ -608,28 +591,7 @@ fn policies_section(page: &mut Page, evaluations: &[Evaluation]) -> Result<()> {
             what.push("a push that changed nothing is not repeated until the scene changes (evaluate.avoid_failed_repeats)".to_string());
         }
         if let Some(m) = &e.model {
-            let t = &m.loaded.card.train;
-            if t.free_space_weight > 0.0 {
-                what.push(format!("trained with the free-space term, weight {} (train.free_space_weight)", t.free_space_weight));
-            }
-            if let (Some(tolerance), Some(_)) = (t.kernel_start_height_tolerance_m, t.kernel_sigma_px_224) {
-                what.push(format!(
-                    "the kernel window kept only starts within {} mm of the performed push's fingertip height (train.kernel_start_height_tolerance_m)",
-                    tolerance * 1000.0
-                ));
-            }
-            if t.ema_decay > 0.0 {
-                what.push(format!("validated and kept an exponential moving average of the weights, decay {} (train.ema_decay)", t.ema_decay));
-            }
-            if t.symmetry_augmentation {
-                what.push("trained on the table's eight symmetries (train.symmetry_augmentation)".to_string());
-            }
-            if !t.learning_rate_schedule.is_constant() {
-                what.push(format!(
-                    "the step size fell along a cosine from {} to zero over the planned steps (train.learning_rate_schedule)",
-                    t.learning_rate
-                ));
-            }
+            what.extend(m.loaded.card.train.additions_to_the_paper());
         }
         if !what.is_empty() {
             deviations.push(format!("{}: {}", e.name, what.join("; ")));

@@ -9,7 +9,7 @@ mod checkpoint;
 mod losses;
 mod model_dir;
 
-pub use model_dir::metrics_parquet;
+pub use crate::formats::metrics::{metrics_parquet, EpochMetrics, TermLosses};
 
 use std::collections::BTreeSet;
 use std::path::PathBuf;
@@ -20,12 +20,11 @@ use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
 
 use self::batches::{Batch, Batches, Source, StartHeights};
 use self::checkpoint::{CheckpointModels, CheckpointState};
 use self::losses::LossAssembly;
-use crate::config::{LoadedConfig, LossTerm, TrainConfig};
+use crate::config::{LoadedConfig, TrainConfig};
 use crate::error::{Error, Result};
 use crate::model::data::{split_by_episode, ExperienceTable, Experiences};
 use crate::model::device::ComputeDevice;
@@ -61,54 +60,6 @@ pub struct TrainOptions {
     pub progress: bool,
 }
 
-/// Loss terms of one pass; None for terms not trained.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
-pub struct TermLosses {
-    /// The weighted sum w1 L_Q + w2 L_Qm + w3 L_M over the trained terms.
-    pub total: f64,
-    pub q: Option<f64>,
-    pub qm: Option<f64>,
-    pub m: Option<f64>,
-}
-
-impl TermLosses {
-    fn term(&self, term: LossTerm) -> Option<f64> {
-        match term {
-            LossTerm::Q => self.q,
-            LossTerm::Qm => self.qm,
-            LossTerm::M => self.m,
-        }
-    }
-
-    fn term_mut(&mut self, term: LossTerm) -> &mut Option<f64> {
-        match term {
-            LossTerm::Q => &mut self.q,
-            LossTerm::Qm => &mut self.qm,
-            LossTerm::M => &mut self.m,
-        }
-    }
-}
-
-/// One row of metrics.parquet.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct EpochMetrics {
-    pub epoch: u32,
-    /// Mean over the epoch's batches of the optimized (kernel) loss terms.
-    pub train: TermLosses,
-    /// At the performed action only, over the whole validation split.
-    pub validation: TermLosses,
-    /// The step size of the epoch's last optimizer step.
-    pub learning_rate: f64,
-    pub train_samples: u64,
-    /// Wall time of the epoch, validation included.
-    pub seconds: f64,
-    /// Wall time of the optimizer steps alone.
-    pub train_seconds: f64,
-    /// Training throughput: train_samples / train_seconds.
-    pub samples_per_s: f64,
-    /// This epoch's validation loss is the lowest so far (its weights are the model's).
-    pub improved: bool,
-}
 
 /// The outcome of one invocation.
 #[derive(Debug, Clone)]

@@ -1,5 +1,5 @@
-//! `pushbox stats`: the paper's Table I for an experience table, plus reward summaries. Reads
-//! only the scalar columns it needs, so it is cheap on any dataset size.
+//! The paper's Table I for an experience table, plus reward summaries, shared by `pushbox stats`
+//! and the report. Reads only the scalar columns it needs, so it is cheap on any dataset size.
 
 use std::fmt::Write as _;
 use std::path::Path;
