@@ -611,6 +611,51 @@ pub struct SimulationConfig {
     /// fingertip's sweep over the step clear of them): the scene would not change, only the clock
     /// and the fingertip advance.
     pub skip_untouched_pushes: bool,
+    /// pushbox's addition (0 = the paper's protocol): before each collection push, this many
+    /// other pushes are tried on an exact copy of the world and logged on `/probe`, each an exact
+    /// counterfactual of the state; the episode itself is the one 0 gives, bit for bit.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub probes_per_state: u32,
+    /// Who picks the probe pushes (with `probes_per_state` > 0).
+    #[serde(skip_serializing_if = "ProbeRule::is_default")]
+    pub probe_rule: ProbeRule,
+}
+
+/// The most probes per state: each costs a push's physics, and a log holds every probe's map.
+pub const MAX_PROBES_PER_STATE: u32 = 256;
+
+fn is_zero(value: &u32) -> bool {
+    *value == 0
+}
+
+/// How probe pushes are drawn, from a random stream of their own (the episode's draws are
+/// untouched).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ProbeRule {
+    /// The collection mix: uniform random with `random_push_fraction`, else the edge heuristic.
+    #[default]
+    Exploration,
+    /// The edge heuristic alone: pushes that start just behind object edges.
+    Edge,
+    /// Uniform over all 16 x res x res actions.
+    Random,
+}
+
+impl ProbeRule {
+    pub fn is_default(&self) -> bool {
+        *self == ProbeRule::default()
+    }
+
+    /// The share of uniform random pushes this rule draws (the rest from the edge heuristic);
+    /// None: the config's `random_push_fraction`.
+    pub fn random_fraction(&self) -> Option<f64> {
+        match self {
+            ProbeRule::Exploration => None,
+            ProbeRule::Edge => Some(0.0),
+            ProbeRule::Random => Some(1.0),
+        }
+    }
 }
 
 impl Default for SimulationConfig {
@@ -631,6 +676,8 @@ impl Default for SimulationConfig {
             tf_rate_hz: 30,
             mcap_chunk_bytes: 1 << 20,
             skip_untouched_pushes: true,
+            probes_per_state: 0,
+            probe_rule: ProbeRule::default(),
         }
     }
 }
@@ -825,6 +872,12 @@ impl SimulationConfig {
             positive(name, value)?;
         }
         non_negative("simulation.edge_clearance_m", s.edge_clearance_m)?;
+        if s.probes_per_state > MAX_PROBES_PER_STATE {
+            return field(
+                "simulation.probes_per_state",
+                format!("is {}; expected at most {MAX_PROBES_PER_STATE} probes per state", s.probes_per_state),
+            );
+        }
         for (name, value) in [
             ("simulation.physics_rate_hz", s.physics_rate_hz as u64),
             ("simulation.solver_iterations", s.solver_iterations as u64),

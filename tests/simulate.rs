@@ -95,6 +95,9 @@ fn bad_configs_are_refused_with_the_field_named() {
         ("max_pushes = 8", "max_pushes = -2", "simulation.max_pushes"),
         ("push_length_m = 0.10", "push_length_m = -0.1", "world.push_length_m"),
         ("box_inner_width_m = 0.15", "box_inner_width_m = 0.4", "world.box_inner_width_m"),
+        ("skip_untouched_pushes = true", "skip_untouched_pushes = true\nprobes_per_state = 1000", "simulation.probes_per_state"),
+        ("skip_untouched_pushes = true", "skip_untouched_pushes = true\nprobes_per_state = -1", "probes_per_state"),
+        ("skip_untouched_pushes = true", "skip_untouched_pushes = true\nprobe_rule = \"aimed\"", "probe_rule"),
     ];
     for (i, (from, to, field)) in cases.iter().enumerate() {
         assert!(base.contains(from), "tiny.toml lacks `{from}`");
@@ -201,4 +204,49 @@ fn inspect_rejects_an_unfinished_log() {
     let output = pushbox().arg("inspect").arg(&cut).output().unwrap();
     assert!(!output.status.success());
     assert!(String::from_utf8_lossy(&output.stderr).contains("cut.mcap"));
+}
+
+/// (topic, log time, bytes) of every message of a log except those on `skip`.
+fn messages(path: &Path, skip: &str) -> Vec<(String, u64, Vec<u8>)> {
+    let bytes = std::fs::read(path).unwrap();
+    mcap::MessageStream::new(&bytes)
+        .unwrap()
+        .map(|m| m.unwrap())
+        .filter(|m| m.channel.topic != skip)
+        .map(|m| (m.channel.topic.clone(), m.log_time, m.data.into_owned()))
+        .collect()
+}
+
+#[test]
+fn probes_are_logged_for_the_official_readers_and_leave_the_episodes_unchanged() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("tiny-probes.toml");
+    let base = std::fs::read_to_string(tiny_config()).unwrap();
+    std::fs::write(&config, base.replacen("skip_untouched_pushes = true", "skip_untouched_pushes = true\nprobes_per_state = 3", 1)).unwrap();
+    let (plain, probed) = (dir.path().join("plain"), dir.path().join("probed"));
+    simulate(&plain, &tiny_config(), 3, 9);
+    simulate(&probed, &config, 3, 9);
+
+    let manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(probed.join("simulate.json")).unwrap()).unwrap();
+    let plain_manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(plain.join("simulate.json")).unwrap()).unwrap();
+    assert_eq!(manifest["pushes"], plain_manifest["pushes"]);
+    assert_eq!(manifest["probes"].as_u64().unwrap(), 3 * manifest["pushes"].as_u64().unwrap());
+    assert!(plain_manifest.get("probes").is_none(), "a run without probes records no probe count");
+
+    let files = mcap_files(&probed);
+    for file in &files {
+        // Every message but the probes is the one the run without probes wrote.
+        let twin = plain.join(file.file_name().unwrap());
+        assert!(messages(file, "/probe") == messages(&twin, "/probe"), "{} differs from its run without probes", file.display());
+        assert!(messages(&twin, "").len() < messages(file, "").len());
+    }
+    let checked = run_ok(std::process::Command::new(python()).arg(repo_root().join("tests/checkers/check_mcap.py")).args(&files));
+    let report: serde_json::Value = serde_json::from_slice(&checked.stdout).unwrap();
+    for (file, episode) in files.iter().zip(manifest["episode_files"].as_array().unwrap()) {
+        let r = &report[file.to_str().unwrap()];
+        assert_eq!(r["probes"].as_u64().unwrap(), 3 * episode["pushes"].as_u64().unwrap());
+        assert_eq!(r["rerun_rows"]["/probe"], r["probes"]);
+    }
+    let inspected = run_ok(pushbox().arg("inspect").arg(&files[0]));
+    assert!(String::from_utf8_lossy(&inspected.stdout).contains("pushbox.Probe"));
 }

@@ -12,7 +12,7 @@ use super::{load_config, parse_device, BenchModeArg, KernelsArg};
 #[derive(Subcommand, Debug)]
 pub enum BenchCommand {
     /// Heightmap rendering, physics per push and end-to-end simulation throughput.
-    #[command(after_help = "Example:\n  pushbox bench sim --config pipelines/paper.toml --resolutions 224,64")]
+    #[command(after_help = "Examples:\n  pushbox bench sim --config pipelines/paper.toml --resolutions 224,64\n  pushbox bench sim --config pipelines/quick.toml --resolutions 48 --probes 8")]
     Sim(BenchSimArgs),
     /// Training steps or inference passes of the reference MHead network, the twin of
     /// benchmarks/torch_hourglass.py (same arguments).
@@ -68,6 +68,9 @@ pub struct BenchSimArgs {
     pub renders: usize,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Counterfactual probes per state in the end-to-end runs (simulation.probes_per_state).
+    #[arg(long, default_value_t = 0)]
+    pub probes: u32,
     /// Also write the figures as JSON to this file.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -124,6 +127,7 @@ fn sim(args: BenchSimArgs) -> Result<()> {
         episodes: args.episodes,
         renders: args.renders,
         seed: args.seed,
+        probes_per_state: args.probes,
     };
     let results = pushbox::tools::bench::bench_sim(&options)?;
     print!("{}", pushbox::tools::bench::render_sim_table(&results));

@@ -8,6 +8,10 @@ use crate::sim::episode::EpisodeSummary;
 /// Name of the run manifest written beside the logs once every episode is finished.
 pub const MANIFEST: &str = "simulate.json";
 
+fn is_zero(value: &u64) -> bool {
+    *value == 0
+}
+
 /// The file name of episode `index`.
 pub fn episode_file_name(index: u32) -> String {
     format!("episode-{index:06}.mcap")
@@ -33,6 +37,9 @@ pub struct RunSummary {
     pub pushes_into_box: u64,
     pub pushes_onto_floor: u64,
     pub settle_cap_hits: u64,
+    /// Counterfactual probe pushes logged on `/probe` (absent without probes).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub probes: u64,
     pub episode_files: Vec<EpisodeSummary>,
 }
 
@@ -63,6 +70,10 @@ impl RunSummary {
             self.pushes_into_box,
             self.percent(self.pushes_into_box),
             self.settle_cap_hits,
-        )
+        ) + &if self.probes > 0 {
+            format!("counterfactual probes logged       {}\n", self.probes)
+        } else {
+            String::new()
+        }
     }
 }

@@ -30,6 +30,8 @@ pub const TOPIC_SCENE: &str = "/scene";
 pub const TOPIC_PUSH: &str = "/push";
 pub const TOPIC_OUTCOME: &str = "/outcome";
 pub const TOPIC_LOG: &str = "/log";
+/// Collection with probes: the counterfactual probe pushes of each state (`schemas/probe.proto`).
+pub const TOPIC_PROBE: &str = "/probe";
 /// Evaluation rollouts: the policy's score map of the chosen orientation before each push.
 pub const TOPIC_SCORE: &str = "/policy/score";
 pub const TOPIC_SCORE_PREVIEW: &str = "/policy/score/preview";
@@ -60,6 +62,9 @@ fn preview_lut() -> &'static [[u8; 3]; PREVIEW_LEVELS] {
 
 /// Schema data of our own messages: the FileDescriptorSet of `schemas/pushbox.proto` with imports.
 pub static PUSHBOX_DESCRIPTOR: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/pushbox_descriptor.bin"));
+/// The FileDescriptorSet of `schemas/probe.proto` (with `pushbox.proto` and its imports), the
+/// schema data of `/probe`.
+pub static PROBE_DESCRIPTOR: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/probe_descriptor.bin"));
 
 struct Channel {
     id: u16,
@@ -149,8 +154,9 @@ fn cube(center: [f64; 3], size: [f64; 3], rgb: [f32; 3], alpha: f64) -> fg::Cube
 }
 
 impl EpisodeLogWriter {
-    /// Opens `<final_path>.tmp` and registers every channel.
-    pub fn create(final_path: &Path, chunk_bytes: u64) -> Result<Self> {
+    /// Opens `<final_path>.tmp` and registers every channel; `/probe` only `with_probes`, so a
+    /// log without probes is what it always was.
+    pub fn create(final_path: &Path, chunk_bytes: u64, with_probes: bool) -> Result<Self> {
         let temp_path = crate::output::temp_path(final_path);
         let file = File::create(&temp_path).map_err(|e| Error::io(&temp_path, e))?;
         let mcap_err = |source| Error::Mcap {
@@ -190,6 +196,9 @@ impl EpisodeLogWriter {
         add(TOPIC_OUTCOME, "pushbox.PushOutcome", PUSHBOX_DESCRIPTOR)?;
         let log = fg::Log::get_schema().expect("foxglove schemas are known");
         add(TOPIC_LOG, &log.name, &log.data)?;
+        if with_probes {
+            add(TOPIC_PROBE, "pushbox.Probe", PROBE_DESCRIPTOR)?;
+        }
         Ok(Self {
             writer,
             temp_path,
@@ -497,6 +506,19 @@ impl EpisodeLogWriter {
     pub fn outcome(&mut self, time_ns: u64, mut message: proto::PushOutcome) -> Result<()> {
         message.timestamp = Some(proto_timestamp(time_ns));
         self.write_prost(TOPIC_OUTCOME, time_ns, &message)
+    }
+
+    /// A counterfactual probe of the state at `time_ns` (the log must be created `with_probes`).
+    pub fn probe(&mut self, time_ns: u64, mut message: proto::Probe) -> Result<()> {
+        let stamp = Some(proto_timestamp(time_ns));
+        message.timestamp = stamp;
+        if let Some(push) = message.push.as_mut() {
+            push.timestamp = stamp;
+        }
+        if let Some(outcome) = message.outcome.as_mut() {
+            outcome.timestamp = stamp;
+        }
+        self.write_prost(TOPIC_PROBE, time_ns, &message)
     }
 
     pub fn log(&mut self, time_ns: u64, level: fg::log::Level, text: impl Into<String>) -> Result<()> {

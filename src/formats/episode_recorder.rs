@@ -13,7 +13,7 @@ use crate::error::{Error, Result};
 use crate::formats::episode_log::{block_frame, EpisodeLogWriter, EPISODE_FORMAT};
 use crate::formats::proto;
 use crate::provenance;
-use crate::sim::episode::{EpisodeObserver, EpisodeSummary};
+use crate::sim::episode::{EpisodeObserver, EpisodeSummary, ProbeOutcome};
 use crate::sim::policy::Choice;
 use crate::sim::shapes::{BlockShape, SHAPE_COLORS, SHAPE_NAMES};
 use crate::sim::world::{BlockPlace, PoseSample, PushPlan, PushReport, World};
@@ -26,6 +26,8 @@ pub struct RecordingContext<'a> {
     pub config_toml: &'a str,
     /// Extra entries of the log's `episode` metadata (e.g. the evaluated policy).
     pub extra_metadata: &'a [(String, String)],
+    /// The episode's counterfactual probes per state (0: no `/probe` channel).
+    pub probes_per_state: u32,
 }
 
 /// An [`EpisodeObserver`] that writes the episode's MCAP log to `path` (via a temporary file,
@@ -40,7 +42,7 @@ pub struct McapRecorder<'a> {
 
 impl<'a> McapRecorder<'a> {
     pub fn create(path: &Path, context: RecordingContext<'a>) -> Result<Self> {
-        let log = EpisodeLogWriter::create(path, context.config.simulation.mcap_chunk_bytes)?;
+        let log = EpisodeLogWriter::create(path, context.config.simulation.mcap_chunk_bytes, context.probes_per_state > 0)?;
         Ok(Self { context, path: path.to_path_buf(), log: Some(log), resolution: 0 })
     }
 
@@ -97,35 +99,27 @@ impl EpisodeObserver for McapRecorder<'_> {
     fn push_chosen(&mut self, time_ns: u64, step: u32, choice: &Choice, plan: &PushPlan) -> Result<()> {
         let resolution = self.resolution;
         let push_length = self.context.config.world.push_length_m;
-        let action = choice.action;
         let log = self.log()?;
         if let Some(map) = &choice.score_map {
             log.score_map(time_ns, resolution, map)?;
         }
         log.scene_push_arrow(time_ns, [plan.start[0], plan.start[1], plan.fingertip_bottom_z], plan.theta, push_length, step)?;
-        log.push(
+        log.push(time_ns, push_message(step, choice, plan))
+    }
+
+    fn probe(&mut self, time_ns: u64, step: u32, probe: &ProbeOutcome) -> Result<()> {
+        let resolution = self.resolution;
+        let heightmap: Vec<u8> = probe.hm1.iter().flat_map(|h| h.to_le_bytes()).collect();
+        self.log()?.probe(
             time_ns,
-            proto::Push {
+            proto::Probe {
                 timestamp: None,
                 step,
-                rotation: action.rotation,
-                row: action.row,
-                col: action.col,
-                theta: plan.theta,
-                start_x: plan.start[0],
-                start_y: plan.start[1],
-                start_z: plan.start[2],
-                end_x: plan.end[0],
-                end_y: plan.end[1],
-                end_z: plan.end[2],
-                fingertip_bottom_z: plan.fingertip_bottom_z,
-                source: match choice.source {
-                    PushSource::Random => proto::PushSource::Random,
-                    PushSource::Edge => proto::PushSource::Edge,
-                    PushSource::Policy => proto::PushSource::Policy,
-                } as i32,
-                q_value: choice.q_value,
-                mask_value: choice.mask_value,
+                probe: probe.index,
+                push: Some(push_message(step, probe.choice, probe.plan)),
+                outcome: Some(outcome_message(step, probe.world, probe.report)),
+                resolution: resolution as u32,
+                heightmap,
             },
         )
     }
@@ -138,34 +132,7 @@ impl EpisodeObserver for McapRecorder<'_> {
     fn push_done(&mut self, time_ns: u64, step: u32, world: &World, report: &PushReport) -> Result<()> {
         let log = self.log()?;
         let removed: Vec<usize> = report.removed.iter().map(|(slot, _)| *slot).collect();
-        log.outcome(
-            time_ns,
-            proto::PushOutcome {
-                timestamp: None,
-                step,
-                blocks: world
-                    .blocks
-                    .iter()
-                    .map(|b| proto::BlockState {
-                        id: b.slot as u32,
-                        shape: b.shape as u32,
-                        status: match b.place {
-                            BlockPlace::Table => proto::BlockStatus::Table,
-                            BlockPlace::Box => proto::BlockStatus::Box,
-                            BlockPlace::Floor => proto::BlockStatus::Floor,
-                        } as i32,
-                        x: b.last_com[0],
-                        y: b.last_com[1],
-                        z: b.last_com[2],
-                    })
-                    .collect(),
-                new_in_box: report.new_in_box,
-                new_on_floor: report.new_on_floor,
-                on_table: world.blocks_on_table() as u32,
-                settle_seconds: report.settle_seconds,
-                settled: report.settled,
-            },
-        )?;
+        log.outcome(time_ns, outcome_message(step, world, report))?;
         log.scene_remove_blocks(time_ns, &removed)?;
         for (slot, place) in &report.removed {
             let shape = world.blocks[*slot].shape;
@@ -218,6 +185,63 @@ impl EpisodeObserver for McapRecorder<'_> {
     }
 }
 
+/// The `/push` message of a push (also the push of a `/probe`).
+fn push_message(step: u32, choice: &Choice, plan: &PushPlan) -> proto::Push {
+    let action = choice.action;
+    proto::Push {
+        timestamp: None,
+        step,
+        rotation: action.rotation,
+        row: action.row,
+        col: action.col,
+        theta: plan.theta,
+        start_x: plan.start[0],
+        start_y: plan.start[1],
+        start_z: plan.start[2],
+        end_x: plan.end[0],
+        end_y: plan.end[1],
+        end_z: plan.end[2],
+        fingertip_bottom_z: plan.fingertip_bottom_z,
+        source: match choice.source {
+            PushSource::Random => proto::PushSource::Random,
+            PushSource::Edge => proto::PushSource::Edge,
+            PushSource::Policy => proto::PushSource::Policy,
+        } as i32,
+        q_value: choice.q_value,
+        mask_value: choice.mask_value,
+    }
+}
+
+/// The `/outcome` message of a push (also the outcome of a `/probe`): every block's place and
+/// position in `world` after it.
+fn outcome_message(step: u32, world: &World, report: &PushReport) -> proto::PushOutcome {
+    proto::PushOutcome {
+        timestamp: None,
+        step,
+        blocks: world
+            .blocks
+            .iter()
+            .map(|b| proto::BlockState {
+                id: b.slot as u32,
+                shape: b.shape as u32,
+                status: match b.place {
+                    BlockPlace::Table => proto::BlockStatus::Table,
+                    BlockPlace::Box => proto::BlockStatus::Box,
+                    BlockPlace::Floor => proto::BlockStatus::Floor,
+                } as i32,
+                x: b.last_com[0],
+                y: b.last_com[1],
+                z: b.last_com[2],
+            })
+            .collect(),
+        new_in_box: report.new_in_box,
+        new_on_floor: report.new_on_floor,
+        on_table: world.blocks_on_table() as u32,
+        settle_seconds: report.settle_seconds,
+        settled: report.settled,
+    }
+}
+
 /// The log's `episode` metadata record (`schemas/README.md`, "Metadata").
 fn episode_metadata(config: &Config, config_sha: &str, world: &World, summary: &EpisodeSummary) -> BTreeMap<String, String> {
     let b = &world.box_placement;
@@ -267,5 +291,10 @@ fn episode_metadata(config: &Config, config_sha: &str, world: &World, summary: &
         ("git_revision", provenance::git_revision().into()),
         ("config_sha256", config_sha.into()),
     ];
-    entries.into_iter().map(|(k, v)| (k.to_string(), v)).collect()
+    let mut metadata: BTreeMap<String, String> = entries.into_iter().map(|(k, v)| (k.to_string(), v)).collect();
+    if summary.probes > 0 {
+        metadata.insert("probes".into(), summary.probes.to_string());
+        metadata.insert("probes_per_state".into(), config.simulation.probes_per_state.to_string());
+    }
+    metadata
 }

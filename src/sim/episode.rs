@@ -8,10 +8,11 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::config::Config;
+use crate::config::{Config, ProbeRule};
 use crate::error::Result;
 use crate::rewards::RewardModel;
-use crate::sim::policy::{Choice, PolicyContext, PushPolicy};
+use crate::seed::splitmix64;
+use crate::sim::policy::{Choice, ExplorationPolicy, PolicyContext, PushPolicy};
 use crate::sim::shapes::SHAPE_COUNT;
 use crate::sim::world::{BoxPlacement, PoseSample, PushPlan, PushReport, World};
 use crate::sim::{Action, PushSource};
@@ -63,6 +64,13 @@ pub struct EpisodeSummary {
     pub redrops: u32,
     pub settle_cap_hits: u32,
     pub edge_pushes: u32,
+    /// Counterfactual probe pushes made (collection with `simulation.probes_per_state` > 0).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub probes: u32,
+}
+
+fn is_zero(value: &u32) -> bool {
+    *value == 0
 }
 
 /// When an episode stops and what policies may repeat.
@@ -74,6 +82,25 @@ pub struct EpisodeRules {
     pub no_change_limit: Option<u32>,
     /// Ask the policy not to repeat a push that changed nothing since the scene last changed.
     pub avoid_failed_repeats: bool,
+    /// Counterfactual probes before each push (0: none), drawn by `probe_rule`.
+    pub probes_per_state: u32,
+    pub probe_rule: ProbeRule,
+}
+
+/// Mixed into the scenario seed for the probes' own random stream.
+const PROBE_STREAM: u64 = 0x7072_6F62_6573_2121;
+
+/// One counterfactual probe of a state: a push tried on an exact copy of the world.
+pub struct ProbeOutcome<'a> {
+    /// Probe number of the state, 0..probes_per_state.
+    pub index: u32,
+    pub choice: &'a Choice,
+    pub plan: &'a PushPlan,
+    pub report: &'a PushReport,
+    /// The copy after the probe (its blocks' places and positions).
+    pub world: &'a World,
+    /// HM1 of the copy after the probe.
+    pub hm1: &'a [f32],
 }
 
 /// One episode to run: its scenario (seed) and rules.
@@ -103,6 +130,11 @@ pub trait EpisodeObserver {
     }
     /// The policy chose `choice`, to be performed as `plan`.
     fn push_chosen(&mut self, _time_ns: u64, _step: u32, _choice: &Choice, _plan: &PushPlan) -> Result<()> {
+        Ok(())
+    }
+    /// A counterfactual probe of the state before push `step` (after `push_chosen`, before the
+    /// push is performed).
+    fn probe(&mut self, _time_ns: u64, _step: u32, _probe: &ProbeOutcome) -> Result<()> {
         Ok(())
     }
     /// A pose sample of every moving frame while the push runs.
@@ -166,7 +198,10 @@ pub fn run_episode(spec: &EpisodeSpec, policy: &mut dyn PushPolicy, observer: &m
         redrops,
         settle_cap_hits: 0,
         edge_pushes: 0,
+        probes: 0,
     };
+    let mut prober = ExplorationPolicy::new(rules.probe_rule.random_fraction());
+    let mut probe_hm = Vec::with_capacity(hm.len());
     let mut failed: Vec<Action> = Vec::new();
     let mut no_change_streak = 0u32;
     let mut end_reason = EndReason::MaxPushes;
@@ -192,6 +227,37 @@ pub fn run_episode(spec: &EpisodeSpec, policy: &mut dyn PushPolicy, observer: &m
         let (action, source) = (choice.action, choice.source);
         let plan = world.plan_push(action, &hm);
         observer.push_chosen(t, step, &choice, &plan)?;
+        if rules.probes_per_state > 0 {
+            // Their own stream per state, and never the performed push or an earlier probe again:
+            // the episode's draws, hence its trajectory, are those of an episode without probes.
+            let mut probe_rng = ChaCha8Rng::seed_from_u64(splitmix64(seed ^ PROBE_STREAM) ^ splitmix64(step as u64));
+            let mut tried = vec![action];
+            for index in 0..rules.probes_per_state {
+                let context = PolicyContext {
+                    hm1: &hm,
+                    world: &world,
+                    world_config: world_cfg,
+                    sim_config: sim_cfg,
+                    banned: &tried,
+                };
+                let probe_choice = prober.choose(&context, &mut probe_rng)?;
+                let mut copy = world.snapshot();
+                let probe_plan = copy.plan_push(probe_choice.action, &hm);
+                let report = copy.push(&probe_plan, |_| {});
+                copy.render_hm1(&mut probe_hm);
+                tried.push(probe_choice.action);
+                let probe = ProbeOutcome {
+                    index,
+                    choice: &probe_choice,
+                    plan: &probe_plan,
+                    report: &report,
+                    world: &copy,
+                    hm1: &probe_hm,
+                };
+                observer.probe(t, step, &probe)?;
+                summary.probes += 1;
+            }
+        }
         // The physics callback cannot fail; the first observer error is kept and returned.
         let mut sample_error = None;
         let report = world.push(&plan, |sample| {
@@ -237,4 +303,112 @@ pub fn run_episode(spec: &EpisodeSpec, policy: &mut dyn PushPolicy, observer: &m
     };
     observer.episode_end(world.time_ns(), &world, &hm, &mut summary)?;
     Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Keeps what a test compares: the pushes chosen, the states before each push, the probes.
+    #[derive(Default)]
+    struct Collect {
+        pushes: Vec<Action>,
+        states: Vec<Vec<f32>>,
+        outcomes: Vec<String>,
+        /// (step, probe action, HM1 after, outcome)
+        probes: Vec<(u32, Action, Vec<f32>, String)>,
+        last: Vec<f32>,
+    }
+
+    impl EpisodeObserver for Collect {
+        fn state(&mut self, _time_ns: u64, _resolution: usize, hm1: &[f32]) -> Result<()> {
+            self.states.push(hm1.to_vec());
+            Ok(())
+        }
+        fn push_chosen(&mut self, _time_ns: u64, _step: u32, choice: &Choice, _plan: &PushPlan) -> Result<()> {
+            self.pushes.push(choice.action);
+            Ok(())
+        }
+        fn probe(&mut self, _time_ns: u64, step: u32, probe: &ProbeOutcome) -> Result<()> {
+            let outcome = format!("{} {} {}", probe.report.new_in_box, probe.report.new_on_floor, probe.world.blocks_on_table());
+            self.probes.push((step, probe.choice.action, probe.hm1.to_vec(), outcome));
+            Ok(())
+        }
+        fn push_done(&mut self, _time_ns: u64, _step: u32, world: &World, report: &PushReport) -> Result<()> {
+            self.outcomes.push(format!("{} {} {}", report.new_in_box, report.new_on_floor, world.blocks_on_table()));
+            Ok(())
+        }
+        fn episode_end(&mut self, _time_ns: u64, _world: &World, hm1: &[f32], _summary: &mut EpisodeSummary) -> Result<()> {
+            self.last = hm1.to_vec();
+            Ok(())
+        }
+    }
+
+    /// Pushes the given actions in order.
+    struct Scripted(Vec<Action>);
+
+    impl PushPolicy for Scripted {
+        fn choose(&mut self, _context: &PolicyContext, _rng: &mut ChaCha8Rng) -> Result<Choice> {
+            Ok(Choice::plain(self.0.remove(0), PushSource::Policy))
+        }
+    }
+
+    fn tiny_config() -> Config {
+        let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/pipelines/tiny.toml")).unwrap();
+        toml::from_str(&text).unwrap()
+    }
+
+    fn rules(max_pushes: u32, probes_per_state: u32) -> EpisodeRules {
+        EpisodeRules {
+            max_pushes,
+            no_change_limit: None,
+            avoid_failed_repeats: false,
+            probes_per_state,
+            probe_rule: ProbeRule::Exploration,
+        }
+    }
+
+    fn bits(map: &[f32]) -> Vec<u32> {
+        map.iter().map(|v| v.to_bits()).collect()
+    }
+
+    #[test]
+    fn probes_leave_the_episode_as_it_was_and_each_equals_that_push_after_a_replay() {
+        let config = tiny_config();
+        let spec = |rules| EpisodeSpec { config: &config, index: 0, seed: 11, rules };
+        let mut plain = Collect::default();
+        run_episode(&spec(rules(8, 0)), &mut ExplorationPolicy::new(None), &mut plain).unwrap();
+        let mut probed = Collect::default();
+        let summary = run_episode(&spec(rules(8, 3)), &mut ExplorationPolicy::new(None), &mut probed).unwrap();
+
+        // The episode itself is the one without probes, bit for bit.
+        assert_eq!(probed.pushes, plain.pushes);
+        assert_eq!(probed.outcomes, plain.outcomes);
+        assert_eq!(probed.states.iter().map(|m| bits(m)).collect::<Vec<_>>(), plain.states.iter().map(|m| bits(m)).collect::<Vec<_>>());
+        assert_eq!(summary.probes as usize, 3 * probed.pushes.len());
+        assert_eq!(probed.probes.len(), 3 * probed.pushes.len());
+        // Probes differ from the performed push and from each other within a state.
+        for step in 0..probed.pushes.len() as u32 {
+            let mut actions: Vec<Action> = probed.probes.iter().filter(|p| p.0 == step).map(|p| p.1).collect();
+            actions.push(probed.pushes[step as usize]);
+            let n = actions.len();
+            actions.sort_by_key(|a| (a.rotation, a.row, a.col));
+            actions.dedup();
+            assert_eq!(actions.len(), n, "state {step} repeats a push among its probes");
+        }
+
+        // Replaying the performed pushes up to a state and then pushing a probe's action gives
+        // the probe's outcome and map, bit for bit; a probe that changed the scene is among them.
+        let mut changed = 0;
+        for (step, action, after, outcome) in &probed.probes {
+            let mut script: Vec<Action> = probed.pushes[..*step as usize].to_vec();
+            script.push(*action);
+            let mut replay = Collect::default();
+            run_episode(&spec(rules(step + 1, 0)), &mut Scripted(script), &mut replay).unwrap();
+            assert_eq!(replay.outcomes.last(), Some(outcome), "probe of state {step}");
+            assert_eq!(bits(&replay.last), bits(after), "probe of state {step}: the maps differ");
+            changed += (bits(after) != bits(&probed.states[*step as usize])) as usize;
+        }
+        assert!(changed > 0, "no probe changed the scene, so the replay check compares unchanged maps only");
+    }
 }

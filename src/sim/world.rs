@@ -329,6 +329,42 @@ impl World {
         (self.steps as u128 * 1_000_000_000u128 / self.sim.physics_rate_hz as u128) as u64
     }
 
+    /// An exact copy of the world in its current state, to try pushes from (counterfactual
+    /// probes, the greedy oracle) without touching this one. Every piece of rapier's state is
+    /// copied (bodies, colliders, contact manifolds with their warm-start impulses, islands,
+    /// broad phase, CCD); the pipelines hold only scratch buffers and start fresh. A push on the
+    /// copy gives the bits the same push gives here (a test checks it).
+    pub fn snapshot(&self) -> World {
+        let physics = &self.physics;
+        World {
+            world: self.world.clone(),
+            sim: self.sim.clone(),
+            frame: self.frame,
+            box_placement: self.box_placement,
+            blocks: self.blocks.clone(),
+            shapes: self.shapes.clone(),
+            physics: PhysicsWorld {
+                gravity: physics.gravity,
+                integration_parameters: physics.integration_parameters,
+                physics_pipeline: PhysicsPipeline::new(),
+                collision_pipeline: CollisionPipeline::new(),
+                islands: physics.islands.clone(),
+                broad_phase: physics.broad_phase.clone(),
+                narrow_phase: physics.narrow_phase.clone(),
+                bodies: physics.bodies.clone(),
+                colliders: physics.colliders.clone(),
+                impulse_joints: physics.impulse_joints.clone(),
+                multibody_joints: physics.multibody_joints.clone(),
+                soft_bodies: physics.soft_bodies.clone(),
+                ccd_solver: physics.ccd_solver.clone(),
+            },
+            pusher: self.pusher,
+            background: self.background.clone(),
+            steps: self.steps,
+            tf_every: self.tf_every,
+        }
+    }
+
     fn step(&mut self) {
         self.physics.step();
         self.steps += 1;
@@ -732,6 +768,48 @@ mod tests {
             &hm,
         );
         world.push(&plan, |_| {})
+    }
+
+    #[test]
+    fn a_push_on_a_snapshot_gives_the_bits_of_the_same_push_on_the_world() {
+        // A scenario mid-episode: five dropped blocks, two pushes into blocks already done
+        // (contacts, sleeping islands and warm-start impulses all in play), then the same pushes
+        // on the world and on its snapshot.
+        let world_cfg = WorldConfig::default();
+        let sim = SimulationConfig::default();
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let mut world = World::new(&world_cfg, &sim, BoxPlacement::draw(&world_cfg, &mut rng));
+        world.drop_blocks(&[0, 3, 4, 6, 7], &mut rng).unwrap();
+        let mut hm = Vec::new();
+        // A push that starts 4.5 cm behind block `i`'s centre along orientation k.
+        let into_block = |world: &World, hm: &[f32], i: usize, rotation: u32| {
+            let com = world.blocks[i].last_com;
+            let theta = push_theta(rotation);
+            let (row, col) = world.frame.world_to_pixel(com[0] - 0.045 * theta.cos(), com[1] - 0.045 * theta.sin()).unwrap();
+            world.plan_push(Action { rotation, row: row as u32, col: col as u32 }, hm)
+        };
+        for (i, rotation) in [(0, 2), (1, 9)] {
+            world.render_hm1(&mut hm);
+            let plan = into_block(&world, &hm, i, rotation);
+            world.push(&plan, |_| {});
+        }
+        let mut copy = world.snapshot();
+        for (i, rotation) in [(2, 0), (3, 5)] {
+            world.render_hm1(&mut hm);
+            let before = hm.clone();
+            let plan = into_block(&world, &hm, i, rotation);
+            let mut samples = (Vec::new(), Vec::new());
+            let report = world.push(&plan, |s| samples.0.push(format!("{s:?}")));
+            let copy_report = copy.push(&plan, |s| samples.1.push(format!("{s:?}")));
+            assert_eq!(format!("{report:?}"), format!("{copy_report:?}"));
+            assert_eq!(samples.0, samples.1, "the pose samples differ");
+            let (mut a, mut b) = (Vec::new(), Vec::new());
+            world.render_hm1(&mut a);
+            copy.render_hm1(&mut b);
+            assert!(a != before, "push {i} changed nothing, so it tests nothing");
+            assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()), "the heightmaps differ");
+            assert_eq!((world.time_ns(), world.blocks_on_table()), (copy.time_ns(), copy.blocks_on_table()));
+        }
     }
 
     #[test]

@@ -152,6 +152,9 @@ pub fn run(options: &EvaluateOptions) -> Result<EvaluationSummary> {
         max_pushes: rules_config.max_pushes,
         no_change_limit: Some(rules_config.no_change_limit),
         avoid_failed_repeats: rules_config.avoid_failed_repeats,
+        // Evaluation measures a policy; probes are collection's.
+        probes_per_state: 0,
+        probe_rule: Default::default(),
     };
     let started = Instant::now();
     let results = roll_out(options, model.as_ref(), &device, &seeds, rules)?;
@@ -278,6 +281,7 @@ fn roll_out(
                             config_sha: &config_sha,
                             config_toml: &config_toml,
                             extra_metadata: &extra_metadata,
+                            probes_per_state: rules.probes_per_state,
                         },
                     )?),
                     false => None,

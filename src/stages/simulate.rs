@@ -96,6 +96,7 @@ pub fn run(options: &SimulateOptions) -> Result<RunSummary> {
         pushes_into_box: sum(|e| e.pushes_into_box),
         pushes_onto_floor: sum(|e| e.pushes_onto_floor),
         settle_cap_hits: sum(|e| e.settle_cap_hits),
+        probes: sum(|e| e.probes),
         episode_files,
     };
     let manifest = serde_json::to_vec_pretty(&summary).expect("the manifest serializes");
@@ -119,9 +120,17 @@ pub fn simulate_episode(
             max_pushes: config.simulation.max_pushes,
             no_change_limit: None,
             avoid_failed_repeats: false,
+            probes_per_state: config.simulation.probes_per_state,
+            probe_rule: config.simulation.probe_rule,
         },
     };
-    let context = RecordingContext { config, config_sha, config_toml, extra_metadata: &[] };
+    let context = RecordingContext {
+        config,
+        config_sha,
+        config_toml,
+        extra_metadata: &[],
+        probes_per_state: config.simulation.probes_per_state,
+    };
     let mut recorder = McapRecorder::create(path, context)?;
     run_episode(&spec, &mut ExplorationPolicy::new(None), &mut recorder)
 }

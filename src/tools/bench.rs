@@ -20,6 +20,8 @@ pub struct SimBenchOptions {
     pub episodes: u32,
     pub renders: usize,
     pub seed: u64,
+    /// Counterfactual probes per state in the end-to-end runs (`simulation.probes_per_state`).
+    pub probes_per_state: u32,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -37,6 +39,9 @@ pub struct SimBenchResult {
     /// End-to-end single-thread throughput (median of three runs): simulate + render + log to MCAP.
     pub pushes_per_second_per_core: f64,
     pub pushes_timed: u64,
+    pub probes_per_state: u32,
+    /// The same runs in labelled pushes (performed pushes and their probes) per second.
+    pub labelled_pushes_per_second_per_core: f64,
 }
 
 fn median(values: &mut [f64]) -> f64 {
@@ -121,20 +126,25 @@ pub fn bench_sim(options: &SimBenchOptions) -> Result<Vec<SimBenchResult>> {
         std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
         let mut run_config = config.clone();
         run_config.simulation.seed = options.seed;
+        run_config.simulation.probes_per_state = options.probes_per_state;
         let toml = run_config.to_toml();
         let sha = crate::provenance::sha256_hex(toml.as_bytes());
         // Three timed repetitions of the same episodes; the median run is reported.
-        let mut rates = Vec::new();
+        let (mut rates, mut labelled_rates) = (Vec::new(), Vec::new());
         let mut pushes = 0u64;
         for _ in 0..3 {
             pushes = 0;
+            let mut probes = 0u64;
             let t = Instant::now();
             for index in 0..options.episodes {
                 let path = dir.join(crate::stages::simulate::episode_file_name(index));
                 let summary = crate::stages::simulate::simulate_episode(&run_config, &sha, &toml, index, &path)?;
                 pushes += summary.pushes as u64;
+                probes += summary.probes as u64;
             }
-            rates.push(pushes as f64 / t.elapsed().as_secs_f64());
+            let seconds = t.elapsed().as_secs_f64();
+            rates.push(pushes as f64 / seconds);
+            labelled_rates.push((pushes + probes) as f64 / seconds);
         }
         let _ = std::fs::remove_dir_all(&dir);
 
@@ -146,6 +156,8 @@ pub fn bench_sim(options: &SimBenchOptions) -> Result<Vec<SimBenchResult>> {
             physics_ms_per_push_median: median(&mut physics),
             pushes_per_second_per_core: median(&mut rates),
             pushes_timed: pushes,
+            probes_per_state: options.probes_per_state,
+            labelled_pushes_per_second_per_core: median(&mut labelled_rates),
         });
     }
     Ok(results)
@@ -153,18 +165,20 @@ pub fn bench_sim(options: &SimBenchOptions) -> Result<Vec<SimBenchResult>> {
 
 pub fn render_sim_table(results: &[SimBenchResult]) -> String {
     let mut out = String::from(
-        "res   render ms (median)  ray-cast ms (median)  speed-up  agree (0.1 mm)  physics ms/push (median)  pushes/s/core (end to end)\n",
+        "res   render ms (median)  ray-cast ms (median)  speed-up  agree (0.1 mm)  physics ms/push (median)  pushes/s/core (end to end)  probes/state  labelled pushes/s/core\n",
     );
     for r in results {
         out.push_str(&format!(
-            "{:<5} {:>18.3}  {:>20.3}  {:>7.1}x  {:>14.4}  {:>24.2}  {:>26.1}\n",
+            "{:<5} {:>18.3}  {:>20.3}  {:>7.1}x  {:>14.4}  {:>24.2}  {:>26.1}  {:>12}  {:>22.1}\n",
             r.resolution,
             r.render_ms_median,
             r.raycast_ms_median,
             r.raycast_ms_median / r.render_ms_median,
             r.raycast_agreement,
             r.physics_ms_per_push_median,
-            r.pushes_per_second_per_core
+            r.pushes_per_second_per_core,
+            r.probes_per_state,
+            r.labelled_pushes_per_second_per_core
         ));
     }
     out

@@ -5,7 +5,8 @@ in the file; every foxglove.* message is parsed again with the official foxglove
 classes; per-channel counts must match the summary statistics; the episode's own bookkeeping
 (pushes, heightmaps, metadata) must agree. Then `rerun mcap check` must pass and Rerun's
 McapReader must see an Image on /heightmap, a Transform3D on /tf, a TextLog on /log and decoded
-fields for /push and /outcome. Prints one JSON object per file; exits non-zero on any problem.
+fields for /push and /outcome (and /probe where the log has probes). Prints one JSON object per
+file; exits non-zero on any problem.
 """
 
 import json
@@ -46,6 +47,7 @@ def check_with_mcap(path):
         heightmaps = []
         pushes = []
         outcomes = []
+        probes = []
         for schema, channel, message, decoded in reader.iter_decoded_messages():
             counts[channel.topic] += 1
             official = FOXGLOVE.get(schema.name)
@@ -71,6 +73,8 @@ def check_with_mcap(path):
                 pushes.append(parsed)
             elif channel.topic == "/outcome":
                 outcomes.append(parsed)
+            elif channel.topic == "/probe":
+                probes.append(parsed)
             if message.log_time != message.publish_time:
                 fail(path, f"{channel.topic}: log_time != publish_time")
     stats = summary.statistics
@@ -99,11 +103,19 @@ def check_with_mcap(path):
         fail(path, "the outcomes' new_in_box do not add up to n_in_box")
     if "config.toml" not in attachments:
         fail(path, "no config.toml attachment")
+    if len(probes) != int(episode.get("probes", "0")):
+        fail(path, f"{len(probes)} /probe messages but the metadata says {episode.get('probes', '0')}")
+    for probe in probes:
+        if not (0 <= probe.step < n_pushes) or probe.push.step != probe.step or probe.outcome.step != probe.step:
+            fail(path, f"probe {probe.probe} of state {probe.step} is numbered {probe.push.step} / {probe.outcome.step}")
+        if probe.resolution != res or len(probe.heightmap) != res * res * 4:
+            fail(path, f"probe {probe.probe} of state {probe.step}: {len(probe.heightmap)} heightmap bytes at {probe.resolution} px")
     return {
         "counts": dict(counts),
         "pushes": n_pushes,
         "resolution": res,
         "policy": episode.get("policy"),
+        "probes": len(probes),
         # NaN (no value) is reported as null.
         "q_values": [p.q_value if p.q_value == p.q_value else None for p in pushes],
         "mask_values": [p.mask_value if p.mask_value == p.mask_value else None for p in pushes],
@@ -132,6 +144,8 @@ def check_with_rerun(path, counts):
         "/push": "pushbox.Push:message",
         "/outcome": "pushbox.PushOutcome:message",
     }
+    if counts.get("/probe"):
+        wanted["/probe"] = "pushbox.Probe:message"
     for entity, column in wanted.items():
         if column not in columns.get(entity, set()):
             fail(path, f"Rerun shows no {column} for {entity} (columns: {sorted(columns.get(entity, []))})")
