@@ -29,6 +29,9 @@ pub struct DatasetStats {
     pub table_i: TableI,
     pub percent: TableIPercent,
     pub rewards: std::collections::BTreeMap<String, RewardSummary>,
+    /// The same for the counterfactual probes (`probes.parquet` beside an experience table).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub probes: Option<Box<DatasetStats>>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -88,6 +91,16 @@ impl Accumulator {
 
 /// Computes the statistics of an experiences.parquet file.
 pub fn dataset_stats(path: &Path) -> Result<DatasetStats> {
+    let mut stats = table_stats(path)?;
+    let probes = path.with_file_name(crate::formats::experience::PROBES);
+    if path.file_name().is_some_and(|n| n == crate::formats::experience::EXPERIENCES) && probes.is_file() {
+        stats.probes = Some(Box::new(table_stats(&probes)?));
+    }
+    Ok(stats)
+}
+
+/// Table I and the reward summaries of one table (experiences or probes).
+fn table_stats(path: &Path) -> Result<DatasetStats> {
     let mut wanted: Vec<&str> = vec![column::EPISODE_INDEX, column::NEW_IN_BOX, column::NEW_ON_FLOOR];
     wanted.extend(REWARD_COLUMNS);
     let mut reader = ProjectedTable::open(path, &wanted)?;
@@ -139,6 +152,7 @@ pub fn dataset_stats(path: &Path) -> Result<DatasetStats> {
             .zip(&accumulators)
             .map(|(name, acc)| (name.to_string(), acc.summary()))
             .collect(),
+        probes: None,
     })
 }
 
@@ -169,6 +183,10 @@ impl DatasetStats {
                 "{name:<16} {:>10.4} {:>10.4} {:>10.4} {:>9} {:>6}",
                 r.mean, r.min, r.max, r.nonzero, r.nan
             );
+        }
+        if let Some(probes) = &self.probes {
+            let _ = writeln!(out, "\nCOUNTERFACTUAL PROBES (probes.parquet), beside the performed pushes above");
+            out.push_str(&probes.render().replacen("TABLE I  DATASET", "TABLE I  PROBES", 1));
         }
         out
     }

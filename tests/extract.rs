@@ -277,3 +277,54 @@ fn a_log_with_an_unknown_block_shape_is_refused_or_skipped_with_the_field_named(
     assert_eq!(info["total_episodes"], 2);
     assert_eq!(info["provenance"]["skipped"][0]["file"], "episode-000001.mcap");
 }
+
+#[test]
+fn probes_extract_to_their_own_table_with_rewards_that_recompute_from_the_logs() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("tiny-probes.toml");
+    let base = std::fs::read_to_string(tiny_config()).unwrap();
+    std::fs::write(&config, base.replacen("skip_untouched_pushes = true", "skip_untouched_pushes = true\nprobes_per_state = 4", 1)).unwrap();
+    let (plain_logs, probed_logs) = (dir.path().join("plain-episodes"), dir.path().join("probed-episodes"));
+    simulate(&plain_logs, &tiny_config(), 3, 4);
+    simulate(&probed_logs, &config, 3, 4);
+    let (plain, probed) = (dir.path().join("plain"), dir.path().join("probed"));
+    assert!(extract(&plain_logs, &plain, &[]).status.success());
+    let output = extract(&probed_logs, &probed, &[]);
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    assert!(!plain.join("probes.parquet").exists(), "a dataset without probes has no probe table");
+
+    // The performed pushes are the same experiences with or without probes.
+    let rows = |dir: &Path, table: &str| -> serde_json::Value {
+        let out = run_ok(std::process::Command::new(python()).arg(repo_root().join("tests/checkers/dump_parquet.py")).arg(dir.join(table)));
+        serde_json::from_slice(&out.stdout).unwrap()
+    };
+    assert_eq!(rows(&plain, "experiences.parquet")["rows"], rows(&probed, "experiences.parquet")["rows"]);
+
+    // Every probe row recomputes from the logs with numpy; DuckDB reads the table.
+    let checked = run_ok(
+        std::process::Command::new(python())
+            .arg(repo_root().join("tests/checkers/check_probes.py"))
+            .arg(&probed)
+            .arg(&probed_logs),
+    );
+    let report: serde_json::Value = serde_json::from_slice(&checked.stdout).unwrap();
+    let info: serde_json::Value = serde_json::from_slice(&std::fs::read(probed.join("dataset.json")).unwrap()).unwrap();
+    let pushes = info["table_i"]["pushes"].as_u64().unwrap();
+    assert_eq!(report["rows"].as_u64().unwrap(), 4 * pushes);
+    assert_eq!(report["duckdb_rows"], report["rows"]);
+    assert_eq!(info["files"]["probes"], "probes.parquet");
+    assert_eq!(info["probe_table_i"]["pushes"].as_u64().unwrap(), 4 * pushes);
+    assert_eq!(info["probe_table_i"]["leading_to_changes"], report["leading_to_changes"]);
+
+    // stats prints the probes' Table I beside the performed pushes'.
+    let stats = run_ok(pushbox().arg("stats").arg(probed.join("experiences.parquet")).arg("--json"));
+    let stats: serde_json::Value = serde_json::from_slice(&stats.stdout).unwrap();
+    assert_eq!(stats["table_i"], info["table_i"]);
+    assert_eq!(stats["probes"]["table_i"], info["probe_table_i"]);
+    let text = run_ok(pushbox().arg("stats").arg(probed.join("experiences.parquet")));
+    assert!(String::from_utf8_lossy(&text.stdout).contains("TABLE I  PROBES"));
+
+    // Re-extracting the logs without probes with --force leaves no stale probe table behind.
+    assert!(extract(&plain_logs, &probed, &["--force"]).status.success());
+    assert!(!probed.join("probes.parquet").exists());
+}

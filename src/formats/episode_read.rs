@@ -11,7 +11,7 @@ use prost::Message;
 
 use crate::error::{Error, Result};
 use crate::formats::episode_log::{
-    CONFIG_ATTACHMENT, EPISODE_FORMAT, EPISODE_METADATA, TOPIC_HEIGHTMAP, TOPIC_OUTCOME, TOPIC_PUSH,
+    CONFIG_ATTACHMENT, EPISODE_FORMAT, EPISODE_METADATA, TOPIC_HEIGHTMAP, TOPIC_OUTCOME, TOPIC_PROBE, TOPIC_PUSH,
 };
 use crate::formats::proto;
 
@@ -27,6 +27,8 @@ pub struct EpisodeLog {
     pub heightmaps: ScalarBuffer<f32>,
     pub pushes: Vec<proto::Push>,
     pub outcomes: Vec<proto::PushOutcome>,
+    /// The counterfactual probes of `/probe`, in log order (empty in a log without probes).
+    pub probes: Vec<proto::Probe>,
     pub metadata: BTreeMap<String, String>,
     pub config_toml: String,
 }
@@ -159,6 +161,7 @@ impl EpisodeLog {
         let mut heightmaps = MutableBuffer::with_capacity(expected_values.unwrap_or(0) * 4);
         let mut pushes = Vec::new();
         let mut outcomes = Vec::new();
+        let mut probes = Vec::new();
         let mut resolution = None;
         let stream = mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::ValidateChunkCrcs.into())
             .map_err(mcap_err)?;
@@ -191,6 +194,7 @@ impl EpisodeLog {
                 }
                 TOPIC_PUSH => pushes.push(proto::Push::decode(message.data.as_ref()).map_err(decode_error)?),
                 TOPIC_OUTCOME => outcomes.push(proto::PushOutcome::decode(message.data.as_ref()).map_err(decode_error)?),
+                TOPIC_PROBE => probes.push(proto::Probe::decode(message.data.as_ref()).map_err(decode_error)?),
                 _ => {}
             }
         }
@@ -203,6 +207,7 @@ impl EpisodeLog {
             heightmaps: ScalarBuffer::new(heightmaps.into(), 0, heightmaps_len / 4),
             pushes,
             outcomes,
+            probes,
             metadata,
             config_toml,
         };
@@ -238,6 +243,31 @@ impl EpisodeLog {
                 return Err(Self::input_error(&self.path, format!("push {i} has an action outside the action space")));
             }
         }
+        for probe in &self.probes {
+            let step = probe.step as usize;
+            let (Some(push), Some(outcome)) = (&probe.push, &probe.outcome) else {
+                return Err(Self::input_error(&self.path, format!("{TOPIC_PROBE}: probe {} of state {step} lacks its push or outcome", probe.probe)));
+            };
+            if step >= n || push.step as usize != step || outcome.step as usize != step {
+                return Err(Self::input_error(&self.path, format!("{TOPIC_PROBE}: probe {} of state {step} is out of order", probe.probe)));
+            }
+            if push.rotation >= crate::sim::ROTATIONS || push.row as usize >= res || push.col as usize >= res {
+                return Err(Self::input_error(&self.path, format!("{TOPIC_PROBE}: probe {} of state {step} has an action outside the action space", probe.probe)));
+            }
+            if probe.resolution as usize != res || probe.heightmap.len() != res * res * 4 {
+                return Err(Self::input_error(
+                    &self.path,
+                    format!("{TOPIC_PROBE}: probe {} of state {step} holds {} heightmap bytes; expected {res} x {res} x 4", probe.probe, probe.heightmap.len()),
+                ));
+            }
+        }
         Ok(())
+    }
+}
+
+impl EpisodeLog {
+    /// HM1 after a probe, as floats.
+    pub fn probe_heightmap(probe: &proto::Probe) -> Vec<f32> {
+        probe.heightmap.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
     }
 }

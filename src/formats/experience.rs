@@ -13,6 +13,8 @@ use serde::{Deserialize, Serialize};
 pub const EXPERIENCES: &str = "experiences.parquet";
 pub const EPISODES: &str = "episodes.parquet";
 pub const DATASET: &str = "dataset.json";
+/// The counterfactual probes' table, written when the logs hold probes.
+pub const PROBES: &str = "probes.parquet";
 /// Format tag of the three files.
 pub const FORMAT: &str = "pushbox.dataset/1";
 /// Push sources, in dictionary order (the proto enum's values 1, 2, 3).
@@ -58,6 +60,9 @@ pub mod column {
     pub const N_LEFT_ON_TABLE: &str = "n_left_on_table";
     pub const SOURCE_FILE: &str = "source_file";
     pub const SOURCE_SHA256: &str = "source_sha256";
+    // probes.parquet (besides INDEX, EPISODE_INDEX, STEP, the action, NEXT_HEIGHTMAP and the
+    // reward columns): which probe of the state it is.
+    pub const PROBE: &str = "probe";
 }
 
 /// The columns of experiences.parquet (see schemas/README.md).
@@ -103,6 +108,35 @@ pub fn experience_schema(resolution: usize) -> SchemaRef {
         Field::new(column::NEW_ON_FLOOR, DataType::UInt8, false),
         Field::new(column::REWARD_BOX, DataType::Float32, false),
         Field::new(column::REWARD_PUSH, DataType::Float32, false),
+    ]))
+}
+
+/// The columns of probes.parquet: one row per counterfactual probe, keyed by `index`, the
+/// experience row of the state it probes (whose `heightmap` is the state's HM1), with the same
+/// reward columns as the experiences and HM1 after the probe.
+pub fn probe_schema(resolution: usize) -> SchemaRef {
+    let experiences = experience_schema(resolution);
+    let field = |name: &str| experiences.field_with_name(name).expect("an experience column").clone();
+    Arc::new(Schema::new(vec![
+        field(column::INDEX),
+        field(column::EPISODE_INDEX),
+        field(column::STEP),
+        Field::new(column::PROBE, DataType::UInt32, false),
+        field(column::TERMINATED),
+        field(column::ACTION_ROT),
+        field(column::ACTION_ROW),
+        field(column::ACTION_COL),
+        field(column::ACTION_SOURCE),
+        field(column::NEXT_HEIGHTMAP),
+        field(column::CHANGE_PIXELS),
+        field(column::REWARD_CHANGE),
+        field(column::MEAN_DIST),
+        field(column::NEXT_MEAN_DIST),
+        field(column::REWARD_DIST),
+        field(column::NEW_IN_BOX),
+        field(column::NEW_ON_FLOOR),
+        field(column::REWARD_BOX),
+        field(column::REWARD_PUSH),
     ]))
 }
 
@@ -197,6 +231,9 @@ pub struct ColumnRecord {
 pub struct DatasetFiles {
     pub experiences: String,
     pub episodes: String,
+    /// `probes.parquet`, when the logs hold counterfactual probes.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub probes: Option<String>,
 }
 
 /// `dataset.json`.
@@ -217,5 +254,8 @@ pub struct DatasetInfo {
     pub table_i: TableI,
     pub files: DatasetFiles,
     pub columns: Vec<ColumnRecord>,
+    /// Table I of the counterfactual probes, when the logs hold probes.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub probe_table_i: Option<TableI>,
     pub provenance: DatasetProvenance,
 }

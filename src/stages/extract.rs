@@ -23,8 +23,8 @@ use crate::provenance::sha256_hex;
 use crate::error::{Error, Result};
 use crate::formats::episode_read::EpisodeLog;
 use crate::formats::experience::{
-    episode_schema, experience_schema, ColumnRecord, DatasetFiles, DatasetInfo, DatasetProvenance, InputRecord,
-    RewardsRecord, Skipped, TableI, DATASET, EPISODES, EXPERIENCES, FORMAT, SOURCES,
+    episode_schema, experience_schema, probe_schema, ColumnRecord, DatasetFiles, DatasetInfo, DatasetProvenance, InputRecord,
+    RewardsRecord, Skipped, TableI, DATASET, EPISODES, EXPERIENCES, FORMAT, PROBES, SOURCES,
 };
 use crate::formats::parquet_pages::{writer_properties, ParallelWriter};
 use crate::formats::proto;
@@ -57,6 +57,8 @@ struct EpisodeRows {
     box_width_m: f32,
     box_offset_m: f32,
     rewards: Vec<crate::rewards::TransitionRewards>,
+    /// The rewards of each counterfactual probe, in `log.probes` order.
+    probe_rewards: Vec<crate::rewards::TransitionRewards>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -138,7 +140,26 @@ fn decode(path: &Path, model: &RewardModel) -> Result<EpisodeRows> {
             )
         })
         .collect();
+    // A probe's "before" is the state it probes, its "after" the map the probe left.
+    let probe_rewards = log
+        .probes
+        .iter()
+        .map(|probe| {
+            let outcome = probe.outcome.as_ref().expect("checked by the reader");
+            let step = probe.step as usize;
+            let after = EpisodeLog::probe_heightmap(probe);
+            model.transition_with_distances(
+                log.heightmap(step),
+                &after,
+                distances[step],
+                model.mean_distance(&after, box_u, box_v),
+                outcome.new_in_box,
+                outcome.new_on_floor,
+            )
+        })
+        .collect();
     Ok(EpisodeRows {
+        probe_rewards,
         box_side: log.meta("box_side")?,
         box_width_m: log.meta("box_inner_width_m")?,
         box_offset_m: log.meta("box_offset_m")?,
@@ -147,6 +168,61 @@ fn decode(path: &Path, model: &RewardModel) -> Result<EpisodeRows> {
         rewards,
         log,
     })
+}
+
+/// Adds an episode's probes to the probes' Table I.
+fn add_probe_table_i(table: &mut TableI, rows: &EpisodeRows) {
+    table.pushes += rows.probe_rewards.len() as u64;
+    table.leading_to_changes += rows.probe_rewards.iter().filter(|r| r.reward_change > 0.0).count() as u64;
+    let outcomes = rows.log.probes.iter().filter_map(|p| p.outcome.as_ref());
+    for outcome in outcomes {
+        table.with_object_on_floor += (outcome.new_on_floor > 0) as u64;
+        table.with_object_in_box += (outcome.new_in_box > 0) as u64;
+    }
+}
+
+/// The `probes.parquet` rows of an episode whose experiences start at global index `first_index`.
+fn probe_batch(schema: &SchemaRef, e: &EpisodeRows, episode_index: u32, first_index: u64) -> Result<RecordBatch> {
+    let probes = &e.log.probes;
+    let push = |p: &proto::Probe| p.push.as_ref().expect("checked by the reader").clone();
+    let outcome = |p: &proto::Probe| p.outcome.as_ref().expect("checked by the reader").clone();
+    let sources = DictionaryArray::<UInt8Type>::try_new(
+        UInt8Array::from_iter_values(probes.iter().map(|p| match proto::PushSource::try_from(push(p).source) {
+            Ok(proto::PushSource::Edge) => 1u8,
+            Ok(proto::PushSource::Policy) => 2,
+            _ => 0,
+        })),
+        Arc::new(StringArray::from(SOURCES.to_vec())),
+    )
+    .map_err(|e| Error::Invalid(format!("building action_source: {e}")))?;
+    let width = e.log.pixels();
+    let maps: Vec<f32> = probes.iter().flat_map(EpisodeLog::probe_heightmap).collect();
+    let item = Arc::new(Field::new("item", DataType::Float32, false));
+    let next_heightmap = FixedSizeListArray::try_new(item, width as i32, Arc::new(Float32Array::from(maps)), None)
+        .map_err(|e| Error::Invalid(format!("building a heightmap column: {e}")))?;
+    let r = &e.probe_rewards;
+    let columns: Vec<ArrayRef> = vec![
+        Arc::new(UInt64Array::from_iter_values(probes.iter().map(|p| first_index + p.step as u64))),
+        Arc::new(UInt32Array::from_iter_values(probes.iter().map(|_| episode_index))),
+        Arc::new(UInt32Array::from_iter_values(probes.iter().map(|p| p.step))),
+        Arc::new(UInt32Array::from_iter_values(probes.iter().map(|p| p.probe))),
+        Arc::new(BooleanArray::from_iter(probes.iter().map(|p| Some(outcome(p).on_table == 0)))),
+        Arc::new(UInt8Array::from_iter_values(probes.iter().map(|p| push(p).rotation as u8))),
+        Arc::new(UInt16Array::from_iter_values(probes.iter().map(|p| push(p).row as u16))),
+        Arc::new(UInt16Array::from_iter_values(probes.iter().map(|p| push(p).col as u16))),
+        Arc::new(sources),
+        Arc::new(next_heightmap),
+        Arc::new(UInt32Array::from_iter_values(r.iter().map(|r| r.change_pixels))),
+        Arc::new(Float32Array::from_iter_values(r.iter().map(|r| r.reward_change))),
+        Arc::new(Float32Array::from_iter_values(r.iter().map(|r| r.mean_dist))),
+        Arc::new(Float32Array::from_iter_values(r.iter().map(|r| r.next_mean_dist))),
+        Arc::new(Float32Array::from_iter_values(r.iter().map(|r| r.reward_dist))),
+        Arc::new(UInt8Array::from_iter_values(probes.iter().map(|p| outcome(p).new_in_box as u8))),
+        Arc::new(UInt8Array::from_iter_values(probes.iter().map(|p| outcome(p).new_on_floor as u8))),
+        Arc::new(Float32Array::from_iter_values(r.iter().map(|r| r.reward_box))),
+        Arc::new(Float32Array::from_iter_values(r.iter().map(|r| r.reward_push))),
+    ];
+    RecordBatch::try_new(schema.clone(), columns).map_err(|e| Error::Invalid(format!("building the probe rows: {e}")))
 }
 
 /// The rows of one episode as a record batch. The heightmap columns are two overlapping slices
@@ -303,7 +379,7 @@ impl Drop for TempFiles {
 fn prepare_outputs(options: &ExtractOptions) -> Result<[PathBuf; 3]> {
     let outputs = [EXPERIENCES, EPISODES, DATASET].map(|name| options.out.join(name));
     std::fs::create_dir_all(&options.out).map_err(|e| Error::io(&options.out, e))?;
-    for path in &outputs {
+    for path in outputs.iter().chain([&options.out.join(PROBES)]) {
         let stale = temp_path(path);
         if stale.exists() {
             std::fs::remove_file(&stale).map_err(|e| Error::io(&stale, e))?;
@@ -417,6 +493,13 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
     // metadata with the footer, so it is appended just before closing.
     let mut writer = ParallelWriter::new(file, &schema, writer_properties(row_group_rows, None), row_group_rows)
         .map_err(|e| parquet_error(&experiences_tmp, e))?;
+    let probe_schema = probe_schema(resolution);
+    let probes_path = options.out.join(PROBES);
+    let probes_tmp = temp_path(&probes_path);
+    guard.0.push(probes_tmp.clone());
+    // Opened with the first episode that has probes; a dataset without probes has no such file.
+    let mut probe_writer: Option<ArrowWriter<File>> = None;
+    let mut probe_table_i = TableI::default();
     let mut episode_rows: Vec<EpisodeRow> = Vec::new();
     let mut used_inputs: Vec<(String, String, u32, u64)> = Vec::new();
     let mut table_i = TableI::default();
@@ -463,6 +546,17 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
             table_i.with_object_in_box += rows.log.outcomes.iter().filter(|o| o.new_in_box > 0).count() as u64;
             input_bytes += rows.log.bytes;
             used_inputs.push((name.clone(), rows.log.sha256.clone(), ep, rows.log.meta("seed")?));
+            if !rows.log.probes.is_empty() {
+                let first = table_i.pushes - n;
+                add_probe_table_i(&mut probe_table_i, rows);
+                if probe_writer.is_none() {
+                    let file = File::create(&probes_tmp).map_err(|e| Error::io(&probes_tmp, e))?;
+                    let properties = writer_properties(row_group_rows, None);
+                    probe_writer = Some(ArrowWriter::try_new(file, probe_schema.clone(), Some(properties)).map_err(|e| parquet_error(&probes_tmp, e))?);
+                }
+                let batch = probe_batch(&probe_schema, rows, ep, first)?;
+                probe_writer.as_mut().expect("opened above").write(&batch).map_err(|e| parquet_error(&probes_tmp, e))?;
+            }
         }
         // One record batch per episode, built in parallel; their global indices follow in order.
         let mut firsts = Vec::with_capacity(good.len());
@@ -537,13 +631,31 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
         writer.close().map_err(|e| parquet_error(&episodes_tmp, e))?;
     }
 
+    let with_probes = match probe_writer {
+        Some(mut writer) => {
+            writer.append_key_value_metadata(KeyValue::new("pushbox".to_string(), provenance_json.clone()));
+            writer.close().map_err(|e| parquet_error(&probes_tmp, e))?;
+            true
+        }
+        None => false,
+    };
     let heightmap_bytes = table_i.pushes * row_bytes as u64;
-    let info = dataset_info(&config, &model, &schema, episode_rows.len() as u64, &table_i, provenance);
+    let mut info = dataset_info(&config, &model, &schema, episode_rows.len() as u64, &table_i, provenance);
+    if with_probes {
+        info.files.probes = Some(PROBES.into());
+        info.probe_table_i = Some(probe_table_i);
+    }
     let dataset_tmp = temp_path(&outputs[2]);
     std::fs::write(&dataset_tmp, serde_json::to_vec_pretty(&info).expect("dataset info serializes"))
         .map_err(|e| Error::io(&dataset_tmp, e))?;
     for path in &outputs {
         std::fs::rename(temp_path(path), path).map_err(|e| Error::io(path, e))?;
+    }
+    if with_probes {
+        std::fs::rename(&probes_tmp, &probes_path).map_err(|e| Error::io(&probes_path, e))?;
+    } else if probes_path.exists() {
+        // An earlier run's probes (replaced with --force) do not belong to this dataset.
+        std::fs::remove_file(&probes_path).map_err(|e| Error::io(&probes_path, e))?;
     }
     guard.0.clear();
     Ok(ExtractSummary {
@@ -594,6 +706,7 @@ fn dataset_info(
         files: DatasetFiles {
             experiences: EXPERIENCES.into(),
             episodes: EPISODES.into(),
+            probes: None,
         },
         columns: schema
             .fields()
@@ -604,6 +717,7 @@ fn dataset_info(
                 shape: matches!(f.data_type(), DataType::FixedSizeList(..)).then(|| vec![resolution, resolution]),
             })
             .collect(),
+        probe_table_i: None,
         provenance,
     }
 }
