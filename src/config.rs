@@ -232,6 +232,12 @@ pub struct TrainConfig {
     /// loss toward the exact label of every free-space push of the state (one whose stroke
     /// provably touches no object: Q = Q_m = 0, M = 0; see `model::free_space`).
     pub free_space_weight: f64,
+    /// pushbox's addition (0 = the paper): each training sample's loss also covers the
+    /// counterfactual probes of its state (`probes.parquet` beside the table), each probe label
+    /// weighing this much against the performed push's, under the same kernel and orientation
+    /// rules. Validation stays at the performed push.
+    #[serde(skip_serializing_if = "is_zero_f64")]
+    pub probe_weight: f64,
     /// pushbox's addition (false = the paper): each training sample is one of the tabletop's
     /// eight exact symmetries of its experience, drawn from the seed (see `model::symmetry`).
     pub symmetry_augmentation: bool,
@@ -290,6 +296,7 @@ impl Default for TrainConfig {
             losses: None,
             loss_weights: [1.0, 1.0, 100.0],
             free_space_weight: 0.0,
+            probe_weight: 0.0,
             ema_decay: 0.0,
             symmetry_augmentation: false,
             gamma: 0.0,
@@ -319,6 +326,9 @@ impl TrainConfig {
         let mut what = Vec::new();
         if self.free_space_weight > 0.0 {
             what.push(format!("trained with the free-space term, weight {} (train.free_space_weight)", self.free_space_weight));
+        }
+        if self.probe_weight > 0.0 {
+            what.push(format!("trained on the counterfactual probes of each state, weight {} each (train.probe_weight)", self.probe_weight));
         }
         if let (Some(tolerance), Some(_)) = (self.kernel_start_height_tolerance_m, self.kernel_sigma_px_224) {
             what.push(format!(
@@ -378,6 +388,9 @@ impl TrainConfig {
             if !(tolerance.is_finite() && tolerance > 0.0) {
                 return field("kernel_start_height_tolerance_m", format!("is {tolerance}; expected a positive height in metres (leave it out for the paper's kernel)"));
             }
+        }
+        if !(self.probe_weight.is_finite() && self.probe_weight >= 0.0) {
+            return field("probe_weight", format!("is {}; expected a number >= 0 (0 = the paper's loss)", self.probe_weight));
         }
         if !(self.free_space_weight.is_finite() && self.free_space_weight >= 0.0) {
             return field("free_space_weight", format!("is {}; expected a number >= 0 (0 = the paper's loss)", self.free_space_weight));
@@ -626,6 +639,10 @@ pub const MAX_PROBES_PER_STATE: u32 = 256;
 
 fn is_zero(value: &u32) -> bool {
     *value == 0
+}
+
+fn is_zero_f64(value: &f64) -> bool {
+    *value == 0.0
 }
 
 /// How probe pushes are drawn, from a random stream of their own (the episode's draws are

@@ -449,3 +449,60 @@ fn bad_input_is_refused_with_a_clear_error_and_no_output() {
     // --resume without a checkpoint.
     assert_refused(&train(&dir.path().join("fresh"), &["--resume"]), &["no checkpoint"]);
 }
+
+#[test]
+fn training_on_counterfactual_probes_is_reproducible_recorded_and_refused_without_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("tiny-probes.toml");
+    let base = std::fs::read_to_string(tiny_config()).unwrap();
+    std::fs::write(&config, base.replacen("skip_untouched_pushes = true", "skip_untouched_pushes = true\nprobes_per_state = 3", 1)).unwrap();
+    let logs = dir.path().join("episodes");
+    simulate(&logs, &config, 4, 5);
+    let data = dir.path().join("data");
+    run_ok(pushbox().args(["extract", "--episodes"]).arg(&logs).arg("--out").arg(&data));
+    let train_on = |out: &Path, extra: &[&str]| {
+        pushbox()
+            .args(["train", "--config"])
+            .arg(tiny_config())
+            .arg("--data")
+            .arg(data.join("experiences.parquet"))
+            .arg("--out")
+            .arg(out)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let weights = |out: &Path| std::fs::read(out.join("weights.safetensors")).unwrap();
+    let (one, two, without) = (dir.path().join("one"), dir.path().join("two"), dir.path().join("without"));
+    for (out, extra) in [(&one, vec!["--probe-weight", "0.5", "--jobs", "1"]), (&two, vec!["--probe-weight", "0.5", "--jobs", "2"]), (&without, vec![])] {
+        let output = train_on(out, &extra);
+        assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    }
+    assert!(weights(&one) == weights(&two), "training with probes differs between --jobs 1 and 2");
+    assert!(weights(&one) != weights(&without), "the probes changed nothing");
+    let card = card(&one);
+    assert_eq!(card["train"]["probe_weight"], 0.5);
+    assert_eq!(card["data"]["probes"]["per_state"], 3);
+    assert!(card["data"]["probes"]["path"].as_str().unwrap().ends_with("probes.parquet"));
+    assert!(self::card(&without)["data"].get("probes").is_none() && self::card(&without)["train"].get("probe_weight").is_none());
+    let inspected = String::from_utf8(run_ok(pushbox().arg("inspect").arg(&one)).stdout).unwrap();
+    assert!(inspected.contains("model"), "{inspected}");
+
+    // A table without probes, and a weight that is no weight, are refused with the field named.
+    let out = dir.path().join("refused");
+    assert_refused(
+        &pushbox()
+            .args(["train", "--config"])
+            .arg(tiny_config())
+            .arg("--data")
+            .arg(tiny_dataset().join("experiences.parquet"))
+            .arg("--out")
+            .arg(&out)
+            .args(["--probe-weight", "1"])
+            .output()
+            .unwrap(),
+        &["probes.parquet", "train.probe_weight"],
+    );
+    assert_refused(&train_on(&out, &["--probe-weight=-1"]), &["train.probe_weight"]);
+    assert!(!out.exists());
+}

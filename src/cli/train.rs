@@ -38,6 +38,10 @@ pub struct TrainArgs {
     /// Weight of the free-space term, 0 for the paper's loss (default: train.free_space_weight).
     #[arg(long)]
     pub free_space_weight: Option<f64>,
+    /// Weight of each counterfactual probe label against the performed push's, 0 for none; needs
+    /// probes.parquet beside --data (default: train.probe_weight).
+    #[arg(long)]
+    pub probe_weight: Option<f64>,
     /// Train on the tabletop's eight symmetries of each experience (default:
     /// train.symmetry_augmentation).
     #[arg(long, value_parser = clap::builder::BoolishValueParser::new())]
@@ -99,6 +103,9 @@ fn train_config(args: &TrainArgs) -> Result<pushbox::config::LoadedConfig> {
     }
     if let Some(weight) = args.free_space_weight {
         train.free_space_weight = weight;
+    }
+    if let Some(weight) = args.probe_weight {
+        train.probe_weight = weight;
     }
     if let Some(on) = args.symmetry_augmentation {
         train.symmetry_augmentation = on;

@@ -6,7 +6,7 @@ use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
 use arrow::array::{Array, AsArray, FixedSizeListArray};
-use arrow::datatypes::{Float32Type, UInt16Type, UInt32Type, UInt8Type};
+use arrow::datatypes::{Float32Type, UInt16Type, UInt32Type, UInt64Type, UInt8Type};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -17,7 +17,8 @@ use crate::formats::parquet_read::ProjectedTable;
 use crate::model::input::BoxInfo;
 
 /// Columns read for training, in this order.
-pub const TRAINING_COLUMNS: [&str; 13] = [
+pub const TRAINING_COLUMNS: [&str; 14] = [
+    column::INDEX,
     column::EPISODE_INDEX,
     column::TERMINATED,
     column::BOX_U,
@@ -37,6 +38,8 @@ pub const TRAINING_COLUMNS: [&str; 13] = [
 #[derive(Debug, Clone, Default)]
 pub struct Experiences {
     pub resolution: usize,
+    /// The table's global row index (`index`), which keys the counterfactual probes.
+    pub index: Vec<u64>,
     pub episode: Vec<u32>,
     pub terminated: Vec<bool>,
     pub box_uv: Vec<[f32; 2]>,
@@ -91,6 +94,7 @@ impl Experiences {
 
     /// Appends row `row` of `other`.
     pub fn push_row(&mut self, other: &Experiences, row: usize) {
+        self.index.push(other.index[row]);
         self.episode.push(other.episode[row]);
         self.terminated.push(other.terminated[row]);
         self.box_uv.push(other.box_uv[row]);
@@ -107,6 +111,7 @@ impl Experiences {
     pub fn swap_remove(&mut self, row: usize) {
         let n = self.plane();
         let last = self.len() - 1;
+        self.index.swap_remove(row);
         self.episode.swap_remove(row);
         self.terminated.swap_remove(row);
         self.box_uv.swap_remove(row);
@@ -133,6 +138,7 @@ impl Experiences {
                 column($name)?.as_primitive_opt::<$ty>().ok_or_else(|| wrong($name))?.values().to_vec()
             };
         }
+        self.index.extend(primitive!(column::INDEX, UInt64Type));
         self.episode.extend(primitive!(column::EPISODE_INDEX, UInt32Type));
         let u: Vec<f32> = primitive!(column::BOX_U, Float32Type);
         let v: Vec<f32> = primitive!(column::BOX_V, Float32Type);
@@ -340,5 +346,81 @@ mod tests {
         assert!(split_by_episode(&[3, 3, 3], 0.15, 1).is_err());
         let (train, val) = split_by_episode(&[1, 2], 0.15, 1).unwrap();
         assert_eq!((train.len(), val.len()), (1, 1));
+    }
+}
+
+/// A counterfactual probe's training label: its action and the rewards it earned.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ProbeLabel {
+    /// (k, row, col)
+    pub action: (u32, u32, u32),
+    pub reward_push: f32,
+    pub reward_change: f32,
+}
+
+/// The probes of a dataset (`probes.parquet`), by the experience `index` of the state they probe.
+/// Only actions and rewards are read: a probe's input is its state's, already in the experience.
+#[derive(Debug, Clone, Default)]
+pub struct ProbeLabels {
+    pub path: PathBuf,
+    pub sha256: String,
+    by_index: std::collections::BTreeMap<u64, Vec<ProbeLabel>>,
+    /// The most probes of one state.
+    pub per_state: usize,
+    pub total: usize,
+}
+
+impl ProbeLabels {
+    /// Reads `path`, refusing actions outside the `resolution` x `resolution` x 16 action space.
+    pub fn open(path: &Path, resolution: usize) -> Result<Self> {
+        let mut table = ProjectedTable::open(
+            path,
+            &[column::INDEX, column::ACTION_ROT, column::ACTION_ROW, column::ACTION_COL, column::REWARD_PUSH, column::REWARD_CHANGE],
+        )?;
+        let mut by_index: std::collections::BTreeMap<u64, Vec<ProbeLabel>> = Default::default();
+        let mut total = 0;
+        while let Some(batch) = table.next_batch()? {
+            let wrong = |name: &str| table.error(format!("column `{name}` has an unexpected type"));
+            macro_rules! primitive {
+                ($name:expr, $ty:ty) => {
+                    table.column(&batch, $name)?.as_primitive_opt::<$ty>().ok_or_else(|| wrong($name))?.values().to_vec()
+                };
+            }
+            let index: Vec<u64> = primitive!(column::INDEX, UInt64Type);
+            let k: Vec<u8> = primitive!(column::ACTION_ROT, UInt8Type);
+            let r: Vec<u16> = primitive!(column::ACTION_ROW, UInt16Type);
+            let c: Vec<u16> = primitive!(column::ACTION_COL, UInt16Type);
+            let reward_push: Vec<f32> = primitive!(column::REWARD_PUSH, Float32Type);
+            let reward_change: Vec<f32> = primitive!(column::REWARD_CHANGE, Float32Type);
+            for i in 0..index.len() {
+                if k[i] as u32 >= crate::sim::ROTATIONS || r[i] as usize >= resolution || c[i] as usize >= resolution {
+                    return Err(table.error(format!(
+                        "has a probe action ({}, {}, {}) outside the {resolution} x {resolution} x 16 action space",
+                        k[i], r[i], c[i]
+                    )));
+                }
+                if !(reward_push[i].is_finite() && reward_change[i].is_finite()) {
+                    return Err(table.error(format!("row {} holds a reward that is not a number", total + i)));
+                }
+                by_index.entry(index[i]).or_default().push(ProbeLabel {
+                    action: (k[i] as u32, r[i] as u32, c[i] as u32),
+                    reward_push: reward_push[i],
+                    reward_change: reward_change[i],
+                });
+            }
+            total += index.len();
+        }
+        Ok(Self {
+            path: path.to_path_buf(),
+            sha256: crate::provenance::file_sha256(path)?,
+            per_state: by_index.values().map(Vec::len).max().unwrap_or(0),
+            total,
+            by_index,
+        })
+    }
+
+    /// The probes of the state with experience index `index` (none when it has none).
+    pub fn of(&self, index: u64) -> &[ProbeLabel] {
+        self.by_index.get(&index).map_or(&[], Vec::as_slice)
     }
 }

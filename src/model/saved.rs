@@ -163,6 +163,18 @@ pub struct DataInfo {
     pub loading: String,
     /// The experience table's own provenance (its `pushbox` Parquet metadata).
     pub provenance: Option<serde_json::Value>,
+    /// The counterfactual probes trained on (`train.probe_weight` > 0): file and sha256.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub probes: Option<ProbesInfo>,
+}
+
+/// The `probes.parquet` a model trained on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ProbesInfo {
+    pub path: PathBuf,
+    pub sha256: String,
+    pub probes: usize,
+    pub per_state: usize,
 }
 
 /// How training went.

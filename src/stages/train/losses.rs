@@ -22,6 +22,8 @@ pub(super) struct LossAssembly {
     /// The kernel window's start-height tolerance (m), when set and the kernel is on.
     pub(super) start_height_tolerance: Option<f32>,
     pub(super) free_space_weight: f32,
+    /// Each counterfactual probe label's weight against the performed push's (0: none).
+    pub(super) probe_weight: f32,
     pub(super) gamma: f32,
 }
 
@@ -34,6 +36,7 @@ impl LossAssembly {
             sigma_px,
             start_height_tolerance,
             free_space_weight: train.free_space_weight as f32,
+            probe_weight: train.probe_weight as f32,
             gamma: train.gamma as f32,
         }
     }
@@ -91,6 +94,26 @@ impl LossAssembly {
             let shape = [batch.size, crate::sim::ROTATIONS as usize, self.resolution, self.resolution];
             (Tensor::<4>::from_data(TensorData::new(w.clone(), shape), device), Tensor::<1>::zeros([batch.size], device))
         });
+        // Each probe slot: its actions' weights (kernel and start-height window as for the
+        // performed push, zero on rows without that probe), its rewards as labels.
+        let probes: Vec<(Tensor<4>, Tensor<4>, Tensor<1>, Tensor<1>)> = batch
+            .probe_slots
+            .iter()
+            .map(|slot| {
+                let present = Tensor::<1>::from_data(
+                    TensorData::new(slot.present.iter().map(|&p| p as u8 as f32).collect::<Vec<_>>(), [batch.size]),
+                    device,
+                )
+                .reshape([batch.size, 1, 1, 1]);
+                let plain = action_weights(&slot.actions, self.resolution, None, None, device) * present.clone();
+                let kernel = (kernel && self.sigma_px.is_some())
+                    .then(|| action_weights(&slot.actions, self.resolution, self.sigma_px, same_start, device) * present)
+                    .unwrap_or_else(|| plain.clone());
+                let y = Tensor::<1>::from_data(TensorData::new(slot.reward_push.clone(), [batch.size]), device);
+                let c = Tensor::<1>::from_data(TensorData::new(slot.reward_change.clone(), [batch.size]), device);
+                (plain, kernel, y, c)
+            })
+            .collect();
         self.losses
             .iter()
             .map(|&term| {
@@ -98,8 +121,92 @@ impl LossAssembly {
                 if let Some((weights, zeros)) = &free {
                     value = value + term_loss(term, zeros.clone(), zeros.clone(), weights.clone()).mul_scalar(self.free_space_weight);
                 }
+                for (plain, kernel, y, c) in &probes {
+                    let weights = if self.kernel_terms.contains(&term) { kernel } else { plain };
+                    value = value + term_loss(term, y.clone(), c.clone(), weights.clone()).mul_scalar(self.probe_weight);
+                }
                 (term, value)
             })
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::stages::train::batches::ProbeSlot;
+
+    const RES: usize = 16;
+
+    fn outputs(device: &Device) -> Outputs {
+        let n = 2 * 16 * RES * RES;
+        let values = |scale: f32| -> Tensor<4> {
+            let data: Vec<f32> = (0..n).map(|i| ((i * 37 % 101) as f32 / 101.0 - 0.3) * scale).collect();
+            Tensor::from_data(TensorData::new(data, [2, 16, RES, RES]), device)
+        };
+        let logits = values(3.0);
+        Outputs { q: Some(values(2.0)), mask: Some(burn::tensor::activation::sigmoid(logits.clone())), mask_logits: Some(logits) }
+    }
+
+    fn batch(probe_slots: Vec<ProbeSlot>) -> Batch {
+        Batch {
+            size: 2,
+            input: vec![0.0; 2 * RES * RES],
+            next_input: None,
+            p_box: vec![0.5; 4],
+            actions: vec![(3, 5, 6), (10, 1, 12)],
+            reward_push: vec![1.5, 0.0],
+            reward_change: vec![1.0, 0.0],
+            bootstrap: vec![1.0, 1.0],
+            free_weights: None,
+            start_heights: None,
+            probe_slots,
+        }
+    }
+
+    fn assembly(probe_weight: f32, sigma_px: Option<f64>) -> LossAssembly {
+        LossAssembly {
+            losses: LossTerm::ALL.to_vec(),
+            kernel_terms: LossTerm::ALL.to_vec(),
+            resolution: RES,
+            sigma_px,
+            start_height_tolerance: None,
+            free_space_weight: 0.0,
+            probe_weight,
+            gamma: 0.0,
+        }
+    }
+
+    fn values(terms: Vec<(LossTerm, Tensor<1>)>) -> Vec<f32> {
+        terms.into_iter().map(|(_, v)| v.into_scalar::<f32>()).collect()
+    }
+
+    #[test]
+    fn a_probe_label_adds_its_weight_times_the_loss_of_that_label_and_an_absent_probe_adds_nothing() {
+        let device = Device::flex();
+        let out = outputs(&device);
+        for sigma in [None, Some(1.5)] {
+            let plain = values(assembly(0.0, sigma).terms(&out, &batch(vec![]), vec![1.5, 0.0], true, &device));
+            // A probe that repeats each row's performed push and labels: the loss grows by 1 + w.
+            let same = ProbeSlot {
+                actions: vec![(3, 5, 6), (10, 1, 12)],
+                reward_push: vec![1.5, 0.0],
+                reward_change: vec![1.0, 0.0],
+                present: vec![true, true],
+            };
+            let with = values(assembly(0.25, sigma).terms(&out, &batch(vec![same]), vec![1.5, 0.0], true, &device));
+            for (p, w) in plain.iter().zip(&with) {
+                assert!((w - 1.25 * p).abs() <= 1e-5 * p.abs().max(1.0), "sigma {sigma:?}: {w} vs 1.25 x {p}");
+            }
+            // A slot where no row has a probe changes nothing.
+            let absent = ProbeSlot {
+                actions: vec![(0, 0, 0); 2],
+                reward_push: vec![9.0; 2],
+                reward_change: vec![1.0; 2],
+                present: vec![false, false],
+            };
+            let none = values(assembly(0.25, sigma).terms(&out, &batch(vec![absent]), vec![1.5, 0.0], true, &device));
+            assert_eq!(none, plain, "sigma {sigma:?}");
+        }
     }
 }

@@ -26,14 +26,14 @@ use self::checkpoint::{CheckpointModels, CheckpointState};
 use self::losses::LossAssembly;
 use crate::config::{LoadedConfig, TrainConfig};
 use crate::error::{Error, Result};
-use crate::model::data::{split_by_episode, ExperienceTable, Experiences};
+use crate::model::data::{split_by_episode, ExperienceTable, Experiences, ProbeLabels};
 use crate::model::device::ComputeDevice;
 use crate::model::fast::Kernels;
 use crate::model::free_space::FreeSpace;
 use crate::model::input::InputEncoder;
 use crate::model::symmetry::Symmetry;
 use crate::model::saved::{
-    network_configs, tensor_naming, DataInfo, ModelCard, PushModel, TrainResult, CARD_FILE, CARD_FORMAT,
+    network_configs, tensor_naming, DataInfo, ModelCard, ProbesInfo, PushModel, TrainResult, CARD_FILE, CARD_FORMAT,
     CARD_FORMAT_VERSION, METRICS_FILE, WEIGHTS_FILE,
 };
 use crate::provenance;
@@ -105,6 +105,28 @@ fn output_owned(name: &str) -> bool {
     matches!(name, CARD_FILE | WEIGHTS_FILE | METRICS_FILE) || checkpoint::is_checkpoint_entry(name)
 }
 
+/// The probes beside the experience table, when train.probe_weight asks for them.
+fn load_probes(options: &TrainOptions, train: &TrainConfig, resolution: usize) -> Result<Option<ProbeLabels>> {
+    if train.probe_weight <= 0.0 {
+        return Ok(None);
+    }
+    let path = options.data.with_file_name(crate::formats::experience::PROBES);
+    if !path.is_file() {
+        return Err(Error::Input {
+            path,
+            problem: format!(
+                "is missing: train.probe_weight = {} trains on the counterfactual probes that extract writes beside \
+                 {} for logs simulated with simulation.probes_per_state > 0",
+                train.probe_weight,
+                options.data.display()
+            ),
+        });
+    }
+    let probes = ProbeLabels::open(&path, resolution)?;
+    tracing::info!("training on {} counterfactual probes (up to {} per state) from {}", probes.total, probes.per_state, path.display());
+    Ok(Some(probes))
+}
+
 /// Runs `train` on a pool of `options.jobs` threads.
 pub fn run(options: &TrainOptions) -> Result<TrainSummary> {
     crate::progress::worker_pool(options.jobs)?.install(|| Trainer::start(options)?.train())
@@ -121,6 +143,8 @@ struct Trainer<'o> {
     /// Set when the kernel is on and train.kernel_start_height_tolerance_m is set.
     start_heights: Option<StartHeights>,
     table: ExperienceTable,
+    /// The counterfactual probes trained on (train.probe_weight > 0).
+    probes: Option<ProbeLabels>,
     source: Source,
     train_rows: Vec<usize>,
     validation_rows: Vec<usize>,
@@ -156,8 +180,14 @@ impl<'o> Trainer<'o> {
             })?;
         let episodes_of = |rows: &[usize]| rows.iter().map(|&r| table.episodes[r]).collect::<BTreeSet<u32>>();
         let (train_episodes, validation_episodes) = (episodes_of(&train_rows), episodes_of(&validation_rows));
+        let probes = load_probes(options, &train_config, resolution)?;
         let data_sha256 = provenance::file_sha256(&options.data)?;
-        let fingerprint = checkpoint::fingerprint(&train_config, &config.world, &data_sha256);
+        // With probes, their file is part of the data a resumed run must find unchanged.
+        let data_identity = match &probes {
+            Some(p) => format!("{data_sha256}+{}", p.sha256),
+            None => data_sha256.clone(),
+        };
+        let fingerprint = checkpoint::fingerprint(&train_config, &config.world, &data_identity);
         let resume_from = if options.resume {
             Some(checkpoint::find(&options.out, &fingerprint)?)
         } else {
@@ -225,6 +255,7 @@ impl<'o> Trainer<'o> {
         Ok(Self {
             options,
             loss: LossAssembly::new(&train_config, resolution, sigma_px, start_heights.map(|h| h.tolerance)),
+            probes,
             encoder: InputEncoder::new(&config.world, &train_config, train_config.encoding),
             resolution,
             free_space: (train_config.free_space_weight > 0.0).then(|| FreeSpace::new(&config.world)),
@@ -389,6 +420,7 @@ impl<'o> Trainer<'o> {
                     self.free_space.as_ref(),
                     self.start_heights.as_ref(),
                     symmetries.as_deref(),
+                    self.probes.as_ref(),
                 );
                 let y = self.loss.targets(&self.model, self.target.as_ref(), &batch, &self.inference_device);
                 let device = self.device.clone();
@@ -499,7 +531,7 @@ impl<'o> Trainer<'o> {
             while done < limit {
                 let Some(rows) = batches.next_batch()? else { break };
                 done += 1;
-                let batch = Batch::new(&rows, &self.encoder, self.target.is_some(), None, None, None);
+                let batch = Batch::new(&rows, &self.encoder, self.target.is_some(), None, None, None, None);
                 let y = self.loss.targets(&self.model, self.target.as_ref(), &batch, &self.inference_device);
                 let outputs = model.forward(batch.heightmaps(&batch.input, self.resolution, &device), batch.p_box(&device));
                 for (term, value) in self.loss.terms(&outputs, &batch, y, false, &device) {
@@ -583,6 +615,12 @@ impl<'o> Trainer<'o> {
                     Source::Stream(_) => "stream".into(),
                 },
                 provenance: self.table.provenance.clone(),
+                probes: self.probes.as_ref().map(|p| ProbesInfo {
+                    path: p.path.clone(),
+                    sha256: p.sha256.clone(),
+                    probes: p.total,
+                    per_state: p.per_state,
+                }),
             },
             result: TrainResult {
                 epochs_run: self.state.epochs_done,
