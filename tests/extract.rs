@@ -281,9 +281,7 @@ fn a_log_with_an_unknown_block_shape_is_refused_or_skipped_with_the_field_named(
 #[test]
 fn probes_extract_to_their_own_table_with_rewards_that_recompute_from_the_logs() {
     let dir = tempfile::tempdir().unwrap();
-    let config = dir.path().join("tiny-probes.toml");
-    let base = std::fs::read_to_string(tiny_config()).unwrap();
-    std::fs::write(&config, base.replacen("skip_untouched_pushes = true", "skip_untouched_pushes = true\nprobes_per_state = 4", 1)).unwrap();
+    let config = tiny_config_with_probes(dir.path(), 4);
     let (plain_logs, probed_logs) = (dir.path().join("plain-episodes"), dir.path().join("probed-episodes"));
     simulate(&plain_logs, &tiny_config(), 3, 4);
     simulate(&probed_logs, &config, 3, 4);

@@ -220,9 +220,7 @@ fn messages(path: &Path, skip: &str) -> Vec<(String, u64, Vec<u8>)> {
 #[test]
 fn probes_are_logged_for_the_official_readers_and_leave_the_episodes_unchanged() {
     let dir = tempfile::tempdir().unwrap();
-    let config = dir.path().join("tiny-probes.toml");
-    let base = std::fs::read_to_string(tiny_config()).unwrap();
-    std::fs::write(&config, base.replacen("skip_untouched_pushes = true", "skip_untouched_pushes = true\nprobes_per_state = 3", 1)).unwrap();
+    let config = tiny_config_with_probes(dir.path(), 3);
     let (plain, probed) = (dir.path().join("plain"), dir.path().join("probed"));
     simulate(&plain, &tiny_config(), 3, 9);
     simulate(&probed, &config, 3, 9);

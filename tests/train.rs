@@ -453,9 +453,7 @@ fn bad_input_is_refused_with_a_clear_error_and_no_output() {
 #[test]
 fn training_on_counterfactual_probes_is_reproducible_recorded_and_refused_without_them() {
     let dir = tempfile::tempdir().unwrap();
-    let config = dir.path().join("tiny-probes.toml");
-    let base = std::fs::read_to_string(tiny_config()).unwrap();
-    std::fs::write(&config, base.replacen("skip_untouched_pushes = true", "skip_untouched_pushes = true\nprobes_per_state = 3", 1)).unwrap();
+    let config = tiny_config_with_probes(dir.path(), 3);
     let logs = dir.path().join("episodes");
     simulate(&logs, &config, 4, 5);
     let data = dir.path().join("data");

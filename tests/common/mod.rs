@@ -99,3 +99,13 @@ pub fn simulate_and_extract(dir: &Path, episodes: u32, seed: u32) {
 pub fn tiny_dataset() -> PathBuf {
     repo_root().join("fixtures/tiny/data")
 }
+
+/// A copy of the tiny profile in `dir` that makes `probes` counterfactual probes per state.
+pub fn tiny_config_with_probes(dir: &Path, probes: u32) -> PathBuf {
+    let config = dir.join("tiny-probes.toml");
+    let base = std::fs::read_to_string(tiny_config()).unwrap();
+    let line = "skip_untouched_pushes = true";
+    assert!(base.contains(line), "tiny.toml lacks `{line}`");
+    std::fs::write(&config, base.replacen(line, &format!("{line}\nprobes_per_state = {probes}"), 1)).unwrap();
+    config
+}
