@@ -398,15 +398,7 @@ fn bad_input_is_refused_with_a_clear_error_and_no_output() {
 
     // One episode cannot be split into training and validation sets.
     let single = dir.path().join("single");
-    run_ok(
-        pushbox()
-            .args(["simulate", "--config"])
-            .arg(tiny_config())
-            .arg("--out")
-            .arg(single.join("episodes"))
-            .args(["--episodes", "1"]),
-    );
-    run_ok(pushbox().args(["extract", "--episodes"]).arg(single.join("episodes")).arg("--out").arg(&single));
+    simulate_and_extract(&single, 1, 1);
     let output = pushbox()
         .args(["train", "--config"])
         .arg(tiny_config())

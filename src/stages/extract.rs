@@ -59,6 +59,8 @@ struct EpisodeRows {
     rewards: Vec<crate::rewards::TransitionRewards>,
     /// The rewards of each counterfactual probe, in `log.probes` order.
     probe_rewards: Vec<crate::rewards::TransitionRewards>,
+    /// HM1 after each probe, decoded once, back to back in `log.probes` order.
+    probe_maps: Vec<f32>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -141,18 +143,19 @@ fn decode(path: &Path, model: &RewardModel) -> Result<EpisodeRows> {
         })
         .collect();
     // A probe's "before" is the state it probes, its "after" the map the probe left.
+    let probe_maps: Vec<f32> = log.probes.iter().flat_map(EpisodeLog::probe_heightmap).collect();
     let probe_rewards = log
         .probes
         .iter()
-        .map(|probe| {
+        .zip(probe_maps.chunks_exact(log.pixels().max(1)))
+        .map(|(probe, after)| {
             let outcome = probe.outcome.as_ref().expect("checked by the reader");
             let step = probe.step as usize;
-            let after = EpisodeLog::probe_heightmap(probe);
             model.transition_with_distances(
                 log.heightmap(step),
-                &after,
+                after,
                 distances[step],
-                model.mean_distance(&after, box_u, box_v),
+                model.mean_distance(after, box_u, box_v),
                 outcome.new_in_box,
                 outcome.new_on_floor,
             )
@@ -160,6 +163,7 @@ fn decode(path: &Path, model: &RewardModel) -> Result<EpisodeRows> {
         .collect();
     Ok(EpisodeRows {
         probe_rewards,
+        probe_maps,
         box_side: log.meta("box_side")?,
         box_width_m: log.meta("box_inner_width_m")?,
         box_offset_m: log.meta("box_offset_m")?,
@@ -196,7 +200,7 @@ fn probe_batch(schema: &SchemaRef, e: &EpisodeRows, episode_index: u32, first_in
     )
     .map_err(|e| Error::Invalid(format!("building action_source: {e}")))?;
     let width = e.log.pixels();
-    let maps: Vec<f32> = probes.iter().flat_map(EpisodeLog::probe_heightmap).collect();
+    let maps = e.probe_maps.clone();
     let item = Arc::new(Field::new("item", DataType::Float32, false));
     let next_heightmap = FixedSizeListArray::try_new(item, width as i32, Arc::new(Float32Array::from(maps)), None)
         .map_err(|e| Error::Invalid(format!("building a heightmap column: {e}")))?;

@@ -105,10 +105,16 @@ impl LossAssembly {
                     device,
                 )
                 .reshape([batch.size, 1, 1, 1]);
-                let plain = action_weights(&slot.actions, self.resolution, None, None, device) * present.clone();
-                let kernel = (kernel && self.sigma_px.is_some())
-                    .then(|| action_weights(&slot.actions, self.resolution, self.sigma_px, same_start, device) * present)
-                    .unwrap_or_else(|| plain.clone());
+                let plain = || action_weights(&slot.actions, self.resolution, None, None, device) * present.clone();
+                // Each map only where a trained term uses it: probes multiply this work by K.
+                let with_kernel = kernel && self.sigma_px.is_some();
+                let kernel_map = with_kernel
+                    .then(|| action_weights(&slot.actions, self.resolution, self.sigma_px, same_start, device) * present.clone());
+                let plain = match &kernel_map {
+                    Some(map) if self.losses.iter().all(|t| self.kernel_terms.contains(t)) => map.clone(),
+                    _ => plain(),
+                };
+                let kernel = kernel_map.unwrap_or_else(|| plain.clone());
                 let y = Tensor::<1>::from_data(TensorData::new(slot.reward_push.clone(), [batch.size]), device);
                 let c = Tensor::<1>::from_data(TensorData::new(slot.reward_change.clone(), [batch.size]), device);
                 (plain, kernel, y, c)
