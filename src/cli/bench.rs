@@ -50,6 +50,10 @@ pub struct BenchNetArgs {
     /// Worker threads (default: all cores).
     #[arg(long)]
     pub jobs: Option<usize>,
+    /// Also measure this machine's multiply-add peak on the same threads (an AVX-512 FMA loop,
+    /// 0.3 s) and print the network's fraction of it.
+    #[arg(long)]
+    pub peak: bool,
 }
 
 #[derive(Args, Debug)]
@@ -96,7 +100,9 @@ fn net(args: BenchNetArgs) -> Result<()> {
         kernels: args.kernels.into(),
         device: args.device,
     };
-    let result = pushbox::progress::worker_pool(args.jobs)?.install(|| pushbox::tools::bench::bench_net(&options))?;
+    let pool = pushbox::progress::worker_pool(args.jobs)?;
+    let result = pool.install(|| pushbox::tools::bench::bench_net(&options))?;
+    let peak = if args.peak { pool.install(pushbox::tools::bench::fma_peak_gflops) } else { None };
     let tag = format!(
         "pushbox-{} device={} kernels={} threads={} mode={} res={} F={} C={} head_k={} batch={} params={}",
         pushbox::provenance::VERSION,
@@ -111,10 +117,19 @@ fn net(args: BenchNetArgs) -> Result<()> {
         options.batch,
         result.parameters
     );
+    let flops = match peak {
+        Some(peak) => format!(
+            "gflop_per_sample={:.4} gflop_per_s={:.1} peak_gflop_per_s={peak:.1} of_peak={:.3}",
+            result.flop_per_sample / 1e9,
+            result.gflop_per_s,
+            result.gflop_per_s / peak
+        ),
+        None => format!("gflop_per_sample={:.4} gflop_per_s={:.1}", result.flop_per_sample / 1e9, result.gflop_per_s),
+    };
     if options.train {
-        println!("RESULT {tag} train median_step_s={:.4} samples_per_s={:.3} steps={}", result.median, result.samples_per_s, options.steps);
+        println!("RESULT {tag} train median_step_s={:.4} samples_per_s={:.3} steps={} {flops}", result.median, result.samples_per_s, options.steps);
     } else {
-        println!("RESULT {tag} infer median_ms={:.2} steps={}", result.median, options.steps);
+        println!("RESULT {tag} infer median_ms={:.2} steps={} {flops}", result.median, options.steps);
     }
     Ok(())
 }

@@ -347,6 +347,32 @@ mod tests {
         }
     }
 
+    /// The counter sees every convolution: the count equals the one worked out from the
+    /// architecture (front 7x7 conv, the residual blocks of every level, both heads).
+    #[test]
+    fn counted_multiply_adds_match_the_architecture() {
+        let device = Device::flex();
+        let (res, f, c, k) = (32usize, 4usize, 8usize, 3usize);
+        let net = PushNetwork::new(&config(res, Encoding::VisEnc, true, true), &device);
+        let hm = Tensor::<4>::zeros([2, 1, res, res], &device);
+        let p = Tensor::<2>::zeros([2, 2], &device);
+        let (_, counted) = crate::model::fast::count_multiply_adds(|| net.forward(hm, p));
+        // Per output pixel of a residual block (in -> out, mid = in / 2).
+        let block = |i: usize, o: usize| {
+            let mid = i / 2;
+            i * mid + mid * mid * 9 + mid * o + if i != o { i * o } else { 0 }
+        };
+        let plane = |level: usize| (res >> level) * (res >> level);
+        let mut per_image = f * 49 * plane(0) + (2 * block(f, f) + block(f, c)) * plane(0);
+        for level in 0..LEVELS {
+            // Three encoder blocks, two skip blocks, one decoder block.
+            per_image += 6 * block(c, c) * plane(level);
+        }
+        per_image += 3 * block(c, c) * plane(LEVELS);
+        per_image += 2 * (c * 16 * k * k + 16 * 16 * k * k) * plane(0);
+        assert_eq!(counted, 2 * per_image as u64);
+    }
+
     #[test]
     fn the_target_branch_output_depends_on_p_box() {
         let device = Device::flex();

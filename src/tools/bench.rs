@@ -207,6 +207,13 @@ pub struct NetBenchResult {
     /// Train: median seconds per Adam step; infer: median milliseconds per forward pass.
     pub median: f64,
     pub samples_per_s: f64,
+    /// Floating-point operations per sample, counted from the convolutions' shapes (2 per
+    /// multiply-add): the forward pass, plus for training the weight gradients and the input
+    /// gradients (none for the first layer, whose input is data), as `torch.utils.flop_counter`
+    /// counts them.
+    pub flop_per_sample: f64,
+    /// `flop_per_sample * samples_per_s / 1e9`.
+    pub gflop_per_s: f64,
 }
 
 /// Times training steps (forward, MSE on Q + BCE on M over all maps as the PyTorch script does,
@@ -216,6 +223,7 @@ pub fn bench_net(options: &NetBenchOptions) -> Result<NetBenchResult> {
     use burn::optim::{AdamConfig, GradientsParams};
     use burn::tensor::{Distribution, Tensor};
 
+    use crate::model::fast::count_multiply_adds;
     use crate::model::network::{Encoding, NetworkConfig, PushNetwork};
 
     if options.resolution == 0 || options.resolution % 16 != 0 {
@@ -233,6 +241,7 @@ pub fn bench_net(options: &NetBenchOptions) -> Result<NetBenchResult> {
     let (n, b) = (options.resolution, options.batch);
     let mut times = Vec::with_capacity(options.steps);
     let parameters;
+    let mut flop_per_step = 0.0;
     if options.train {
         let device = options.device.burn()?.autodiff();
         device.seed(42);
@@ -243,9 +252,11 @@ pub fn bench_net(options: &NetBenchOptions) -> Result<NetBenchResult> {
         let p_box = Tensor::<2>::zeros([b, 2], &device);
         let tq = Tensor::<4>::random([b, 16, n, n], Distribution::Default, &device);
         let tm = Tensor::<4>::random([b, 16, n, n], Distribution::Default, &device).greater_elem(0.5).float();
+        let first_layer = (b * n * n * options.front_channels * 49) as u64;
         for step in 0..options.warmup + options.steps {
             let started = Instant::now();
-            let out = net.forward(x.clone(), p_box.clone());
+            let (out, multiply_adds) = count_multiply_adds(|| net.forward(x.clone(), p_box.clone()));
+            flop_per_step = 2.0 * (3 * multiply_adds - first_layer) as f64;
             let q = out.q.clone().expect("Q head");
             let logits = out.mask_logits.clone().expect("mask head");
             let mse = (q - tq.clone()).powi_scalar(2).mean();
@@ -267,7 +278,8 @@ pub fn bench_net(options: &NetBenchOptions) -> Result<NetBenchResult> {
         let p_box = Tensor::<2>::zeros([b, 2], &device);
         for step in 0..options.warmup + options.steps {
             let started = Instant::now();
-            let out = net.forward(x.clone(), p_box.clone());
+            let (out, multiply_adds) = count_multiply_adds(|| net.forward(x.clone(), p_box.clone()));
+            flop_per_step = 2.0 * multiply_adds as f64;
             let _: f32 = out.q.expect("Q head").sum().into_scalar();
             let _: f32 = out.mask.expect("mask head").sum().into_scalar();
             if step >= options.warmup {
@@ -276,11 +288,66 @@ pub fn bench_net(options: &NetBenchOptions) -> Result<NetBenchResult> {
         }
     }
     let seconds = median(&mut times);
+    let flop_per_sample = flop_per_step / b as f64;
     Ok(NetBenchResult {
         options: options.clone(),
         threads: rayon::current_num_threads(),
         parameters,
         median: if options.train { seconds } else { seconds * 1e3 },
         samples_per_s: b as f64 / seconds,
+        flop_per_sample,
+        gflop_per_s: flop_per_sample * b as f64 / seconds / 1e9,
     })
+}
+
+/// Seconds each thread spends in [`fma_peak_gflops`]'s loop.
+const PEAK_SECONDS: f64 = 0.3;
+
+/// This machine's f32 multiply-add throughput in GFLOP/s on every thread of the current rayon
+/// pool at once: each runs independent chains of 16-lane AVX-512 fused multiply-adds (enough
+/// chains to cover the instruction's latency on two FMA units). `None` without AVX-512.
+pub fn fma_peak_gflops() -> Option<f64> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if !crate::model::fast::direct::available() {
+            return None;
+        }
+        let started = Instant::now();
+        let flops: Vec<f64> = rayon::broadcast(|_| {
+            let mut flops = 0.0;
+            let begun = Instant::now();
+            while begun.elapsed().as_secs_f64() < PEAK_SECONDS {
+                // SAFETY: AVX-512F was checked above.
+                flops += unsafe { fma_chains(1 << 20) };
+            }
+            flops
+        });
+        Some(flops.iter().sum::<f64>() / started.elapsed().as_secs_f64() / 1e9)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        None
+    }
+}
+
+/// `rounds` rounds of 16 independent 16-lane FMAs; returns the floating-point operations done.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn fma_chains(rounds: usize) -> f64 {
+    use std::arch::x86_64::*;
+    const CHAINS: usize = 16;
+    let mut acc = [_mm512_set1_ps(1.0); CHAINS];
+    let (a, b) = (_mm512_set1_ps(0.999_999), _mm512_set1_ps(1e-7));
+    for _ in 0..rounds {
+        for chain in acc.iter_mut() {
+            *chain = _mm512_fmadd_ps(*chain, a, b);
+        }
+    }
+    let mut total = _mm512_setzero_ps();
+    for chain in acc {
+        total = _mm512_add_ps(total, chain);
+    }
+    // Keeps the loop from being optimized away.
+    std::hint::black_box(_mm512_reduce_add_ps(total));
+    (rounds * CHAINS * 16 * 2) as f64
 }

@@ -309,10 +309,21 @@ impl SameConv {
             "output gradient length for {self:?}"
         );
         let [want_x, want_weight, want_bias] = want;
+        // The three gradients are independent; running them side by side gives the threads
+        // more work per call than any one of them has on the small feature maps.
+        let (x_grad, (weight_grad, bias_grad)) = rayon::join(
+            || want_x.then(|| self.input_gradient(weight, grad_y)),
+            || {
+                rayon::join(
+                    || want_weight.then(|| self.weight_gradient(x, grad_y)),
+                    || want_bias.then(|| self.bias_gradient(grad_y)),
+                )
+            },
+        );
         ConvGradients {
-            x: want_x.then(|| self.input_gradient(weight, grad_y)),
-            weight: want_weight.then(|| self.weight_gradient(x, grad_y)),
-            bias: want_bias.then(|| self.bias_gradient(grad_y)),
+            x: x_grad,
+            weight: weight_grad,
+            bias: bias_grad,
         }
     }
 

@@ -52,6 +52,18 @@ pub trait FastOps: Backend {
         relu: bool,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
 
+    /// Inference-mode batch norm over [b, c, h, w] with the given statistics, then ReLU when
+    /// `relu` (burn's `batch_norm` and `relu`, bit for bit).
+    fn batch_norm_infer(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        variance: FloatTensor<Self>,
+        epsilon: f64,
+        relu: bool,
+    ) -> FloatTensor<Self>;
+
     /// 2x2 max pooling with stride 2 over [b, c, h, w].
     fn max_pool2x2(x: FloatTensor<Self>) -> FloatTensor<Self>;
 
@@ -105,6 +117,28 @@ fn flex_batch_norm_train(x: &FlexTensor, gamma: &FlexTensor, beta: &FlexTensor, 
     ]
 }
 
+fn flex_batch_norm_infer(
+    x: &FlexTensor,
+    gamma: &FlexTensor,
+    beta: &FlexTensor,
+    mean: &FlexTensor,
+    variance: &FlexTensor,
+    epsilon: f64,
+    relu: bool,
+) -> FlexTensor {
+    let layout = channel_layout(x);
+    let y = layout.inference(
+        &contiguous_values(x),
+        &contiguous_values(gamma),
+        &contiguous_values(beta),
+        &contiguous_values(mean),
+        &contiguous_values(variance),
+        epsilon,
+        relu,
+    );
+    flex_tensor(y, dims4(x).to_vec())
+}
+
 fn planes(x: &FlexTensor) -> Planes {
     let [batch, channels, height, width] = dims4(x);
     Planes { planes: batch * channels, height, width }
@@ -122,6 +156,18 @@ fn flex_upsample2x(x: &FlexTensor) -> FlexTensor {
 }
 
 impl FastOps for Flex {
+    fn batch_norm_infer(
+        x: FlexTensor,
+        gamma: FlexTensor,
+        beta: FlexTensor,
+        mean: FlexTensor,
+        variance: FlexTensor,
+        epsilon: f64,
+        relu: bool,
+    ) -> FlexTensor {
+        flex_batch_norm_infer(&x, &gamma, &beta, &mean, &variance, epsilon, relu)
+    }
+
     fn max_pool2x2(x: FlexTensor) -> FlexTensor {
         flex_max_pool2x2(&x).0
     }
@@ -143,6 +189,18 @@ impl FastOps for Flex {
     ) -> (FlexTensor, FlexTensor, FlexTensor) {
         let [y, mean, variance] = flex_batch_norm_train(&x, &gamma, &beta, epsilon, relu);
         (y, mean, variance)
+    }
+}
+
+/// The inference normalization's autodiff marker (it is never tracked; see its `FastOps` impl).
+#[derive(Debug)]
+struct BatchNormInferUntracked;
+
+impl Backward<Flex, 3> for BatchNormInferUntracked {
+    type State = ();
+
+    fn backward(self, _ops: Ops<Self::State, 3>, _grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        unreachable!("batch_norm_infer is only run untracked")
     }
 }
 
@@ -251,6 +309,32 @@ impl Backward<Flex, 1> for Upsample2xBackward {
 }
 
 impl<C: CheckpointStrategy> FastOps for Autodiff<Flex, C> {
+    /// [`batch_norm`] takes this path only off autodiff; on it the statistics are constants
+    /// and only untracked inputs arrive here, so a tracked input is refused rather than given
+    /// no gradient.
+    fn batch_norm_infer(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        variance: FloatTensor<Self>,
+        epsilon: f64,
+        relu: bool,
+    ) -> FloatTensor<Self> {
+        match BatchNormInferUntracked.prepare::<C>([x.node(), gamma.node(), beta.node()]).compute_bound().stateful() {
+            OpsKind::UnTracked(prep) => prep.finish(flex_batch_norm_infer(
+                x.primitive(),
+                gamma.primitive(),
+                beta.primitive(),
+                mean.primitive(),
+                variance.primitive(),
+                epsilon,
+                relu,
+            )),
+            OpsKind::Tracked(_) => panic!("batch_norm_infer has no backward pass; batch_norm routes tracked inputs to burn's BatchNorm"),
+        }
+    }
+
     fn max_pool2x2(x: FloatTensor<Self>) -> FloatTensor<Self> {
         match MaxPool2x2Backward.prepare::<C>([x.node()]).compute_bound().stateful() {
             OpsKind::Tracked(prep) => {
@@ -330,9 +414,31 @@ fn is_same_conv(conv: &Conv2d) -> bool {
         && matches!(conv.padding, PaddingConfig2d::Explicit(a, b, c, d) if [a, b, c, d] == [pad; 4])
 }
 
+thread_local! {
+    /// Multiply-adds of the forward convolutions this thread has run (see [`count_multiply_adds`]).
+    static CONV_MULTIPLY_ADDS: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
+}
+
+/// The forward multiply-adds of every convolution `run` performs on this thread, counted from
+/// the layer shapes (c_out * c_in * k^2 per output pixel), beside `run`'s result.
+pub fn count_multiply_adds<R>(run: impl FnOnce() -> R) -> (R, u64) {
+    let before = CONV_MULTIPLY_ADDS.get();
+    let result = run();
+    (result, CONV_MULTIPLY_ADDS.get() - before)
+}
+
+/// Every convolution of the network is stride-1 "same", so it has one output pixel per input pixel.
+fn record_multiply_adds(conv: &Conv2d, x: &Tensor<4>) {
+    let [batch, _, height, width] = x.dims();
+    let [c_out, c_in, kh, kw] = conv.weight.dims();
+    let count = (batch * height * width * c_out * c_in * kh * kw) as u64;
+    CONV_MULTIPLY_ADDS.set(CONV_MULTIPLY_ADDS.get() + count);
+}
+
 /// `conv.forward(x)` through the chosen kernels (burn's own when the layer is not a same
 /// convolution).
 pub fn conv2d(conv: &Conv2d, x: Tensor<4>, kernels: Kernels) -> Tensor<4> {
+    record_multiply_adds(conv, &x);
     if !fast_on(kernels, &x) || !is_same_conv(conv) {
         return conv.forward(x);
     }
@@ -346,9 +452,24 @@ pub fn conv2d(conv: &Conv2d, x: Tensor<4>, kernels: Kernels) -> Tensor<4> {
 
 /// `bn.forward(x)`, then ReLU when `relu`, through the chosen kernels. In training (an autodiff
 /// device and a trainable layer) the fast path also updates the running statistics exactly as
-/// burn's `BatchNorm` does; otherwise (inference) burn's own normalization runs.
+/// burn's `BatchNorm` does; in inference off autodiff it normalizes with the running statistics
+/// in one fused pass (burn's values, bit for bit); on autodiff outside training burn's own
+/// layer runs, so that gradients still flow.
 pub fn batch_norm(bn: &BatchNorm, x: Tensor<4>, relu: bool, kernels: Kernels) -> Tensor<4> {
-    let training = x.device().is_autodiff() && bn.training.is_enabled();
+    let autodiff = x.device().is_autodiff();
+    let training = autodiff && bn.training.is_enabled();
+    if fast_on(kernels, &x) && !autodiff {
+        let device = x.device();
+        return Tensor::from_dispatch(<Dispatch as FastOps>::batch_norm_infer(
+            x.into_dispatch(),
+            bn.gamma.val().into_dispatch(),
+            bn.beta.val().into_dispatch(),
+            bn.running_mean.value().to_device(&device).into_dispatch(),
+            bn.running_var.value().to_device(&device).into_dispatch(),
+            bn.epsilon,
+            relu,
+        ));
+    }
     if !fast_on(kernels, &x) || !training {
         let y = bn.forward(x);
         return if relu { burn_relu(y) } else { y };
@@ -523,6 +644,32 @@ mod tests {
             assert!(d1(fast.3, burn.3) < 1e-3, "{what}: beta gradients differ");
             assert!(d1(fast.4, burn.4) < 1e-5, "{what}: running means differ");
             assert!(d1(fast.5, burn.5) < 1e-5, "{what}: running variances differ");
+        }
+    }
+
+    /// Off autodiff the fused normalization gives burn's `BatchNorm` + `relu` values bit for bit,
+    /// with running statistics away from their initial 0 / 1.
+    #[test]
+    fn fast_inference_batch_norm_equals_burns_bit_for_bit() {
+        use burn::module::{Param, RunningState};
+        use burn::nn::BatchNormConfig;
+        let device = Device::flex();
+        device.seed(17);
+        for (batch, channels, size, relu) in [(2, 3, 8, false), (1, 16, 5, true), (3, 2, 33, true)] {
+            let random = |shape: [usize; 1]| Tensor::<1>::random(shape, Distribution::Default, &device);
+            let bn = BatchNormConfig::new(channels).init(&device);
+            let bn = BatchNorm {
+                gamma: Param::from_tensor(random([channels]) * 2.0 - 0.5),
+                beta: Param::from_tensor(random([channels]) - 0.5),
+                running_mean: RunningState::new(random([channels]) - 0.3),
+                running_var: RunningState::new(random([channels]) * 3.0 + 0.01),
+                ..bn
+            };
+            let x = Tensor::<4>::random([batch, channels, size, size], Distribution::Default, &device) * 3.0 - 1.0;
+            let fast = batch_norm(&bn, x.clone(), relu, Kernels::Fast).into_data();
+            let burn = batch_norm(&bn, x, relu, Kernels::Burn).into_data();
+            let bits = |data: TensorData| data.try_to_vec::<f32>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(fast), bits(burn), "b{batch} c{channels} {size}px relu {relu}");
         }
     }
 

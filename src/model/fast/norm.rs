@@ -109,7 +109,142 @@ fn masked(relu: bool, y: f32, g: f32) -> f32 {
     }
 }
 
+
+/// One channel's inference statistics and parameters.
+#[derive(Debug, Clone, Copy)]
+struct InferenceAffine {
+    mean: f32,
+    std: f32,
+    gamma: f32,
+    beta: f32,
+}
+
+/// One channel's parameter and batch statistics, as the backward pass reads them.
+#[derive(Debug, Clone, Copy)]
+struct ChannelStats {
+    gamma: f32,
+    mean: f32,
+    variance: f32,
+}
+
+/// Calls `self.$method(args)` through a copy compiled for AVX-512 when the CPU has it (the
+/// 16-lane sums and element loops then run as one vector each), else the portable one. Both
+/// perform the same operations in the same order, so the results are bit for bit equal.
+macro_rules! vectorized {
+    ($self:ident . $method:ident ( $($arg:expr),* $(,)? )) => {{
+        #[cfg(target_arch = "x86_64")]
+        {
+            if super::direct::available() {
+                $self.avx512(|layout| layout.$method($($arg),*))
+            } else {
+                $self.$method($($arg),*)
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            $self.$method($($arg),*)
+        }
+    }};
+}
+
 impl ChannelLayout {
+    /// Runs `body` (inlined) in a function compiled with AVX-512 enabled.
+    ///
+    /// # Safety
+    /// The CPU must support AVX-512F.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn avx512<R>(&self, body: impl FnOnce(&Self) -> R) -> R {
+        body(self)
+    }
+
+    /// Statistics of channel `c`, then its normalized (and rectified) output written at `out`.
+    ///
+    /// # Safety
+    /// `out` must point at an output of `self.len()` values whose channel-`c` segments no other
+    /// thread touches.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn forward_channel(
+        &self,
+        c: usize,
+        x: &[f32],
+        gamma: f32,
+        beta: f32,
+        epsilon: f64,
+        relu: bool,
+        out: *mut f32,
+    ) -> (f32, f32) {
+        let mut sum = 0.0f64;
+        for b in 0..self.batch {
+            sum += lane_sum(&x[self.segment(b, c)], |v| v);
+        }
+        let mean = (sum / self.count()) as f32;
+        let mut squares = 0.0f64;
+        for b in 0..self.batch {
+            squares += lane_sum(&x[self.segment(b, c)], |v| (v - mean) * (v - mean));
+        }
+        let variance = (squares / self.count()) as f32;
+        let scale = gamma / (variance + epsilon as f32).sqrt();
+        let shift = beta - mean * scale;
+        for b in 0..self.batch {
+            let range = self.segment(b, c);
+            let seg = &x[range.clone()];
+            let dst = std::slice::from_raw_parts_mut(out.add(range.start), range.len());
+            if relu {
+                dst.iter_mut()
+                    .zip(seg)
+                    .for_each(|(d, &v)| *d = (v * scale + shift).max(0.0));
+            } else {
+                dst.iter_mut().zip(seg).for_each(|(d, &v)| *d = v * scale + shift);
+            }
+        }
+        (mean, variance)
+    }
+
+    /// Channel `c`'s input gradient written at `out`; returns its (gamma, beta) gradients.
+    ///
+    /// # Safety
+    /// As [`Self::forward_channel`].
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn backward_channel(
+        &self,
+        c: usize,
+        x: &[f32],
+        y: &[f32],
+        grad_y: &[f32],
+        stats: ChannelStats,
+        epsilon: f64,
+        relu: bool,
+        out: *mut f32,
+    ) -> (f32, f32) {
+        let n = self.count();
+        let inv_std = 1.0 / (stats.variance + epsilon as f32).sqrt();
+        let m = stats.mean;
+        let (mut sum_g, mut sum_gx) = (0.0f64, 0.0f64);
+        for b in 0..self.batch {
+            let range = self.segment(b, c);
+            let (xs, ys, gs) = (&x[range.clone()], &y[range.clone()], &grad_y[range]);
+            sum_g += lane_sum2(ys, gs, |yv, gv| masked(relu, yv, gv));
+            sum_gx += lane_sum3(xs, ys, gs, |xv, yv, gv| masked(relu, yv, gv) * (xv - m))
+                * inv_std as f64;
+        }
+        let (mean_g, mean_gx) = ((sum_g / n) as f32, (sum_gx / n) as f32);
+        let scale = stats.gamma * inv_std;
+        for b in 0..self.batch {
+            let range = self.segment(b, c);
+            let (xs, ys, gs) = (&x[range.clone()], &y[range.clone()], &grad_y[range.clone()]);
+            let dst = std::slice::from_raw_parts_mut(out.add(range.start), range.len());
+            for (((d, &xv), &yv), &gv) in dst.iter_mut().zip(xs).zip(ys).zip(gs) {
+                let xhat = (xv - m) * inv_std;
+                *d = scale * (masked(relu, yv, gv) - mean_g - xhat * mean_gx);
+            }
+        }
+        (sum_gx as f32, sum_g as f32)
+    }
+
     fn len(&self) -> usize {
         self.batch * self.channels * self.plane
     }
@@ -144,36 +279,8 @@ impl ChannelLayout {
                 .into_par_iter()
                 .map(|c| {
                     let out = out;
-                    let mut sum = 0.0f64;
-                    for b in 0..self.batch {
-                        sum += lane_sum(&x[self.segment(b, c)], |v| v);
-                    }
-                    let mean = (sum / self.count()) as f32;
-                    let mut squares = 0.0f64;
-                    for b in 0..self.batch {
-                        squares += lane_sum(&x[self.segment(b, c)], |v| (v - mean) * (v - mean));
-                    }
-                    let variance = (squares / self.count()) as f32;
-                    let scale = gamma[c] / (variance + epsilon as f32).sqrt();
-                    let shift = beta[c] - mean * scale;
-                    for b in 0..self.batch {
-                        let range = self.segment(b, c);
-                        let seg = &x[range.clone()];
-                        // SAFETY: channel c's segments are written by this task only.
-                        let dst = unsafe {
-                            std::slice::from_raw_parts_mut(out.0.add(range.start), range.len())
-                        };
-                        if relu {
-                            dst.iter_mut()
-                                .zip(seg)
-                                .for_each(|(d, &v)| *d = (v * scale + shift).max(0.0));
-                        } else {
-                            dst.iter_mut()
-                                .zip(seg)
-                                .for_each(|(d, &v)| *d = v * scale + shift);
-                        }
-                    }
-                    (mean, variance)
+                    // SAFETY: channel c's segments are written by this task only.
+                    unsafe { vectorized!(self.forward_channel(c, x, gamma[c], beta[c], epsilon, relu, out.0)) }
                 })
                 .collect();
         };
@@ -181,6 +288,63 @@ impl ChannelLayout {
         let y = unsafe { written_by(self.len(), fill) };
         let (mean, variance) = stats.into_iter().unzip();
         NormForward { y, mean, variance }
+    }
+
+    /// Inference-mode normalization with given statistics, then ReLU when `relu`: per element
+    /// ((x - mean) / sqrt(variance + epsilon)) * gamma + beta, the operations and order of burn's
+    /// `batch_norm`, so the result is bit for bit burn's, in one parallel pass instead of five
+    /// serial ones.
+    #[allow(clippy::too_many_arguments)]
+    pub fn inference(
+        &self,
+        x: &[f32],
+        gamma: &[f32],
+        beta: &[f32],
+        mean: &[f32],
+        variance: &[f32],
+        epsilon: f64,
+        relu: bool,
+    ) -> Vec<f32> {
+        assert_eq!(x.len(), self.len(), "batch norm input length for {self:?}");
+        assert!(
+            [gamma.len(), beta.len(), mean.len(), variance.len()] == [self.channels; 4],
+            "batch norm parameters for {self:?}"
+        );
+        let fill = |y: *mut f32| {
+            let out = SharedOut(y);
+            (0..self.batch * self.channels).into_par_iter().for_each(|segment| {
+                let out = out;
+                let c = segment % self.channels;
+                let affine = InferenceAffine {
+                    mean: mean[c],
+                    std: (variance[c] + epsilon as f32).sqrt(),
+                    gamma: gamma[c],
+                    beta: beta[c],
+                };
+                let range = segment * self.plane..(segment + 1) * self.plane;
+                // SAFETY: each task writes its own segment, and the segments tile the output.
+                unsafe { vectorized!(self.inference_segment(&x[range.clone()], affine, relu, out.0.add(range.start))) }
+            });
+        };
+        // SAFETY: the segment tasks write every value.
+        unsafe { written_by(self.len(), fill) }
+    }
+
+    /// # Safety
+    /// `out` must have room for `x.len()` values that no other thread touches.
+    #[inline(always)]
+    unsafe fn inference_segment(&self, x: &[f32], affine: InferenceAffine, relu: bool, out: *mut f32) {
+        let dst = std::slice::from_raw_parts_mut(out, x.len());
+        let InferenceAffine { mean, std, gamma, beta } = affine;
+        if relu {
+            // burn's ReLU: NaN passes through, -0.0 becomes 0.0.
+            dst.iter_mut().zip(x).for_each(|(d, &v)| {
+                let z = ((v - mean) / std) * gamma + beta;
+                *d = if z.is_nan() || z > 0.0 { z } else { 0.0 };
+            });
+        } else {
+            dst.iter_mut().zip(x).for_each(|(d, &v)| *d = ((v - mean) / std) * gamma + beta);
+        }
     }
 
     /// Gradients for the output gradient `grad_y`; `y` is the forward output (its sign is the
@@ -201,7 +365,6 @@ impl ChannelLayout {
             x.len() == self.len() && y.len() == self.len() && grad_y.len() == self.len(),
             "batch norm backward lengths for {self:?}"
         );
-        let n = self.count();
         let mut sums = Vec::new();
         let fill = |dx: *mut f32| {
             let out = SharedOut(dx);
@@ -209,32 +372,9 @@ impl ChannelLayout {
                 .into_par_iter()
                 .map(|c| {
                     let out = out;
-                    let inv_std = 1.0 / (variance[c] + epsilon as f32).sqrt();
-                    let m = mean[c];
-                    let (mut sum_g, mut sum_gx) = (0.0f64, 0.0f64);
-                    for b in 0..self.batch {
-                        let range = self.segment(b, c);
-                        let (xs, ys, gs) = (&x[range.clone()], &y[range.clone()], &grad_y[range]);
-                        sum_g += lane_sum2(ys, gs, |yv, gv| masked(relu, yv, gv));
-                        sum_gx += lane_sum3(xs, ys, gs, |xv, yv, gv| masked(relu, yv, gv) * (xv - m))
-                            * inv_std as f64;
-                    }
-                    let (mean_g, mean_gx) = ((sum_g / n) as f32, (sum_gx / n) as f32);
-                    let scale = gamma[c] * inv_std;
-                    for b in 0..self.batch {
-                        let range = self.segment(b, c);
-                        let (xs, ys, gs) =
-                            (&x[range.clone()], &y[range.clone()], &grad_y[range.clone()]);
-                        // SAFETY: channel c's segments are written by this task only.
-                        let dst = unsafe {
-                            std::slice::from_raw_parts_mut(out.0.add(range.start), range.len())
-                        };
-                        for (((d, &xv), &yv), &gv) in dst.iter_mut().zip(xs).zip(ys).zip(gs) {
-                            let xhat = (xv - m) * inv_std;
-                            *d = scale * (masked(relu, yv, gv) - mean_g - xhat * mean_gx);
-                        }
-                    }
-                    (sum_gx as f32, sum_g as f32)
+                    let channel = ChannelStats { gamma: gamma[c], mean: mean[c], variance: variance[c] };
+                    // SAFETY: channel c's segments are written by this task only.
+                    unsafe { vectorized!(self.backward_channel(c, x, y, grad_y, channel, epsilon, relu, out.0)) }
                 })
                 .collect();
         };
@@ -296,6 +436,76 @@ mod tests {
             }
         }
         total
+    }
+
+    fn run_both(layout: &ChannelLayout, relu: bool, threads: usize) -> (NormForward, NormGradients) {
+        let x = values(layout.len(), 5);
+        let gamma = values(layout.channels, 6);
+        let beta = values(layout.channels, 7);
+        let g = values(layout.len(), 8);
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| {
+            let forward = layout.forward(&x, &gamma, &beta, 1e-5, relu);
+            let grads = layout.backward(&x, &forward.y, &gamma, &forward.mean, &forward.variance, 1e-5, relu, &g);
+            (forward, grads)
+        })
+    }
+
+    fn bits(values: &[f32]) -> Vec<u32> {
+        values.iter().map(|v| v.to_bits()).collect()
+    }
+
+    #[test]
+    fn results_do_not_depend_on_the_thread_count() {
+        let layout = ChannelLayout { batch: 3, channels: 5, plane: 53 };
+        for relu in [false, true] {
+            let (f1, g1) = run_both(&layout, relu, 1);
+            for threads in [2, 3] {
+                let (f, g) = run_both(&layout, relu, threads);
+                assert_eq!(bits(&f.y), bits(&f1.y), "y at {threads} threads");
+                assert_eq!(bits(&f.mean), bits(&f1.mean));
+                assert_eq!(bits(&f.variance), bits(&f1.variance));
+                assert_eq!(bits(&g.x), bits(&g1.x), "dx at {threads} threads");
+                assert_eq!(bits(&g.gamma), bits(&g1.gamma));
+                assert_eq!(bits(&g.beta), bits(&g1.beta));
+            }
+        }
+    }
+
+    /// The AVX-512 copy of a channel's work gives the portable copy's bits.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn vectorized_and_portable_channels_agree_bit_for_bit() {
+        if !crate::model::fast::direct::available() {
+            return;
+        }
+        // A plane that is not a multiple of 16 exercises the scalar tails too.
+        let layout = ChannelLayout { batch: 2, channels: 3, plane: 77 };
+        let (x, y, g) = (values(layout.len(), 9), values(layout.len(), 10), values(layout.len(), 11));
+        for relu in [false, true] {
+            for c in 0..layout.channels {
+                let (mut out_a, mut out_b) = (vec![0.0f32; layout.len()], vec![0.0f32; layout.len()]);
+                // SAFETY: AVX-512F checked above; each output is this test's own.
+                let (a, b) = unsafe {
+                    (
+                        layout.avx512(|l| l.forward_channel(c, &x, 1.3, -0.2, 1e-5, relu, out_a.as_mut_ptr())),
+                        layout.forward_channel(c, &x, 1.3, -0.2, 1e-5, relu, out_b.as_mut_ptr()),
+                    )
+                };
+                assert_eq!((a.0.to_bits(), a.1.to_bits()), (b.0.to_bits(), b.1.to_bits()));
+                assert_eq!(bits(&out_a), bits(&out_b));
+                let stats = ChannelStats { gamma: 0.7, mean: a.0, variance: a.1 };
+                // SAFETY: as above.
+                let (a, b) = unsafe {
+                    (
+                        layout.avx512(|l| l.backward_channel(c, &x, &y, &g, stats, 1e-5, relu, out_a.as_mut_ptr())),
+                        layout.backward_channel(c, &x, &y, &g, stats, 1e-5, relu, out_b.as_mut_ptr()),
+                    )
+                };
+                assert_eq!((a.0.to_bits(), a.1.to_bits()), (b.0.to_bits(), b.1.to_bits()));
+                assert_eq!(bits(&out_a), bits(&out_b));
+            }
+        }
     }
 
     #[test]
