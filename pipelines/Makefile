@@ -26,7 +26,7 @@ FEATURES ?=
 
 STAMPS := $(RUN)/stamps
 MODEL  ?= mhead-visenc
-BASELINES := random edge toward-box
+BASELINES := random edge toward-box greedy-oracle
 # The ablation grid's epochs per model (empty: the profile's train.epochs). On the quick profile
 # ten of the main job's fifteen epochs run all seventeen models, their evaluations and the one
 # report in about an hour on 2 cores (make -j2 JOBS=--jobs=1; see README); five epochs left most

@@ -47,6 +47,21 @@ pub struct EvaluateConfig {
     pub bootstrap_samples: u32,
     /// Which kernels run the learned policies' networks.
     pub kernels: Kernels,
+    /// Most candidate pushes the greedy oracle (`--policy greedy-oracle`) simulates per state
+    /// (unset: [`DEFAULT_ORACLE_CANDIDATES`]). Left out of the written configuration when
+    /// unset, so configurations and the logs that embed them read as before.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub oracle_candidates: Option<u32>,
+}
+
+/// `evaluate.oracle_candidates` when unset.
+pub const DEFAULT_ORACLE_CANDIDATES: u32 = 64;
+
+impl EvaluateConfig {
+    /// The greedy oracle's candidate cap in effect.
+    pub fn oracle_candidates(&self) -> u32 {
+        self.oracle_candidates.unwrap_or(DEFAULT_ORACLE_CANDIDATES)
+    }
 }
 
 impl Default for EvaluateConfig {
@@ -60,6 +75,7 @@ impl Default for EvaluateConfig {
             record: 5,
             bootstrap_samples: 2000,
             kernels: Kernels::Fast,
+            oracle_candidates: None,
         }
     }
 }
@@ -957,6 +973,7 @@ impl EvaluateConfig {
             ("evaluate.max_pushes", e.max_pushes),
             ("evaluate.no_change_limit", e.no_change_limit),
             ("evaluate.bootstrap_samples", e.bootstrap_samples),
+            ("evaluate.oracle_candidates", e.oracle_candidates()),
         ] {
             if value == 0 {
                 return field(name, "is 0; expected a positive count".into());

@@ -138,6 +138,29 @@ fn the_same_seed_gives_identical_scenarios_whatever_the_thread_count() {
     assert_eq!(rollout(&a), rollout(&b), "recorded rollouts are byte-identical too");
 }
 
+/// The oracle simulates its candidates on snapshots, in a fixed order: the same choices at any
+/// --jobs; its summary reports the candidates per state and its rows agree with the summary.
+#[test]
+fn the_greedy_oracle_is_deterministic_and_reports_its_cost() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    evaluate_ok(&a, &["--policy", "greedy-oracle", "--scenarios", "3", "--jobs", "1"]);
+    evaluate_ok(&b, &["--policy", "greedy-oracle", "--scenarios", "3", "--jobs", "2"]);
+    let table = |dir: &Path| std::fs::read(dir.join("scenarios.parquet")).unwrap();
+    assert_eq!(table(&a), table(&b));
+    let rollout = |dir: &Path| std::fs::read(dir.join("rollouts/scenario-000000.mcap")).unwrap();
+    assert_eq!(rollout(&a), rollout(&b), "recorded rollouts are byte-identical too");
+    let summary = check_rows_and_summary(&a, 3);
+    assert_eq!(summary["policy"], "greedy-oracle");
+    let per_state = summary["timing"]["candidate_pushes_per_state"].as_f64().expect("candidate_pushes_per_state");
+    let cap = 64.0; // evaluate.oracle_candidates's default, which the tiny profile keeps
+    assert!(per_state > 1.0 && per_state <= cap, "{per_state} candidates per state");
+    // Policies that simulate nothing leave the field out.
+    let edge = dir.path().join("edge");
+    evaluate_ok(&edge, &["--policy", "edge", "--scenarios", "1"]);
+    assert!(check_rows_and_summary(&edge, 1)["timing"].get("candidate_pushes_per_state").is_none());
+}
+
 #[test]
 fn a_trained_model_evaluates_and_its_rollouts_pass_the_external_checks() {
     let dir = tempfile::tempdir().unwrap();
@@ -242,7 +265,7 @@ fn bad_input_is_refused_with_a_clear_error_and_no_output() {
     assert!(!out.exists());
 
     // An unknown policy, and neither a model nor a policy.
-    assert_refused(&evaluate(&out, &["--policy", "greedy"]), &["greedy", "--policy", "possible values: random, edge, toward-box"]);
+    assert_refused(&evaluate(&out, &["--policy", "greedy"]), &["greedy", "--policy", "possible values: random, edge, toward-box, greedy-oracle"]);
     assert_refused(&evaluate(&out, &[]), &["--model"]);
     // A device this binary has no backend for.
     if !cfg!(feature = "wgpu") {

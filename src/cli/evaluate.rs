@@ -15,7 +15,8 @@ pub struct EvaluateArgs {
     /// A model directory written by `pushbox train`.
     #[arg(long, required_unless_present = "policy", conflicts_with = "policy")]
     pub model: Option<PathBuf>,
-    /// A baseline instead of a model: random, edge (the exploration heuristic) or toward-box.
+    /// A baseline instead of a model: random, edge (the exploration heuristic), toward-box, or
+    /// greedy-oracle (the best of evaluate.oracle_candidates pushes tried on snapshots of the world).
     #[arg(long, value_enum)]
     pub policy: Option<BaselineArg>,
     /// Output directory: scenarios.parquet, summary.json, rollouts/.

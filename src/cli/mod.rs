@@ -144,6 +144,9 @@ pub enum BaselineArg {
     Random,
     Edge,
     TowardBox,
+    /// The best of candidate pushes tried on snapshots of the world (an oracle that reads the
+    /// simulator, not a learned policy).
+    GreedyOracle,
 }
 
 impl From<BaselineArg> for PolicyChoice {
@@ -152,6 +155,7 @@ impl From<BaselineArg> for PolicyChoice {
             BaselineArg::Random => PolicyChoice::Random,
             BaselineArg::Edge => PolicyChoice::Edge,
             BaselineArg::TowardBox => PolicyChoice::TowardBox,
+            BaselineArg::GreedyOracle => PolicyChoice::GreedyOracle,
         }
     }
 }

@@ -59,6 +59,10 @@ pub struct Timing {
     pub simulation_seconds: f64,
     pub pushes_per_s: f64,
     pub policy_ms_per_push: f64,
+    /// Pushes simulated on snapshots of the world per push performed (the greedy oracle's cost;
+    /// absent for policies that simulate none). Its seconds are in `policy_seconds`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub candidate_pushes_per_state: Option<f64>,
     pub simulation_ms_per_push: f64,
     /// Where the network ran (`cpu`, `cuda:N`; `none` for a baseline).
     pub device: String,

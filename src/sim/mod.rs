@@ -1,9 +1,11 @@
 //! The simulated world shared by `simulate` and `evaluate`: heightmap frame, block shapes, exact
-//! heightmap rendering, the rapier3d tabletop, the episode loop and the policies that push in it.
+//! heightmap rendering, the rapier3d tabletop, the episode loop and the policies that push in it
+//! (the greedy oracle among them, which tries pushes on snapshots of the world).
 
 pub mod episode;
 pub mod explore;
 pub mod frame;
+pub mod oracle;
 pub mod policy;
 pub mod render;
 pub mod shapes;

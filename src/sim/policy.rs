@@ -50,6 +50,12 @@ impl Choice {
 
 pub trait PushPolicy: Send {
     fn choose(&mut self, context: &PolicyContext, rng: &mut ChaCha8Rng) -> Result<Choice>;
+
+    /// Pushes simulated on snapshots of the world to make the choices so far (the oracle's
+    /// cost; 0 for a policy that only looks at the heightmap).
+    fn candidates_simulated(&self) -> u64 {
+        0
+    }
 }
 
 /// The collection mix: random with probability `simulation.random_push_fraction`, else the edge

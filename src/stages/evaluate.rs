@@ -29,6 +29,7 @@ use crate::seed::episode_seed;
 use crate::formats::episode_recorder::{McapRecorder, RecordingContext};
 use crate::formats::experience::DatasetProvenance;
 use crate::sim::episode::{run_episode, EndReason, EpisodeRules, EpisodeSpec, EpisodeSummary};
+use crate::sim::oracle::GreedyOraclePolicy;
 use crate::sim::policy::{Choice, ExplorationPolicy, PolicyContext, PushPolicy, TowardBoxPolicy};
 
 pub use crate::formats::evaluation::{
@@ -47,6 +48,8 @@ pub enum PolicyChoice {
     Edge,
     /// The scripted push of the block nearest the box straight into it.
     TowardBox,
+    /// The best of candidate pushes tried on snapshots of the world, by R^p (reads the simulator).
+    GreedyOracle,
 }
 
 impl PolicyChoice {
@@ -56,6 +59,7 @@ impl PolicyChoice {
             Self::Random => "random".into(),
             Self::Edge => "edge".into(),
             Self::TowardBox => "toward-box".into(),
+            Self::GreedyOracle => "greedy-oracle".into(),
         }
     }
 }
@@ -91,6 +95,10 @@ impl PushPolicy for Timed {
         let choice = self.inner.choose(context, rng);
         self.elapsed += started.elapsed();
         choice
+    }
+
+    fn candidates_simulated(&self) -> u64 {
+        self.inner.candidates_simulated()
     }
 }
 
@@ -178,6 +186,8 @@ struct ScenarioResult {
     policy_time: Duration,
     /// Everything else: simulation, rendering, recording.
     simulation_time: Duration,
+    /// Pushes the policy simulated on snapshots to choose (the oracle's).
+    candidates_simulated: u64,
 }
 
 /// The model of `--model`, checked against the evaluation's world.
@@ -256,6 +266,9 @@ fn roll_out(
             }
             (PolicyChoice::Random, ..) => Box::new(ExplorationPolicy::new(Some(1.0))),
             (PolicyChoice::TowardBox, ..) => Box::new(TowardBoxPolicy::new()),
+            (PolicyChoice::GreedyOracle, ..) => {
+                Box::new(GreedyOraclePolicy::new(&config.rewards, &config.world, rules_config.oracle_candidates()))
+            }
             _ => Box::new(ExplorationPolicy::new(Some(0.0))),
         }
     };
@@ -304,6 +317,7 @@ fn roll_out(
                     episode,
                     policy_time: policy.elapsed,
                     simulation_time: wall.saturating_sub(policy.elapsed),
+                    candidates_simulated: policy.candidates_simulated(),
                 })
             })
             .collect()
@@ -380,6 +394,7 @@ fn summarize(
     let policy_seconds: f64 = results.iter().map(|r| r.policy_time.as_secs_f64()).sum();
     let simulation_seconds: f64 = results.iter().map(|r| r.simulation_time.as_secs_f64()).sum();
     let per_push = |seconds: f64| 1000.0 * seconds / pushes.max(1) as f64;
+    let candidates: u64 = results.iter().map(|r| r.candidates_simulated).sum();
     let recorded: Vec<String> = results
         .iter()
         .filter(|r| !r.episode.file.is_empty())
@@ -414,6 +429,7 @@ fn summarize(
             simulation_seconds,
             pushes_per_s: pushes as f64 / wall_seconds,
             policy_ms_per_push: per_push(policy_seconds),
+            candidate_pushes_per_state: (candidates > 0).then(|| candidates as f64 / pushes.max(1) as f64),
             simulation_ms_per_push: per_push(simulation_seconds),
             device: if model.is_some() { options.device.to_string() } else { "none".into() },
         },

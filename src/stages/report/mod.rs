@@ -550,6 +550,7 @@ fn policies_section(page: &mut Page, evaluations: &[Evaluation]) -> Result<()> {
                     t.effective_losses().iter().map(|l| l.name()).collect::<Vec<_>>().join(","),
                 )
             }
+            None if s.policy == "greedy-oracle" => ("greedy-oracle (uses the simulator; not learned)".into(), "-".into(), None, "-".into()),
             None => (s.policy.clone(), "-".into(), None, "-".into()),
         };
         let paper = e
