@@ -164,7 +164,7 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let choice = oracle.choose(&context, &mut rng).unwrap();
         assert!(oracle.candidates_simulated() > 1, "the oracle compared candidates");
-        let box_reward = RewardConfig::default().box_reward as f64;
+        let box_reward = RewardConfig::default().box_reward;
         assert!(choice.q_value >= box_reward, "best R^p {} does not include the box reward", choice.q_value);
 
         let mut replay = world.snapshot();
