@@ -60,6 +60,7 @@ fn the_tiny_pipeline_runs_through_make_and_a_second_make_does_nothing() {
         "baselines/random/summary.json",
         "baselines/edge/summary.json",
         "baselines/toward-box/summary.json",
+        "baselines/greedy-oracle/summary.json",
         "report/index.html",
         "report/report.md",
     ] {
@@ -77,6 +78,9 @@ fn the_tiny_pipeline_runs_through_make_and_a_second_make_does_nothing() {
     assert_eq!(baseline["seed"], summary["seed"], "baselines meet the model's scenarios");
     let html = std::fs::read_to_string(run.join("report/index.html")).unwrap();
     assert!(html.contains("toward-box") && html.contains("mhead-visenc") && !html.contains("id=\"gaps\""));
+    // The oracle is labelled as one in the report's table, not as a policy like the others.
+    let markdown = std::fs::read_to_string(run.join("report/report.md")).unwrap();
+    assert!(markdown.contains("| greedy-oracle | greedy-oracle (uses the simulator; not learned) |"), "{markdown}");
 
     // A second make runs no stage and changes no file.
     let before = mtimes(&run);
