@@ -793,6 +793,10 @@ impl Config {
     }
 }
 
+/// The largest heightmap side accepted: beyond it a run's memory (maps of 4 bytes a pixel, dozens
+/// per training sample and per rendered push) no longer fits a workstation.
+pub const MAX_HEIGHTMAP_RESOLUTION: u32 = 1024;
+
 impl WorldConfig {
     /// Checks `[world]`; the error names the field.
     pub fn validate(&self) -> std::result::Result<(), (String, String)> {
@@ -803,6 +807,17 @@ impl WorldConfig {
                 format!(
                     "is {}; expected a positive multiple of 16 (the hourglass halves it four times)",
                     w.heightmap_resolution
+                ),
+            );
+        }
+        if w.heightmap_resolution > MAX_HEIGHTMAP_RESOLUTION {
+            return field(
+                "world.heightmap_resolution",
+                format!(
+                    "is {}; expected at most {MAX_HEIGHTMAP_RESOLUTION} (the paper uses 224; one map at {MAX_HEIGHTMAP_RESOLUTION} \
+                     is {} MB and training holds dozens per sample)",
+                    w.heightmap_resolution,
+                    MAX_HEIGHTMAP_RESOLUTION * MAX_HEIGHTMAP_RESOLUTION * 4 / (1 << 20)
                 ),
             );
         }

@@ -156,6 +156,48 @@ fn damaged_or_mismatched_logs_are_refused_with_the_file_named() {
     assert_refused_leaving_nothing(&extract(&empty, &out, &[]), &out, "no episode logs");
 }
 
+/// `--config` may change the rewards only: a world that contradicts the logs' own (another
+/// resolution, another table) is refused naming the field and both values, before anything is
+/// decoded; a config that changes a reward parameter is used for the rewards, beside the logs' world.
+#[test]
+fn a_config_that_contradicts_the_logs_world_is_refused_and_its_rewards_are_used() {
+    let dir = tempfile::tempdir().unwrap();
+    let episodes = tiny_episodes(dir.path(), 2);
+    let text = std::fs::read_to_string(tiny_config()).unwrap();
+    let variant = |name: &str, from: &str, to: &str| {
+        assert!(text.contains(from), "tiny.toml has no {from:?}");
+        let path = dir.path().join(name);
+        std::fs::write(&path, text.replacen(from, to, 1)).unwrap();
+        path
+    };
+    for (name, from, to, wanted) in [
+        ("r48.toml", "heightmap_resolution = 32", "heightmap_resolution = 48", ["world.heightmap_resolution = 48", "= 32"]),
+        ("table.toml", "table_side_m = 0.336", "table_side_m = 0.2", ["world.table_side_m = 0.2", "= 0.336"]),
+    ] {
+        let config = variant(name, from, to);
+        for extra in [vec![], vec!["--skip-bad"]] {
+            let out = dir.path().join(format!("out-{name}"));
+            let mut args = vec!["--config", config.to_str().unwrap()];
+            args.extend(extra.iter().copied());
+            let output = extract(&episodes, &out, &args);
+            assert_refused_leaving_nothing(&output, &out, name);
+            assert_refused(&output, &wanted);
+        }
+    }
+    let plain = dir.path().join("out-plain");
+    assert!(extract(&episodes, &plain, &[]).status.success());
+    let rewards = variant("rewards.toml", "box_reward = 10.0", "box_reward = 5.0");
+    let out = dir.path().join("out-rewards");
+    let output = extract(&episodes, &out, &["--config", rewards.to_str().unwrap()]);
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let info = |dir: &Path| -> serde_json::Value { serde_json::from_slice(&std::fs::read(dir.join("dataset.json")).unwrap()).unwrap() };
+    let (with, without) = (info(&out), info(&plain));
+    assert_eq!(with["rewards"]["box_reward"], 5.0);
+    for key in ["resolution", "pixel_size_m", "workspace_side_m", "table_side_m", "table_height_m"] {
+        assert_eq!(with[key], without[key], "{key}: the logs' world, whatever --config says");
+    }
+}
+
 /// A finished MCAP file with the episode metadata but no `/push` channel.
 /// A hand-made log with only a `/heightmap` channel, whose `episode` metadata has `format`.
 fn log_without_push_topic(format: &str) -> Vec<u8> {

@@ -90,6 +90,8 @@ fn bad_configs_are_refused_with_the_field_named() {
     let base = std::fs::read_to_string(tiny_config()).unwrap();
     let cases = [
         ("heightmap_resolution = 32", "heightmap_resolution = 30", "world.heightmap_resolution"),
+        // A size that cannot fit is refused up front, not by the kernel's OOM killer.
+        ("heightmap_resolution = 32", "heightmap_resolution = 160000", "world.heightmap_resolution"),
         ("heightmap_resolution = 32", "heightmap_resolution = 32\ncolour = 3", "colour"),
         ("blocks_per_scenario = 5", "blocks_per_scenario = 0", "world.blocks_per_scenario"),
         ("max_pushes = 8", "max_pushes = -2", "simulation.max_pushes"),

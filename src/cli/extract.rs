@@ -16,7 +16,8 @@ pub struct ExtractArgs {
     /// Run directory: experiences.parquet, episodes.parquet and dataset.json are written here.
     #[arg(long)]
     pub out: PathBuf,
-    /// Reward parameters from this config instead of the logs' attached config.toml.
+    /// Reward parameters ([rewards]) from this config instead of the logs' attached config.toml;
+    /// its [world] must be the logs' own.
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Replace existing outputs.

@@ -18,7 +18,7 @@ use parquet::file::metadata::KeyValue;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::config::{Config, LoadedConfig};
+use crate::config::{Config, LoadedConfig, WorldConfig};
 use crate::provenance::sha256_hex;
 use crate::error::{Error, Result};
 use crate::formats::episode_read::EpisodeLog;
@@ -115,15 +115,61 @@ pub fn list_logs(dir: &Path) -> Result<Vec<PathBuf>> {
     Ok(files)
 }
 
-/// The parts of a configuration that must agree across the episodes of one dataset.
+/// The parts of a configuration that must agree across the episodes of one dataset: the world
+/// (but the box-width range, which only draws scenarios) and the rewards.
 fn dataset_key(config: &Config) -> String {
-    let mut world = config.world.clone();
+    format!("{}|{:?}", world_key(&config.world), config.rewards)
+}
+
+fn world_key(world: &WorldConfig) -> String {
+    let mut world = world.clone();
     world.box_inner_width_range_m = None;
-    format!("{:?}|{:?}", world, config.rewards)
+    format!("{world:?}")
+}
+
+/// Refuses `--config` when its world contradicts the logs' own: the logs were simulated in
+/// theirs, so the rewards recomputed in another would silently be those of a different scene.
+/// Names the first field that differs, with both values.
+fn check_same_world(logs: &WorldConfig, logs_origin: &str, given: &WorldConfig, given_path: &Path) -> Result<()> {
+    let table = |world: &WorldConfig| -> toml::Table {
+        let mut world = world.clone();
+        world.box_inner_width_range_m = None;
+        toml::Table::try_from(&world).unwrap_or_default()
+    };
+    let (ours, theirs) = (table(given), table(logs));
+    let mut keys: Vec<&String> = ours.keys().chain(theirs.keys()).collect();
+    keys.sort();
+    keys.dedup();
+    for key in keys {
+        let (a, b) = (ours.get(key), theirs.get(key));
+        if a != b {
+            let show = |v: Option<&toml::Value>| v.map_or("unset".to_string(), |v| v.to_string());
+            return Err(Error::Input {
+                path: given_path.to_path_buf(),
+                problem: format!(
+                    "sets world.{key} = {} but the logs were simulated with world.{key} = {} ({logs_origin}); \
+                     --config may change only [rewards], since the logs' own world is the one they show",
+                    show(a),
+                    show(b)
+                ),
+            });
+        }
+    }
+    Ok(())
 }
 
 fn decode(path: &Path, model: &RewardModel) -> Result<EpisodeRows> {
     let log = EpisodeLog::read(path)?;
+    let resolution = model.frame().resolution;
+    if log.resolution != resolution {
+        return Err(Error::Input {
+            path: path.to_path_buf(),
+            problem: format!(
+                "has {0} x {0} heightmaps but the dataset is {resolution} x {resolution} (logs of two resolutions are mixed)",
+                log.resolution
+            ),
+        });
+    }
     let box_u: f64 = log.meta("box_u")?;
     let box_v: f64 = log.meta("box_v")?;
     let distances: Vec<f32> = (0..log.heightmap_count()).map(|i| model.mean_distance(log.heightmap(i), box_u, box_v)).collect();
@@ -400,10 +446,20 @@ fn prepare_outputs(options: &ExtractOptions) -> Result<[PathBuf; 3]> {
 
 /// The reference configuration and where it came from: `--config`, or the first readable log's
 /// attached config.
+/// The dataset's configuration: the first readable log's attached one, with `--config`'s
+/// rewards when it is given (its world must be the logs' own).
 fn reference_config(options: &ExtractOptions, files: &[PathBuf]) -> Result<(Config, String)> {
-    if let Some(loaded) = &options.config {
-        return Ok((loaded.config.clone(), loaded.path.display().to_string()));
-    }
+    let (mut config, origin) = logs_config(options, files)?;
+    let Some(loaded) = &options.config else {
+        return Ok((config, origin));
+    };
+    check_same_world(&config.world, &origin, &loaded.config.world, &loaded.path)?;
+    config.rewards = loaded.config.rewards.clone();
+    Ok((config, format!("{origin} with the rewards of {}", loaded.path.display())))
+}
+
+/// The first readable log's attached configuration, and where it came from.
+fn logs_config(options: &ExtractOptions, files: &[PathBuf]) -> Result<(Config, String)> {
     for path in files {
         // Only the attachment: the log is decoded, and checked whole, with the others.
         match EpisodeLog::read_attached_config(path).and_then(|text| parse_attached_config(path, &text)) {
@@ -425,7 +481,8 @@ fn reference_config(options: &ExtractOptions, files: &[PathBuf]) -> Result<(Conf
 
 /// A decoded log that belongs in the dataset: the dataset's resolution, the reference world
 /// and rewards (unless `--config` overrides them), a valid episode description.
-fn check_log(rows: EpisodeRows, options: &ExtractOptions, resolution: usize, key: &str, config_origin: &str) -> Result<EpisodeRows> {
+fn check_log(rows: EpisodeRows, options: &ExtractOptions, reference: &Config, key: &str, config_origin: &str) -> Result<EpisodeRows> {
+    let resolution = reference.world.heightmap_resolution as usize;
     let path = &rows.log.path;
     if rows.log.resolution != resolution {
         return Err(Error::Input {
@@ -437,7 +494,12 @@ fn check_log(rows: EpisodeRows, options: &ExtractOptions, resolution: usize, key
         });
     }
     let attached = attached_config(&rows.log)?;
-    if options.config.is_none() && dataset_key(&attached) != key {
+    // With --config the rewards are its own; the world must still be every log's.
+    let mismatch = match options.config {
+        None => dataset_key(&attached) != key,
+        Some(_) => world_key(&attached.world) != world_key(&reference.world),
+    };
+    if mismatch {
         return Err(Error::Input {
             path: path.clone(),
             problem: format!("was simulated with another world or reward configuration than {config_origin}"),
@@ -518,7 +580,7 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
         let mut good = Vec::with_capacity(decoded.len());
         for ((name, path), result) in chunk.iter().zip(decoded) {
             progress.inc(1);
-            let checked = result.and_then(|rows| check_log(rows, options, resolution, &key, &config_origin));
+            let checked = result.and_then(|rows| check_log(rows, options, &config, &key, &config_origin));
             match checked {
                 Ok(rows) => good.push((name.clone(), rows)),
                 Err(e) if options.skip_bad => {
