@@ -198,6 +198,46 @@ fn a_config_that_contradicts_the_logs_world_is_refused_and_its_rewards_are_used(
     }
 }
 
+/// One flipped bit anywhere in a log, or a cut at any offset, gives `inspect` and `extract` an
+/// error that names the file or (with `--skip-bad`) a clean skip, never a crash: no abort, no
+/// panic, no allocation of whatever a corrupt length claims.
+#[test]
+fn flipped_bits_and_cuts_anywhere_in_a_log_are_errors_or_skips_never_crashes() {
+    let dir = tempfile::tempdir().unwrap();
+    let episodes = tiny_episodes(dir.path(), 2);
+    let pristine = std::fs::read(episodes.join("episode-000001.mcap")).unwrap();
+    let case_dir = dir.path().join("case");
+    std::fs::create_dir_all(&case_dir).unwrap();
+    std::fs::copy(episodes.join("episode-000000.mcap"), case_dir.join("episode-000000.mcap")).unwrap();
+    let damaged = case_dir.join("episode-000001.mcap");
+    let mut cases: Vec<(String, Vec<u8>)> = Vec::new();
+    let step = (pristine.len() / 97).max(1);
+    for offset in (0..pristine.len()).step_by(step) {
+        let mut bytes = pristine.clone();
+        bytes[offset] ^= 1 << (offset % 8);
+        cases.push((format!("bit {} of byte {offset}", offset % 8), bytes));
+    }
+    for cut in (1..pristine.len()).step_by((pristine.len() / 23).max(1)) {
+        cases.push((format!("cut at {cut}"), pristine[..cut].to_vec()));
+    }
+    let no_crash = |what: &str, output: &std::process::Output| {
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(matches!(output.status.code(), Some(0 | 1)), "{what}: exit {:?}\n{stderr}", output.status);
+        assert!(!stderr.contains("panicked"), "{what}: {stderr}");
+        if !output.status.success() {
+            assert!(stderr.contains("episode-000001.mcap"), "{what}: the error does not name the file:\n{stderr}");
+        }
+    };
+    for (what, bytes) in &cases {
+        std::fs::write(&damaged, bytes).unwrap();
+        no_crash(what, &pushbox().arg("inspect").arg(&damaged).output().unwrap());
+        let out = dir.path().join("out");
+        let output = extract(&case_dir, &out, &["--skip-bad", "--force"]);
+        no_crash(what, &output);
+        assert!(output.status.success(), "{what}: --skip-bad gave up:\n{}", String::from_utf8_lossy(&output.stderr));
+    }
+}
+
 /// A finished MCAP file with the episode metadata but no `/push` channel.
 /// A hand-made log with only a `/heightmap` channel, whose `episode` metadata has `format`.
 fn log_without_push_topic(format: &str) -> Vec<u8> {

@@ -10,6 +10,36 @@ use foxglove::messages as fg;
 use prost::Message;
 
 use crate::error::{Error, Result};
+
+/// The most bytes one record may claim, beyond the file's own length: a log's largest message
+/// (a heightmap at the largest resolution, 4 MB) with room to spare. A chunk compresses its
+/// messages, so one of them can be larger than the whole file.
+const RECORD_LENGTH_LIMIT: usize = 64 << 20;
+
+/// The messages of an MCAP file held in memory, in file order, with chunk CRCs checked and every
+/// record length bounded. `mcap::MessageStream` trusts the lengths of the records inside a
+/// chunk, so one flipped bit there asks the allocator for exabytes and aborts the process; here
+/// it is an error.
+pub fn messages(bytes: &[u8]) -> impl Iterator<Item = mcap::McapResult<mcap::Message<'static>>> + '_ {
+    use mcap::sans_io::{LinearReaderOptions, MessageReadEvent, MessageReader};
+    let options = LinearReaderOptions::default()
+        .with_record_length_limit(bytes.len().max(RECORD_LENGTH_LIMIT))
+        .with_validate_chunk_crcs(true);
+    let mut reader = MessageReader::new_with_options(options);
+    let mut rest = bytes;
+    std::iter::from_fn(move || loop {
+        match reader.next_event()? {
+            Ok(MessageReadEvent::ReadRequest(need)) => {
+                let n = need.min(rest.len());
+                reader.insert(n).copy_from_slice(&rest[..n]);
+                reader.notify_read(n);
+                rest = &rest[n..];
+            }
+            Ok(MessageReadEvent::Message(message)) => return Some(Ok(message)),
+            Err(error) => return Some(Err(error)),
+        }
+    })
+}
 use crate::formats::episode_log::{
     CONFIG_ATTACHMENT, EPISODE_FORMAT, EPISODE_METADATA, TOPIC_HEIGHTMAP, TOPIC_OUTCOME, TOPIC_PROBE, TOPIC_PUSH,
 };
@@ -163,9 +193,7 @@ impl EpisodeLog {
         let mut outcomes = Vec::new();
         let mut probes = Vec::new();
         let mut resolution = None;
-        let stream = mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::ValidateChunkCrcs.into())
-            .map_err(mcap_err)?;
-        for message in stream {
+        for message in messages(&bytes) {
             let message = message.map_err(|e| Self::input_error(path, format!("is damaged: {e}")))?;
             let decode_error = |e: prost::DecodeError| {
                 Self::input_error(path, format!("{}: message {} does not decode: {e}", message.channel.topic, message.sequence))

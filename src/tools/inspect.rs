@@ -34,7 +34,7 @@ pub fn read_mcap(path: &Path) -> Result<McapReport> {
     })?;
     let mut counts: BTreeMap<u16, u64> = BTreeMap::new();
     let (mut start_ns, mut end_ns) = (u64::MAX, 0u64);
-    for message in mcap::MessageStream::new(&bytes).map_err(mcap_err)? {
+    for message in crate::formats::episode_read::messages(&bytes) {
         let message = message.map_err(mcap_err)?;
         *counts.entry(message.channel.id).or_default() += 1;
         start_ns = start_ns.min(message.log_time);
