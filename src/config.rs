@@ -930,6 +930,7 @@ impl SimulationConfig {
             ("simulation.physics_rate_hz", s.physics_rate_hz as u64),
             ("simulation.solver_iterations", s.solver_iterations as u64),
             ("simulation.max_pushes", s.max_pushes as u64),
+            ("simulation.episodes", s.episodes as u64),
             ("simulation.tf_rate_hz", s.tf_rate_hz as u64),
             ("simulation.mcap_chunk_bytes", s.mcap_chunk_bytes),
         ] {

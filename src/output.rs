@@ -13,7 +13,7 @@ pub const TEMP_SUFFIX: &str = ".tmp";
 /// (`owned(name)`) are removed: anything else stops the run, so a mistyped `--out` never deletes
 /// foreign data.
 pub fn prepare_dir(dir: &Path, force: bool, owned: impl Fn(&str) -> bool) -> Result<()> {
-    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    create_out_dir(dir)?;
     let mut existing = Vec::new();
     for entry in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
         let entry = entry.map_err(|e| Error::io(dir, e))?;
@@ -59,6 +59,18 @@ pub fn prepare_dir(dir: &Path, force: bool, owned: impl Fn(&str) -> bool) -> Res
         removed.map_err(|e| Error::io(&path, e))?;
     }
     Ok(())
+}
+
+/// Creates the output directory `dir` (and its parents); an existing file there is refused by
+/// name rather than with the bare "File exists" of the system call.
+pub fn create_out_dir(dir: &Path) -> Result<()> {
+    if dir.exists() && !dir.is_dir() {
+        return Err(Error::Output {
+            path: dir.to_path_buf(),
+            problem: "is a file, not a directory: --out names the directory the stage writes its outputs into".into(),
+        });
+    }
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))
 }
 
 /// The temporary name an output is written under until it is complete: `<path>.tmp`.

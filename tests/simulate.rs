@@ -94,6 +94,7 @@ fn bad_configs_are_refused_with_the_field_named() {
         ("heightmap_resolution = 32", "heightmap_resolution = 160000", "world.heightmap_resolution"),
         ("heightmap_resolution = 32", "heightmap_resolution = 32\ncolour = 3", "colour"),
         ("blocks_per_scenario = 5", "blocks_per_scenario = 0", "world.blocks_per_scenario"),
+        ("episodes = 3", "episodes = 0", "simulation.episodes"),
         ("max_pushes = 8", "max_pushes = -2", "simulation.max_pushes"),
         ("push_length_m = 0.10", "push_length_m = -0.1", "world.push_length_m"),
         ("box_inner_width_m = 0.15", "box_inner_width_m = 0.4", "world.box_inner_width_m"),
@@ -119,6 +120,21 @@ fn bad_configs_are_refused_with_the_field_named() {
         assert!(stderr.contains(&format!("bad-{i}.toml")), "the error does not name the file:\n{stderr}");
         assert!(!out.exists(), "{to}: an output directory was created");
     }
+}
+
+/// An --out that is an existing file is refused by name, and the file is left as it was.
+#[test]
+fn an_out_that_is_a_file_is_refused_with_the_reason() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("not-a-dir");
+    std::fs::write(&file, b"keep me").unwrap();
+    let output = pushbox().args(["simulate", "--config"]).arg(tiny_config()).arg("--out").arg(&file).output().unwrap();
+    assert_refused(&output, &["not-a-dir", "is a file, not a directory"]);
+    let episodes = dir.path().join("episodes");
+    simulate(&episodes, &tiny_config(), 1, 1);
+    let output = pushbox().args(["extract", "--episodes"]).arg(&episodes).arg("--out").arg(&file).output().unwrap();
+    assert_refused(&output, &["not-a-dir", "is a file, not a directory"]);
+    assert_eq!(std::fs::read(&file).unwrap(), b"keep me");
 }
 
 #[test]

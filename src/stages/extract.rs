@@ -428,7 +428,7 @@ impl Drop for TempFiles {
 /// outputs are refused without `--force`.
 fn prepare_outputs(options: &ExtractOptions) -> Result<[PathBuf; 3]> {
     let outputs = [EXPERIENCES, EPISODES, DATASET].map(|name| options.out.join(name));
-    std::fs::create_dir_all(&options.out).map_err(|e| Error::io(&options.out, e))?;
+    crate::output::create_out_dir(&options.out)?;
     for path in outputs.iter().chain([&options.out.join(PROBES)]) {
         let stale = temp_path(path);
         if stale.exists() {
@@ -444,8 +444,6 @@ fn prepare_outputs(options: &ExtractOptions) -> Result<[PathBuf; 3]> {
     Ok(outputs)
 }
 
-/// The reference configuration and where it came from: `--config`, or the first readable log's
-/// attached config.
 /// The dataset's configuration: the first readable log's attached one, with `--config`'s
 /// rewards when it is given (its world must be the logs' own).
 fn reference_config(options: &ExtractOptions, files: &[PathBuf]) -> Result<(Config, String)> {
