@@ -238,6 +238,27 @@ fn flipped_bits_and_cuts_anywhere_in_a_log_are_errors_or_skips_never_crashes() {
     }
 }
 
+/// A non-finite height in a log is refused where it enters, naming the file, the message and the
+/// pixel, and `--skip-bad` leaves that log out.
+#[test]
+fn a_log_with_a_nan_height_is_refused_naming_the_message_and_pixel() {
+    let dir = tempfile::tempdir().unwrap();
+    let episodes = tiny_episodes(dir.path(), 2);
+    let bad = dir.path().join("bad");
+    std::fs::create_dir_all(&bad).unwrap();
+    std::fs::copy(episodes.join("episode-000000.mcap"), bad.join("episode-000000.mcap")).unwrap();
+    let pristine = std::fs::read(episodes.join("episode-000001.mcap")).unwrap();
+    std::fs::write(bad.join("episode-000001.mcap"), log_with_height(&pristine, 2, f32::NAN)).unwrap();
+    let out = dir.path().join("out");
+    let output = extract(&bad, &out, &[]);
+    assert_refused_leaving_nothing(&output, &out, "episode-000001.mcap");
+    assert_refused(&output, &["/heightmap message 2 holds NaN at row 0, column 5", "finite"]);
+    let output = extract(&bad, &out, &["--skip-bad"]);
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let info: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("dataset.json")).unwrap()).unwrap();
+    assert_eq!(info["total_episodes"], 1);
+}
+
 /// A finished MCAP file with the episode metadata but no `/push` channel.
 /// A hand-made log with only a `/heightmap` channel, whose `episode` metadata has `format`.
 fn log_without_push_topic(format: &str) -> Vec<u8> {
@@ -307,16 +328,38 @@ fn shards_simulated_as_separate_jobs_extract_to_the_same_dataset() {
 /// A copy of a log with one entry of its `episode` metadata replaced (messages and attachments
 /// as they were), written with the official mcap crate.
 fn log_with_metadata(bytes: &[u8], key: &str, value: &str) -> Vec<u8> {
+    rewritten_log(bytes, Some((key, value)), None)
+}
+
+/// A copy of a log whose `/heightmap` message `map` has the height `value` at pixel 5.
+fn log_with_height(bytes: &[u8], map: u32, value: f32) -> Vec<u8> {
+    rewritten_log(bytes, None, Some((map, value)))
+}
+
+fn rewritten_log(bytes: &[u8], metadata: Option<(&str, &str)>, height: Option<(u32, f32)>) -> Vec<u8> {
+    use prost::Message as _;
     let summary = mcap::read::Summary::read(bytes).unwrap().expect("a summary section");
     let mut cursor = std::io::Cursor::new(Vec::new());
     {
         let mut writer = mcap::Writer::new(&mut cursor).unwrap();
+        let mut maps = 0;
         for message in mcap::MessageStream::new(bytes).unwrap() {
-            writer.write(&message.unwrap()).unwrap();
+            let mut message = message.unwrap();
+            if message.channel.topic == "/heightmap" {
+                if let Some((_, value)) = height.filter(|&(map, _)| map == maps) {
+                    let mut image = foxglove::messages::RawImage::decode(message.data.as_ref()).unwrap();
+                    let mut data = image.data.to_vec();
+                    data[20..24].copy_from_slice(&value.to_le_bytes());
+                    image.data = data.into();
+                    message.data = std::borrow::Cow::Owned(image.encode_to_vec());
+                }
+                maps += 1;
+            }
+            writer.write(&message).unwrap();
         }
         for index in &summary.metadata_indexes {
             let mut record = mcap::read::metadata(bytes, index).unwrap();
-            if record.name == "episode" {
+            if let (Some((key, value)), "episode") = (metadata, record.name.as_str()) {
                 record.metadata.insert(key.to_string(), value.to_string());
             }
             writer.write_metadata(&record).unwrap();

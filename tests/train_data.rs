@@ -34,4 +34,23 @@ fn an_extracted_table_loads_for_training_and_bad_tables_are_refused() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("lacks the required columns"), "{err}");
+
+    // A non-finite reward (a table edited by hand) is refused where it enters, naming the file,
+    // the column and the row's push index, not left to surface as a diverging loss.
+    let edited = dir.path().join("edited.parquet");
+    let script = "import sys, pyarrow as pa, pyarrow.parquet as pq\n\
+                  t = pq.read_table(sys.argv[1])\n\
+                  i = t.schema.get_field_index('reward_push')\n\
+                  values = t.column(i).to_pylist()\n\
+                  values[3] = float('nan')\n\
+                  t = t.set_column(i, 'reward_push', pa.array(values, pa.float32()))\n\
+                  pq.write_table(t, sys.argv[2], compression='zstd')\n\
+                  print(t.column('index')[3].as_py())\n";
+    let output = std::process::Command::new(python()).args(["-c", script]).arg(&table).arg(&edited).output().unwrap();
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let index = String::from_utf8_lossy(&output.stdout).trim().to_string();
+    let err = pushbox::model::data::load_experiences(&edited, 32).unwrap_err().to_string();
+    for wanted in ["edited.parquet", "`reward_push` holds NaN", &format!("push index {index}")] {
+        assert!(err.contains(wanted), "{err} lacks {wanted}");
+    }
 }

@@ -263,6 +263,20 @@ impl EpisodeLog {
                 format!("heightmaps are {} px but the metadata says {res}", self.resolution),
             ));
         }
+        // A non-finite height would pass into the rewards and the training data unnoticed.
+        if let Some(at) = self.heightmaps.iter().position(|v| !v.is_finite()) {
+            let plane = res * res;
+            let (map, pixel) = (at / plane.max(1), at % plane.max(1));
+            return Err(Self::input_error(
+                &self.path,
+                format!(
+                    "{TOPIC_HEIGHTMAP} message {map} holds {} at row {}, column {}; expected finite heights",
+                    self.heightmaps[at],
+                    pixel / res.max(1),
+                    pixel % res.max(1)
+                ),
+            ));
+        }
         for (i, (push, outcome)) in self.pushes.iter().zip(&self.outcomes).enumerate() {
             if push.step as usize != i || outcome.step as usize != i {
                 return Err(Self::input_error(&self.path, format!("push {i} is out of order")));

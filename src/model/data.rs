@@ -156,15 +156,32 @@ impl Experiences {
             }
             self.action.push((k as u32, r as u32, c as u32));
         }
-        self.reward_change.extend(primitive!(column::REWARD_CHANGE, Float32Type));
-        self.reward_push.extend(primitive!(column::REWARD_PUSH, Float32Type));
+        let first_index = self.index.len() - batch.num_rows();
+        let finite = |values: Vec<f32>, name: &str, per_row: usize| -> Result<Vec<f32>> {
+            match values.iter().position(|v| !v.is_finite()) {
+                None => Ok(values),
+                Some(at) => Err(Error::Input {
+                    path: path.clone(),
+                    problem: format!(
+                        "column `{name}` holds {} in the row of push index {}; expected finite values",
+                        values[at],
+                        self.index[first_index + at / per_row]
+                    ),
+                }),
+            }
+        };
+        let reward_change = finite(primitive!(column::REWARD_CHANGE, Float32Type), column::REWARD_CHANGE, 1)?;
+        let reward_push = finite(primitive!(column::REWARD_PUSH, Float32Type), column::REWARD_PUSH, 1)?;
+        self.reward_change.extend(reward_change);
+        self.reward_push.extend(reward_push);
         let terminated = column(column::TERMINATED)?;
         let terminated = terminated.as_boolean_opt().ok_or_else(|| wrong(column::TERMINATED))?;
         self.terminated.extend((0..terminated.len()).map(|i| terminated.value(i)));
-        self.heightmap
-            .extend(flat_heightmaps(column(column::HEIGHTMAP)?.as_ref(), &path, column::HEIGHTMAP, resolution)?);
-        self.next_heightmap
-            .extend(flat_heightmaps(column(column::NEXT_HEIGHTMAP)?.as_ref(), &path, column::NEXT_HEIGHTMAP, resolution)?);
+        let plane = resolution * resolution;
+        let heightmap = flat_heightmaps(column(column::HEIGHTMAP)?.as_ref(), &path, column::HEIGHTMAP, resolution)?;
+        self.heightmap.extend(finite(heightmap, column::HEIGHTMAP, plane)?);
+        let next = flat_heightmaps(column(column::NEXT_HEIGHTMAP)?.as_ref(), &path, column::NEXT_HEIGHTMAP, resolution)?;
+        self.next_heightmap.extend(finite(next, column::NEXT_HEIGHTMAP, plane)?);
         Ok(())
     }
 }

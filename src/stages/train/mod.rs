@@ -442,16 +442,19 @@ impl<'o> Trainer<'o> {
                 let loss = loss.expect("at least one loss term");
                 let value: f32 = loss.clone().into_scalar();
                 if !value.is_finite() {
+                    let kept = match self.state.epochs_done {
+                        0 => "no checkpoint was written yet".to_string(),
+                        done => format!("the last checkpoint (after epoch {done}) is kept"),
+                    };
                     return Err(Error::Invalid(format!(
                         "the training loss became {value} in epoch {epoch}, batch {} (terms: {}); lower \
-                         train.learning_rate or check the data; the last checkpoint (after epoch {}) is kept",
+                         train.learning_rate or check the data; {kept}",
                         batches_done + 1,
                         terms
                             .iter()
                             .map(|(t, v)| format!("{} {}", t.name(), v.clone().into_scalar::<f32>()))
                             .collect::<Vec<_>>()
                             .join(", "),
-                        self.state.epochs_done
                     )));
                 }
                 sums.total += value as f64;
