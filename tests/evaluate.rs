@@ -161,6 +161,36 @@ fn the_greedy_oracle_is_deterministic_and_reports_its_cost() {
     assert!(check_rows_and_summary(&edge, 1)["timing"].get("candidate_pushes_per_state").is_none());
 }
 
+/// Weights from another training run (same architecture, another seed) put beside a model's
+/// config.json are refused: the weights' metadata names their run, and it is not the card's.
+#[test]
+fn weights_of_another_training_run_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let other = dir.path().join("other");
+    run_ok(
+        pushbox()
+            .args(["train", "--config"])
+            .arg(tiny_config())
+            .arg("--data")
+            .arg(tiny_dataset().join("experiences.parquet"))
+            .arg("--out")
+            .arg(&other)
+            .args(["--epochs", "1", "--seed", "7"]),
+    );
+    let mixed = dir.path().join("mixed");
+    std::fs::create_dir_all(&mixed).unwrap();
+    for file in ["config.json", "metrics.parquet"] {
+        std::fs::copy(model_dir().join(file), mixed.join(file)).unwrap();
+    }
+    std::fs::copy(other.join("weights.safetensors"), mixed.join("weights.safetensors")).unwrap();
+    let out = dir.path().join("eval");
+    let output = evaluate(&out, &["--model", mixed.to_str().unwrap()]);
+    assert_refused(&output, &["weights.safetensors", "belongs to another model", "run_fingerprint"]);
+    assert!(!out.join("summary.json").exists());
+    // The other model's own directory still evaluates.
+    evaluate_ok(&dir.path().join("eval-other"), &["--model", other.to_str().unwrap(), "--scenarios", "1"]);
+}
+
 #[test]
 fn a_trained_model_evaluates_and_its_rollouts_pass_the_external_checks() {
     let dir = tempfile::tempdir().unwrap();

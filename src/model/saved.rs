@@ -226,6 +226,70 @@ pub struct LoadedModel {
     pub model: PushModel,
 }
 
+/// The identity of a training run: its train section, world and data (the experience table's
+/// sha256, with the probes' as `TABLE+PROBES`). A checkpoint and the weights carry it, so that a
+/// resume or a model directory cannot mix runs.
+pub fn run_fingerprint(train: &TrainConfig, world: &WorldConfig, data_identity: &str) -> String {
+    crate::provenance::sha256_hex(
+        serde_json::json!({
+            "train": train,
+            "world": world,
+            "data_sha256": data_identity,
+        })
+        .to_string()
+        .as_bytes(),
+    )
+}
+
+/// The `pushbox` entry of a safetensors file's header metadata, when it has one.
+fn weights_metadata(path: &Path) -> Result<Option<serde_json::Value>> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| Error::Input {
+        path: path.to_path_buf(),
+        problem: format!("is not a safetensors file: {e}"),
+    })?;
+    let Some(entry) = header.metadata().as_ref().and_then(|m| m.get("pushbox")) else {
+        return Ok(None);
+    };
+    serde_json::from_str(entry).map(Some).map_err(|e| Error::Input {
+        path: path.to_path_buf(),
+        problem: format!("has a `pushbox` metadata entry that is not JSON: {e}"),
+    })
+}
+
+/// Refuses weights written for another model than `card` describes: another variant, encoding
+/// or resolution, or (same architecture) another training run.
+fn check_weights_belong(path: &Path, card: &ModelCard) -> Result<()> {
+    let Some(metadata) = weights_metadata(path)? else {
+        return Ok(());
+    };
+    let data_identity = match &card.data.probes {
+        Some(probes) => format!("{}+{}", card.data.sha256, probes.sha256),
+        None => card.data.sha256.clone(),
+    };
+    let expected = [
+        ("variant", serde_json::json!(card.variant.name())),
+        ("encoding", serde_json::json!(card.train.encoding)),
+        ("resolution", serde_json::json!(card.network.resolution)),
+        ("run_fingerprint", serde_json::json!(run_fingerprint(&card.train, &card.world, &data_identity))),
+    ];
+    for (key, want) in expected {
+        match metadata.get(key) {
+            Some(found) if *found != want => {
+                return Err(Error::Input {
+                    path: path.to_path_buf(),
+                    problem: format!(
+                        "belongs to another model: its metadata says {key} {found} but {CARD_FILE} describes {want}{}",
+                        if key == "run_fingerprint" { " (the training run: train section, world and data)" } else { "" }
+                    ),
+                });
+            }
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
 /// Reads `dir/config.json` and `dir/weights.safetensors` onto `device`.
 pub fn load_model(dir: &Path, device: &Device) -> Result<LoadedModel> {
     let card_path = dir.join(CARD_FILE);
@@ -270,6 +334,7 @@ pub fn load_model(dir: &Path, device: &Device) -> Result<LoadedModel> {
             ),
         });
     }
+    check_weights_belong(&weights_path, &card)?;
     let mut model = PushModel::new(&card.network, card.mask_network.as_ref(), device);
     model.load_safetensors(&weights_path)?;
     Ok(LoadedModel {

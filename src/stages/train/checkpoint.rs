@@ -48,17 +48,7 @@ pub(super) fn is_checkpoint_entry(name: &str) -> bool {
 }
 
 /// What identifies a run for `--resume`: its data and every setting that shapes the weights.
-pub(super) fn fingerprint(train: &crate::config::TrainConfig, world: &crate::config::WorldConfig, data_sha256: &str) -> String {
-    crate::provenance::sha256_hex(
-        serde_json::json!({
-            "train": train,
-            "world": world,
-            "data_sha256": data_sha256,
-        })
-        .to_string()
-        .as_bytes(),
-    )
-}
+pub(super) use crate::model::saved::run_fingerprint as fingerprint;
 
 /// The checkpoint to resume from in model directory `out` (the finished one, else a complete
 /// `checkpoint.tmp/` a kill left), refused when its run's fingerprint differs.
