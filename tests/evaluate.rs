@@ -9,21 +9,27 @@ use std::sync::OnceLock;
 
 use common::*;
 
+/// Trains a one-epoch tiny model on the committed tiny dataset into `out`.
+fn train_tiny(out: &Path, extra: &[&str]) {
+    run_ok(
+        pushbox()
+            .args(["train", "--config"])
+            .arg(tiny_config())
+            .arg("--data")
+            .arg(tiny_dataset().join("experiences.parquet"))
+            .arg("--out")
+            .arg(out)
+            .args(["--epochs", "1"])
+            .args(extra),
+    );
+}
+
 /// A model trained on the committed tiny dataset (run seed 1), made once for this file.
 fn trained_model() -> &'static Path {
     static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
     DIR.get_or_init(|| {
         let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap();
-        run_ok(
-            pushbox()
-                .args(["train", "--config"])
-                .arg(tiny_config())
-                .arg("--data")
-                .arg(tiny_dataset().join("experiences.parquet"))
-                .arg("--out")
-                .arg(dir.path().join("model"))
-                .args(["--epochs", "1"]),
-        );
+        train_tiny(&dir.path().join("model"), &[]);
         dir
     })
     .path()
@@ -167,16 +173,7 @@ fn the_greedy_oracle_is_deterministic_and_reports_its_cost() {
 fn weights_of_another_training_run_are_refused() {
     let dir = tempfile::tempdir().unwrap();
     let other = dir.path().join("other");
-    run_ok(
-        pushbox()
-            .args(["train", "--config"])
-            .arg(tiny_config())
-            .arg("--data")
-            .arg(tiny_dataset().join("experiences.parquet"))
-            .arg("--out")
-            .arg(&other)
-            .args(["--epochs", "1", "--seed", "7"]),
-    );
+    train_tiny(&other, &["--seed", "7"]);
     let mixed = dir.path().join("mixed");
     std::fs::create_dir_all(&mixed).unwrap();
     for file in ["config.json", "metrics.parquet"] {

@@ -480,17 +480,8 @@ fn logs_config(options: &ExtractOptions, files: &[PathBuf]) -> Result<(Config, S
 /// A decoded log that belongs in the dataset: the dataset's resolution, the reference world
 /// and rewards (unless `--config` overrides them), a valid episode description.
 fn check_log(rows: EpisodeRows, options: &ExtractOptions, reference: &Config, key: &str, config_origin: &str) -> Result<EpisodeRows> {
-    let resolution = reference.world.heightmap_resolution as usize;
+    // Its resolution was checked by `decode`, before the rewards read its maps.
     let path = &rows.log.path;
-    if rows.log.resolution != resolution {
-        return Err(Error::Input {
-            path: path.clone(),
-            problem: format!(
-                "has {0} x {0} heightmaps but the dataset is {resolution} x {resolution} (logs of two resolutions are mixed)",
-                rows.log.resolution
-            ),
-        });
-    }
     let attached = attached_config(&rows.log)?;
     // With --config the rewards are its own; the world must still be every log's.
     let mismatch = match options.config {
