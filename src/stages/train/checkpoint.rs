@@ -180,6 +180,31 @@ mod tests {
         std::fs::write(dir.join(STATE_FILE), serde_json::to_vec(state).unwrap()).unwrap();
     }
 
+    /// The state's losses come back from state.json with the bits they were written with, so a
+    /// resumed run's metrics equal an uninterrupted run's byte for byte (serde_json's default
+    /// float parsing is off by an ulp for some values; `float_roundtrip` makes it exact).
+    #[test]
+    fn the_state_file_round_trips_every_float_bit_for_bit() {
+        let mut x = 0x9E37_79B9_7F4A_7C15u64;
+        let values: Vec<f64> = (0..20_000)
+            .map(|_| {
+                x ^= x << 13;
+                x ^= x >> 7;
+                x ^= x << 17;
+                // Loss-like magnitudes, every mantissa bit random.
+                f64::from_bits((x & 0x000F_FFFF_FFFF_FFFF) | (1019u64 + (x >> 60)) << 52)
+            })
+            .collect();
+        let mut original = state("run", 1);
+        original.best_validation_loss = values[0];
+        original.train_seconds = values[1];
+        let text = serde_json::to_string_pretty(&(&original, &values)).unwrap();
+        let (back, back_values): (CheckpointState, Vec<f64>) = serde_json::from_str(&text).unwrap();
+        assert_eq!(back.best_validation_loss.to_bits(), original.best_validation_loss.to_bits());
+        let differing = values.iter().zip(&back_values).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
+        assert_eq!(differing, 0, "{differing} of {} values changed through JSON", values.len());
+    }
+
     #[test]
     fn resume_finds_the_checkpoint_of_the_same_run_only() {
         let out = tempfile::tempdir().unwrap();
