@@ -120,6 +120,24 @@ fn a_tiny_run_gives_a_complete_self_contained_report_that_a_browser_renders() {
 fn unreachable_models_and_bad_lists_are_reported_clearly() {
     let dir = tempfile::tempdir().unwrap();
     let evals = tiny_run(dir.path());
+    // Another model trained into the evaluated model's directory: its card would describe the
+    // evaluation's rows as another model's, so the report checks the hashes and states the gap.
+    let model = dir.path().join("models/mhead-visenc");
+    run_ok(
+        pushbox()
+            .args(["train", "--config"])
+            .arg(tiny_config())
+            .arg("--data")
+            .arg(dir.path().join("experiences.parquet"))
+            .arg("--out")
+            .arg(&model)
+            .args(["--epochs", "1", "--model", "shead", "--encoding", "botenc", "--force"]),
+    );
+    let out = dir.path().join("report-replaced");
+    run_ok(pushbox().args(["report", "--out"]).arg(&out).args(&evals));
+    let markdown = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(markdown.contains("is not the one evaluated"), "{markdown}");
+    assert!(!markdown.contains("| shead |"), "the replaced model's variant is reported:\n{markdown}");
     // The model directory disappears: the report still renders, stating the gap.
     std::fs::remove_dir_all(dir.path().join("models")).unwrap();
     let out = dir.path().join("report");

@@ -133,6 +133,16 @@ fn read_scenarios(path: &Path) -> Result<Vec<Scenario>> {
     Ok(out)
 }
 
+/// The first of the model's files whose sha256 is not the one the evaluation recorded (unreadable
+/// counts as changed).
+fn changed_model_file(dir: &Path, identity: &crate::formats::evaluation::ModelIdentity) -> Option<&'static str> {
+    use crate::model::saved::{CARD_FILE, WEIGHTS_FILE};
+    [(CARD_FILE, &identity.config_json_sha256), (WEIGHTS_FILE, &identity.weights_sha256)]
+        .into_iter()
+        .find(|(file, recorded)| crate::provenance::file_sha256(&dir.join(file)).ok().as_ref() != Some(*recorded))
+        .map(|(file, _)| file)
+}
+
 fn load_evaluation(dir: &Path, gaps: &mut Vec<String>) -> Result<Evaluation> {
     let summary = EvaluationSummary::read(dir)?;
     let scenarios = read_scenarios(&dir.join(SCENARIOS_FILE))?;
@@ -143,6 +153,13 @@ fn load_evaluation(dir: &Path, gaps: &mut Vec<String>) -> Result<Evaluation> {
             None => gaps.push(format!("{}: summary.json names no model directory", dir.display())),
             Some(identity) => match load_model(&identity.dir, &burn::tensor::Device::flex()) {
                 Err(e) => gaps.push(format!("{name}: its model is not reachable ({e}); score maps and learning curve left out")),
+                // The directory is named as evaluate was given it; whatever is found there now must
+                // be the model that was evaluated, or its card would describe another model's rows.
+                Ok(loaded) if let Some(changed) = changed_model_file(&loaded.dir, identity) => gaps.push(format!(
+                    "{name}: the model found at {} is not the one evaluated (its {changed} differs from the sha256 \
+                     in summary.json); its card, score maps and learning curve left out",
+                    loaded.dir.display()
+                )),
                 Ok(loaded) => {
                     let metrics = match crate::formats::metrics::read_learning_curve(&loaded.dir.join(METRICS_FILE)) {
                         Ok(m) => m,
