@@ -90,16 +90,40 @@ impl GreedyOraclePolicy {
         self.simulated as f64 / self.states.max(1) as f64
     }
 
-    fn score(&mut self, context: &PolicyContext, action: Action, after: &mut Vec<f32>) -> Score {
+    /// The outcome of `action` tried on a snapshot of the state; `before` is the state's own
+    /// d^M, the same for every candidate.
+    fn score(&mut self, context: &PolicyContext, state: &StateTarget, action: Action, after: &mut Vec<f32>) -> Score {
         let mut copy = context.world.snapshot();
         let plan = copy.plan_push(action, context.hm1);
         let report = copy.push(&plan, |_| {});
         copy.render_hm1(after);
         self.simulated += 1;
+        let after_distance = self.rewards.mean_distance(after, state.box_u, state.box_v);
+        let rewards = self.rewards.transition_with_distances(
+            context.hm1,
+            after,
+            state.before_distance,
+            after_distance,
+            report.new_in_box,
+            report.new_on_floor,
+        );
+        Score { reward_push: rewards.reward_push, reward_change: rewards.reward_change }
+    }
+}
+
+/// What every candidate of one state is scored against: the box's pixel position and the
+/// state's d^M.
+struct StateTarget {
+    box_u: f64,
+    box_v: f64,
+    before_distance: f32,
+}
+
+impl StateTarget {
+    fn new(rewards: &RewardModel, context: &PolicyContext) -> Self {
         let (x, y) = context.world.box_placement.p_box_m();
         let (box_u, box_v) = context.world.frame.world_to_uv(x, y);
-        let rewards = self.rewards.transition(context.hm1, after, box_u, box_v, report.new_in_box, report.new_on_floor);
-        Score { reward_push: rewards.reward_push, reward_change: rewards.reward_change }
+        Self { box_u, box_v, before_distance: rewards.mean_distance(context.hm1, box_u, box_v) }
     }
 }
 
@@ -113,10 +137,11 @@ impl PushPolicy for GreedyOraclePolicy {
             let action = crate::sim::explore::random_action(context.world.frame.resolution as u32, rng);
             return Ok(Choice::plain(action, PushSource::Random));
         };
+        let state = StateTarget::new(&self.rewards, context);
         let mut after = Vec::with_capacity(context.hm1.len());
-        let mut best = (first, self.score(context, first, &mut after));
+        let mut best = (first, self.score(context, &state, first, &mut after));
         for &action in &candidates[1..] {
-            let score = self.score(context, action, &mut after);
+            let score = self.score(context, &state, action, &mut after);
             // Strictly better only: ties keep the earlier candidate.
             if score > best.1 {
                 best = (action, score);

@@ -122,20 +122,20 @@ fn dataset_key(config: &Config) -> String {
 }
 
 fn world_key(world: &WorldConfig) -> String {
-    let mut world = world.clone();
-    world.box_inner_width_range_m = None;
-    format!("{world:?}")
+    format!("{:?}", comparable_world(world))
+}
+
+/// The world without its box-width range, which only draws scenarios: what a dataset's logs and
+/// `--config` must agree on.
+fn comparable_world(world: &WorldConfig) -> WorldConfig {
+    WorldConfig { box_inner_width_range_m: None, ..world.clone() }
 }
 
 /// Refuses `--config` when its world contradicts the logs' own: the logs were simulated in
 /// theirs, so the rewards recomputed in another would silently be those of a different scene.
 /// Names the first field that differs, with both values.
 fn check_same_world(logs: &WorldConfig, logs_origin: &str, given: &WorldConfig, given_path: &Path) -> Result<()> {
-    let table = |world: &WorldConfig| -> toml::Table {
-        let mut world = world.clone();
-        world.box_inner_width_range_m = None;
-        toml::Table::try_from(&world).unwrap_or_default()
-    };
+    let table = |world: &WorldConfig| toml::Table::try_from(comparable_world(world)).unwrap_or_default();
     let (ours, theirs) = (table(given), table(logs));
     let mut keys: Vec<&String> = ours.keys().chain(theirs.keys()).collect();
     keys.sort();
