@@ -673,21 +673,14 @@ pub enum ProbeRule {
     Edge,
     /// Uniform over all 16 x res x res actions.
     Random,
+    /// Uniform over the pushes that aim at objects: the edge proposals and pushes in all 16
+    /// directions from behind object pixels on a 2 cm grid (the greedy oracle's candidates).
+    Objects,
 }
 
 impl ProbeRule {
     pub fn is_default(&self) -> bool {
         *self == ProbeRule::default()
-    }
-
-    /// The share of uniform random pushes this rule draws (the rest from the edge heuristic);
-    /// None: the config's `random_push_fraction`.
-    pub fn random_fraction(&self) -> Option<f64> {
-        match self {
-            ProbeRule::Exploration => None,
-            ProbeRule::Edge => Some(0.0),
-            ProbeRule::Random => Some(1.0),
-        }
     }
 }
 

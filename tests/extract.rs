@@ -97,7 +97,7 @@ fn damaged_or_mismatched_logs_are_refused_with_the_file_named() {
     let case = |name: &str, bytes: &[u8]| {
         let case_dir = dir.path().join(name);
         std::fs::create_dir_all(&case_dir).unwrap();
-        for f in ["episode-000000.mcap", "episode-000002.mcap"] {
+        for f in ["episode-000000.mcap", "episode-000002.mcap", "simulate.json"] {
             std::fs::copy(episodes.join(f), case_dir.join(f)).unwrap();
         }
         std::fs::write(case_dir.join("episode-000001.mcap"), bytes).unwrap();
@@ -208,7 +208,9 @@ fn flipped_bits_and_cuts_anywhere_in_a_log_are_errors_or_skips_never_crashes() {
     let pristine = std::fs::read(episodes.join("episode-000001.mcap")).unwrap();
     let case_dir = dir.path().join("case");
     std::fs::create_dir_all(&case_dir).unwrap();
-    std::fs::copy(episodes.join("episode-000000.mcap"), case_dir.join("episode-000000.mcap")).unwrap();
+    for f in ["episode-000000.mcap", "simulate.json"] {
+        std::fs::copy(episodes.join(f), case_dir.join(f)).unwrap();
+    }
     let damaged = case_dir.join("episode-000001.mcap");
     let mut cases: Vec<(String, Vec<u8>)> = Vec::new();
     let step = (pristine.len() / 97).max(1);
@@ -246,7 +248,9 @@ fn a_log_with_a_nan_height_is_refused_naming_the_message_and_pixel() {
     let episodes = tiny_episodes(dir.path(), 2);
     let bad = dir.path().join("bad");
     std::fs::create_dir_all(&bad).unwrap();
-    std::fs::copy(episodes.join("episode-000000.mcap"), bad.join("episode-000000.mcap")).unwrap();
+    for f in ["episode-000000.mcap", "simulate.json"] {
+        std::fs::copy(episodes.join(f), bad.join(f)).unwrap();
+    }
     let pristine = std::fs::read(episodes.join("episode-000001.mcap")).unwrap();
     std::fs::write(bad.join("episode-000001.mcap"), log_with_height(&pristine, 2, f32::NAN)).unwrap();
     let out = dir.path().join("out");
@@ -291,6 +295,51 @@ fn log_without_push_topic(format: &str) -> Vec<u8> {
         writer.finish().unwrap();
     }
     cursor.into_inner()
+}
+
+/// Logs that no finished simulate run vouches for (its simulate.json missing, as after an
+/// interrupted run, or listing other logs) are refused naming the directory and the way out;
+/// with --allow-incomplete they are extracted and dataset.json says so.
+#[test]
+fn an_interrupted_or_edited_collection_is_refused_unless_allowed_and_then_recorded() {
+    let dir = tempfile::tempdir().unwrap();
+    let episodes = tiny_episodes(dir.path(), 3);
+    let interrupted = dir.path().join("interrupted");
+    std::fs::create_dir_all(&interrupted).unwrap();
+    for f in ["episode-000000.mcap", "episode-000001.mcap"] {
+        std::fs::copy(episodes.join(f), interrupted.join(f)).unwrap();
+    }
+    let out = dir.path().join("out-interrupted");
+    let output = extract(&interrupted, &out, &[]);
+    assert_refused_leaving_nothing(&output, &out, "interrupted");
+    assert_refused(&output, &["simulate.json", "did not finish", "--allow-incomplete"]);
+
+    // A log deleted from a finished collection.
+    let edited = dir.path().join("edited");
+    std::fs::create_dir_all(&edited).unwrap();
+    for f in ["episode-000000.mcap", "episode-000002.mcap", "simulate.json"] {
+        std::fs::copy(episodes.join(f), edited.join(f)).unwrap();
+    }
+    let out = dir.path().join("out-edited");
+    let output = extract(&edited, &out, &[]);
+    assert_refused_leaving_nothing(&output, &out, "edited");
+    assert_refused(&output, &["1 of its 3 logs missing (episode-000001.mcap)"]);
+
+    // Allowed: extracted, said and recorded.
+    let output = extract(&interrupted, &out, &["--allow-incomplete"]);
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    assert!(String::from_utf8_lossy(&output.stderr).contains("did not finish"), "the warning is not shown");
+    let info: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("dataset.json")).unwrap()).unwrap();
+    assert_eq!(info["total_episodes"], 2);
+    let recorded = &info["provenance"]["incomplete"][0];
+    assert_eq!(recorded["logs"], 2);
+    assert!(recorded["problem"].as_str().unwrap().contains("no simulate.json"), "{recorded}");
+
+    // A complete collection records nothing of the kind.
+    let out = dir.path().join("out-complete");
+    assert!(extract(&episodes, &out, &[]).status.success());
+    let info: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("dataset.json")).unwrap()).unwrap();
+    assert!(info["provenance"].get("incomplete").is_none());
 }
 
 #[test]
@@ -381,12 +430,12 @@ fn a_log_with_an_unknown_block_shape_is_refused_or_skipped_with_the_field_named(
     let same = dir.path().join("same");
     std::fs::create_dir_all(&same).unwrap();
     std::fs::write(same.join("episode-000001.mcap"), log_with_metadata(&pristine, "format", "pushbox.episode/1")).unwrap();
-    let output = extract(&same, &dir.path().join("out-same"), &[]);
+    let output = extract(&same, &dir.path().join("out-same"), &["--allow-incomplete"]);
     assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
 
     let bad = dir.path().join("bad");
     std::fs::create_dir_all(&bad).unwrap();
-    for f in ["episode-000000.mcap", "episode-000002.mcap"] {
+    for f in ["episode-000000.mcap", "episode-000002.mcap", "simulate.json"] {
         std::fs::copy(episodes.join(f), bad.join(f)).unwrap();
     }
     std::fs::write(bad.join("episode-000001.mcap"), log_with_metadata(&pristine, "block_shapes", "0,1,9,2,3")).unwrap();

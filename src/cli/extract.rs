@@ -26,6 +26,10 @@ pub struct ExtractArgs {
     /// Skip damaged or mismatched logs with a warning (listed in dataset.json) instead of failing.
     #[arg(long)]
     pub skip_bad: bool,
+    /// Extract log directories without a finished simulate run's simulate.json (or with logs it
+    /// does not list), recording them in dataset.json, instead of refusing them.
+    #[arg(long)]
+    pub allow_incomplete: bool,
     /// Worker threads (default: all cores). Outputs do not depend on it.
     #[arg(long)]
     pub jobs: Option<usize>,
@@ -39,6 +43,7 @@ pub fn run(args: ExtractArgs) -> Result<()> {
         config,
         force: args.force,
         skip_bad: args.skip_bad,
+        allow_incomplete: args.allow_incomplete,
         jobs: args.jobs,
         progress: true,
     };

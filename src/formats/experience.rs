@@ -215,6 +215,20 @@ pub struct DatasetProvenance {
     pub rewards: RewardsRecord,
     pub inputs: Vec<InputRecord>,
     pub skipped: Vec<Skipped>,
+    /// Log directories extracted without a finished `simulate` run's manifest to vouch for them
+    /// (`extract --allow-incomplete`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub incomplete: Vec<IncompleteCollection>,
+}
+
+/// A directory of logs that its `simulate.json` does not account for.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct IncompleteCollection {
+    pub directory: String,
+    /// What is wrong: no manifest, or the logs it lists against those found.
+    pub problem: String,
+    /// The logs of the directory that were extracted.
+    pub logs: usize,
 }
 
 /// A column of `experiences.parquet` as `dataset.json` lists it.

@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::{Config, ProbeRule};
 use crate::error::Result;
 use crate::rewards::RewardModel;
+use crate::sim::oracle::ObjectPushSampler;
 use crate::seed::splitmix64;
 use crate::sim::policy::{Choice, ExplorationPolicy, PolicyContext, PushPolicy};
 use crate::sim::shapes::SHAPE_COUNT;
@@ -200,7 +201,12 @@ pub fn run_episode(spec: &EpisodeSpec, policy: &mut dyn PushPolicy, observer: &m
         edge_pushes: 0,
         probes: 0,
     };
-    let mut prober = ExplorationPolicy::new(rules.probe_rule.random_fraction());
+    let mut prober: Box<dyn PushPolicy> = match rules.probe_rule {
+        ProbeRule::Exploration => Box::new(ExplorationPolicy::new(None)),
+        ProbeRule::Edge => Box::new(ExplorationPolicy::new(Some(0.0))),
+        ProbeRule::Random => Box::new(ExplorationPolicy::new(Some(1.0))),
+        ProbeRule::Objects => Box::new(ObjectPushSampler::new(&config.rewards)),
+    };
     let mut probe_hm = Vec::with_capacity(hm.len());
     let mut failed: Vec<Action> = Vec::new();
     let mut no_change_streak = 0u32;
@@ -358,13 +364,13 @@ mod tests {
         toml::from_str(&text).unwrap()
     }
 
-    fn rules(max_pushes: u32, probes_per_state: u32) -> EpisodeRules {
+    fn rules(max_pushes: u32, probes_per_state: u32, probe_rule: ProbeRule) -> EpisodeRules {
         EpisodeRules {
             max_pushes,
             no_change_limit: None,
             avoid_failed_repeats: false,
             probes_per_state,
-            probe_rule: ProbeRule::Exploration,
+            probe_rule,
         }
     }
 
@@ -374,12 +380,18 @@ mod tests {
 
     #[test]
     fn probes_leave_the_episode_as_it_was_and_each_equals_that_push_after_a_replay() {
+        for rule in [ProbeRule::Exploration, ProbeRule::Objects] {
+            probes_of_one_rule_leave_the_episode_and_replay(rule);
+        }
+    }
+
+    fn probes_of_one_rule_leave_the_episode_and_replay(rule: ProbeRule) {
         let config = tiny_config();
         let spec = |rules| EpisodeSpec { config: &config, index: 0, seed: 11, rules };
         let mut plain = Collect::default();
-        run_episode(&spec(rules(8, 0)), &mut ExplorationPolicy::new(None), &mut plain).unwrap();
+        run_episode(&spec(rules(8, 0, rule)), &mut ExplorationPolicy::new(None), &mut plain).unwrap();
         let mut probed = Collect::default();
-        let summary = run_episode(&spec(rules(8, 3)), &mut ExplorationPolicy::new(None), &mut probed).unwrap();
+        let summary = run_episode(&spec(rules(8, 3, rule)), &mut ExplorationPolicy::new(None), &mut probed).unwrap();
 
         // The episode itself is the one without probes, bit for bit.
         assert_eq!(probed.pushes, plain.pushes);
@@ -394,7 +406,7 @@ mod tests {
             let n = actions.len();
             actions.sort_by_key(|a| (a.rotation, a.row, a.col));
             actions.dedup();
-            assert_eq!(actions.len(), n, "state {step} repeats a push among its probes");
+            assert_eq!(actions.len(), n, "{rule:?}: state {step} repeats a push among its probes");
         }
 
         // Replaying the performed pushes up to a state and then pushing a probe's action gives
@@ -404,11 +416,11 @@ mod tests {
             let mut script: Vec<Action> = probed.pushes[..*step as usize].to_vec();
             script.push(*action);
             let mut replay = Collect::default();
-            run_episode(&spec(rules(step + 1, 0)), &mut Scripted(script), &mut replay).unwrap();
+            run_episode(&spec(rules(step + 1, 0, rule)), &mut Scripted(script), &mut replay).unwrap();
             assert_eq!(replay.outcomes.last(), Some(outcome), "probe of state {step}");
             assert_eq!(bits(&replay.last), bits(after), "probe of state {step}: the maps differ");
             changed += (bits(after) != bits(&probed.states[*step as usize])) as usize;
         }
-        assert!(changed > 0, "no probe changed the scene, so the replay check compares unchanged maps only");
+        assert!(changed > 0, "{rule:?}: no probe changed the scene, so the replay check compares unchanged maps only");
     }
 }

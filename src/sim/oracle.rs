@@ -2,10 +2,12 @@
 //! on exact snapshots of the world, scores each by its push reward R^p (Eq. 3, extract's reward
 //! code), and performs the best. It is the ceiling of one-step greedy pushing (the paper's method
 //! with gamma = 0 learns R^p and takes its best push) in this world, and it reads the simulator:
-//! a bound to read learned policies against, not a learned policy.
+//! a bound to read learned policies against, not a learned policy. Its candidate pushes, those
+//! that aim at objects, are also a rule for collection's counterfactual probes.
 
 use std::collections::HashSet;
 
+use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::config::{RewardConfig, WorldConfig};
@@ -47,38 +49,9 @@ impl GreedyOraclePolicy {
         }
     }
 
-    /// The candidate pushes of a state, in a fixed order: every edge-heuristic proposal, then
-    /// pushes in all 16 directions from behind object pixels on a 2 cm grid (starting where the
-    /// edge heuristic starts, `simulation.edge_push_offset_m` behind the pixel); without the
-    /// banned pushes and repeats, and thinned evenly to `max_candidates`.
+    /// The candidate pushes of a state ([`object_pushes`]), thinned evenly to `max_candidates`.
     pub fn candidates(&self, context: &PolicyContext) -> Vec<Action> {
-        let frame = &context.world.frame;
-        let n = frame.resolution;
-        let mut all = edge_proposals(context.hm1, frame, context.world_config, context.sim_config);
-        let stride = ((GRID_SPACING_M / frame.pixel_m()).round() as usize).max(1);
-        let offset_px = context.sim_config.edge_push_offset_m / frame.pixel_m();
-        let half = context.world_config.table_side_m / 2.0;
-        let object_above = context.world_config.table_height_m as f32 + self.rewards.config.object_threshold_m as f32;
-        if let Some((first, last)) = frame.centers_within(-half, half) {
-            for row in (first..=last).step_by(stride) {
-                for col in (first..=last).step_by(stride) {
-                    if context.hm1[row * n + col] <= object_above {
-                        continue;
-                    }
-                    for rotation in 0..ROTATIONS {
-                        let theta = push_theta(rotation);
-                        let start_row = (row as f64 - theta.sin() * offset_px).round();
-                        let start_col = (col as f64 - theta.cos() * offset_px).round();
-                        if start_row < 0.0 || start_col < 0.0 || start_row >= n as f64 || start_col >= n as f64 {
-                            continue;
-                        }
-                        all.push(Action { rotation, row: start_row as u32, col: start_col as u32 });
-                    }
-                }
-            }
-        }
-        let mut seen = HashSet::with_capacity(all.len());
-        all.retain(|a| !context.banned.contains(a) && seen.insert((a.rotation, a.row, a.col)));
+        let all = object_pushes(context, self.rewards.config.object_threshold_m);
         if all.len() <= self.max_candidates {
             return all;
         }
@@ -108,6 +81,66 @@ impl GreedyOraclePolicy {
             report.new_on_floor,
         );
         Score { reward_push: rewards.reward_push, reward_change: rewards.reward_change }
+    }
+}
+
+/// The pushes of a state that aim at objects, in a fixed order: every edge-heuristic proposal,
+/// then pushes in all 16 directions from behind object pixels (pixels `object_threshold_m` above
+/// the table top) on a 2 cm grid, starting where the edge heuristic starts,
+/// `simulation.edge_push_offset_m` behind the pixel; without the banned pushes and repeats.
+pub fn object_pushes(context: &PolicyContext, object_threshold_m: f64) -> Vec<Action> {
+    let frame = &context.world.frame;
+    let n = frame.resolution;
+    let mut all = edge_proposals(context.hm1, frame, context.world_config, context.sim_config);
+    let stride = ((GRID_SPACING_M / frame.pixel_m()).round() as usize).max(1);
+    let offset_px = context.sim_config.edge_push_offset_m / frame.pixel_m();
+    let half = context.world_config.table_side_m / 2.0;
+    let object_above = context.world_config.table_height_m as f32 + object_threshold_m as f32;
+    if let Some((first, last)) = frame.centers_within(-half, half) {
+        for row in (first..=last).step_by(stride) {
+            for col in (first..=last).step_by(stride) {
+                if context.hm1[row * n + col] <= object_above {
+                    continue;
+                }
+                for rotation in 0..ROTATIONS {
+                    let theta = push_theta(rotation);
+                    let start_row = (row as f64 - theta.sin() * offset_px).round();
+                    let start_col = (col as f64 - theta.cos() * offset_px).round();
+                    if start_row < 0.0 || start_col < 0.0 || start_row >= n as f64 || start_col >= n as f64 {
+                        continue;
+                    }
+                    all.push(Action { rotation, row: start_row as u32, col: start_col as u32 });
+                }
+            }
+        }
+    }
+    let mut seen = HashSet::with_capacity(all.len());
+    all.retain(|a| !context.banned.contains(a) && seen.insert((a.rotation, a.row, a.col)));
+    all
+}
+
+/// Probe pushes drawn uniformly from a state's [`object_pushes`] (`simulation.probe_rule =
+/// "objects"`): counterfactuals of the pushes that can move something, where the labels are
+/// informative (pushes over bare table already have the free-space term's exact labels).
+pub struct ObjectPushSampler {
+    object_threshold_m: f64,
+}
+
+impl ObjectPushSampler {
+    pub fn new(rewards: &RewardConfig) -> Self {
+        Self { object_threshold_m: rewards.object_threshold_m }
+    }
+}
+
+impl PushPolicy for ObjectPushSampler {
+    fn choose(&mut self, context: &PolicyContext, rng: &mut ChaCha8Rng) -> Result<Choice> {
+        let pushes = object_pushes(context, self.object_threshold_m);
+        let action = if pushes.is_empty() {
+            crate::sim::explore::random_action(context.world.frame.resolution as u32, rng)
+        } else {
+            pushes[rng.random_range(0..pushes.len())]
+        };
+        Ok(Choice::plain(action, PushSource::Policy))
     }
 }
 
@@ -223,5 +256,30 @@ mod tests {
         let banned = [first];
         let context = PolicyContext { banned: &banned, ..context };
         assert_ne!(choose(&context).0, first);
+    }
+
+    /// The `objects` probe rule draws only pushes that aim at a block, never a banned one, and
+    /// from its seed alone.
+    #[test]
+    fn object_probes_aim_at_objects_and_follow_their_seed() {
+        let (world_config, sim_config, world) = scene(&[(0, [-0.05, 0.03]), (4, [0.04, -0.06])]);
+        let mut hm = Vec::new();
+        world.render_hm1(&mut hm);
+        let threshold = RewardConfig::default().object_threshold_m;
+        let context = PolicyContext { hm1: &hm, world: &world, world_config: &world_config, sim_config: &sim_config, banned: &[] };
+        let aimed = object_pushes(&context, threshold);
+        assert!(aimed.len() > 32, "two blocks give many pushes to aim: {}", aimed.len());
+        let draw = |context: &PolicyContext, seed: u64| -> Vec<Action> {
+            let mut sampler = ObjectPushSampler::new(&RewardConfig::default());
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            (0..16).map(|_| sampler.choose(context, &mut rng).unwrap().action).collect()
+        };
+        let drawn = draw(&context, 9);
+        assert!(drawn.iter().all(|a| aimed.contains(a)));
+        assert_eq!(draw(&context, 9), drawn);
+        assert_ne!(draw(&context, 10), drawn);
+        let banned = drawn.clone();
+        let context = PolicyContext { banned: &banned, ..context };
+        assert!(draw(&context, 9).iter().all(|a| !banned.contains(a)));
     }
 }

@@ -24,8 +24,9 @@ use crate::error::{Error, Result};
 use crate::formats::episode_read::EpisodeLog;
 use crate::formats::experience::{
     episode_schema, experience_schema, probe_schema, ColumnRecord, DatasetFiles, DatasetInfo, DatasetProvenance, InputRecord,
-    RewardsRecord, Skipped, TableI, DATASET, EPISODES, EXPERIENCES, FORMAT, PROBES, SOURCES,
+    IncompleteCollection, RewardsRecord, Skipped, TableI, DATASET, EPISODES, EXPERIENCES, FORMAT, PROBES, SOURCES,
 };
+use crate::formats::collection::{RunSummary, MANIFEST};
 use crate::formats::parquet_pages::{writer_properties, ParallelWriter};
 use crate::formats::proto;
 use crate::output::temp_path;
@@ -44,6 +45,9 @@ pub struct ExtractOptions {
     pub config: Option<LoadedConfig>,
     pub force: bool,
     pub skip_bad: bool,
+    /// Extract log directories whose `simulate.json` is missing or lists other logs (an
+    /// interrupted or edited collection), recording them in `dataset.json`, instead of failing.
+    pub allow_incomplete: bool,
     pub jobs: Option<usize>,
     pub progress: bool,
 }
@@ -113,6 +117,67 @@ pub fn list_logs(dir: &Path) -> Result<Vec<PathBuf>> {
         });
     }
     Ok(files)
+}
+
+/// Checks every directory of `files` against the `simulate.json` beside its logs: a directory
+/// without one was written by a `simulate` that did not finish, and one whose logs differ from
+/// those it lists was edited since. Either is an error, or with `allow_incomplete` a warning and
+/// an entry of the returned list.
+pub fn check_collections(files: &[PathBuf], allow_incomplete: bool) -> Result<Vec<IncompleteCollection>> {
+    use std::collections::{BTreeMap, BTreeSet};
+    let mut by_dir: BTreeMap<&Path, BTreeSet<String>> = BTreeMap::new();
+    for file in files {
+        let name = file.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        by_dir.entry(file.parent().unwrap_or(Path::new("."))).or_default().insert(name);
+    }
+    let mut incomplete = Vec::new();
+    for (dir, found) in by_dir {
+        let manifest_path = dir.join(MANIFEST);
+        let problem = match std::fs::read(&manifest_path) {
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Some(format!(
+                "holds {} episode logs but no {MANIFEST}: the simulate run that wrote them did not finish",
+                found.len()
+            )),
+            Err(e) => return Err(Error::io(&manifest_path, e)),
+            Ok(bytes) => {
+                let manifest: RunSummary = serde_json::from_slice(&bytes).map_err(|e| Error::Input {
+                    path: manifest_path.clone(),
+                    problem: format!("is not a simulate manifest: {e}"),
+                })?;
+                let listed: BTreeSet<String> = manifest.episode_files.iter().map(|e| e.file.clone()).collect();
+                let missing: Vec<&String> = listed.difference(&found).collect();
+                let extra: Vec<&String> = found.difference(&listed).collect();
+                let few = |names: &[&String]| {
+                    let shown: Vec<&str> = names.iter().take(3).map(|n| n.as_str()).collect();
+                    format!("{}{}", shown.join(", "), if names.len() > 3 { ", ..." } else { "" })
+                };
+                match (missing.is_empty(), extra.is_empty()) {
+                    (true, true) => None,
+                    _ => Some(format!(
+                        "does not hold the logs its {MANIFEST} lists: {} of its {} logs missing{}, {} logs it does not list{}",
+                        missing.len(),
+                        listed.len(),
+                        if missing.is_empty() { String::new() } else { format!(" ({})", few(&missing)) },
+                        extra.len(),
+                        if extra.is_empty() { String::new() } else { format!(" ({})", few(&extra)) },
+                    )),
+                }
+            }
+        };
+        let Some(problem) = problem else { continue };
+        if !allow_incomplete {
+            return Err(Error::Input {
+                path: dir.to_path_buf(),
+                problem: format!(
+                    "{problem}; run simulate to the end, or pass --allow-incomplete to extract the logs that are \
+                     there (dataset.json then records it)"
+                ),
+            });
+        }
+        tracing::warn!("{}: {problem}; extracting its {} logs (--allow-incomplete)", dir.display(), found.len());
+        incomplete.push(IncompleteCollection { directory: dir.display().to_string(), problem, logs: found.len() });
+    }
+    Ok(incomplete)
 }
 
 /// The parts of a configuration that must agree across the episodes of one dataset: the world
@@ -523,6 +588,7 @@ fn episode_row(name: &str, rows: &EpisodeRows, episode_index: u32, first_index: 
 /// Runs the whole stage.
 pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
     let files = list_logs(&options.episodes_dir)?;
+    let incomplete = check_collections(&files, options.allow_incomplete)?;
     let outputs = prepare_outputs(options)?;
     let mut skipped = Vec::new();
     let (config, config_origin) = reference_config(options, &files)?;
@@ -670,6 +736,7 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
             })
             .collect(),
         skipped: skipped.clone(),
+        incomplete,
     };
     let provenance_json = serde_json::to_string(&provenance).expect("provenance serializes");
     pool.install(|| writer.close(KeyValue::new("pushbox".to_string(), provenance_json.clone())))

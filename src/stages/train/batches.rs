@@ -9,7 +9,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::error::Result;
-use crate::model::data::{ExperienceTable, Experiences, ProbeLabels};
+use crate::model::data::{ExperienceTable, Experiences, ProbeLabel, ProbeLabels};
 use crate::model::free_space::FreeSpace;
 use crate::model::input::{BoxInfo, InputEncoder};
 use crate::model::symmetry::Symmetry;
@@ -30,17 +30,8 @@ pub(super) struct Batch {
     /// [batch, res, res]: each experience's fingertip start height per pixel, for the kernel's
     /// start-height tolerance.
     pub(super) start_heights: Option<Vec<f32>>,
-    /// The counterfactual probes' labels, slot by slot: slot k holds each row's k-th probe.
-    pub(super) probe_slots: Vec<ProbeSlot>,
-}
-
-/// The k-th probe of every row of a batch (a row with fewer probes has `present` false there).
-pub(super) struct ProbeSlot {
-    /// (k, row, col), under the row's symmetry; (0, 0, 0) where absent.
-    pub(super) actions: Vec<(u32, u32, u32)>,
-    pub(super) reward_push: Vec<f32>,
-    pub(super) reward_change: Vec<f32>,
-    pub(super) present: Vec<bool>,
+    /// Each row's counterfactual probes, their actions under the row's symmetry.
+    pub(super) probes: Vec<Vec<ProbeLabel>>,
 }
 
 /// The fingertip start heights of every pixel, as the simulator reads them (train.
@@ -119,7 +110,12 @@ impl Batch {
             bootstrap: rows.terminated.iter().map(|&t| if t { 0.0 } else { 1.0 }).collect(),
             free_weights: free_space.map(|space| free_space_weights(space, rows, &symmetry)),
             start_heights: start_heights.map(|heights| heights.maps(rows, &symmetry)),
-            probe_slots: probes.map_or_else(Vec::new, |probes| probe_slots(probes, rows, &symmetry)),
+            probes: (0..n)
+                .map(|row| {
+                    let labels = probes.map_or(&[][..], |probes| probes.of(rows.index[row]));
+                    labels.iter().map(|label| ProbeLabel { action: symmetry(row).action(label.action, res), ..*label }).collect()
+                })
+                .collect(),
         }
     }
 
@@ -130,33 +126,6 @@ impl Batch {
     pub(super) fn p_box(&self, device: &Device) -> Tensor<2> {
         Tensor::from_data(TensorData::new(self.p_box.clone(), [self.size, 2]), device)
     }
-}
-
-/// The rows' probes as slots (slot k: every row's k-th probe), with each row's symmetry applied
-/// to its probes' actions as to its performed action.
-fn probe_slots(probes: &ProbeLabels, rows: &Experiences, symmetry: &dyn Fn(usize) -> Symmetry) -> Vec<ProbeSlot> {
-    let n = rows.len();
-    let labels: Vec<&[crate::model::data::ProbeLabel]> = (0..n).map(|row| probes.of(rows.index[row])).collect();
-    let slots = labels.iter().map(|l| l.len()).max().unwrap_or(0);
-    (0..slots)
-        .map(|k| {
-            let mut slot = ProbeSlot {
-                actions: vec![(0, 0, 0); n],
-                reward_push: vec![0.0; n],
-                reward_change: vec![0.0; n],
-                present: vec![false; n],
-            };
-            for (row, labels) in labels.iter().enumerate() {
-                if let Some(label) = labels.get(k) {
-                    slot.actions[row] = symmetry(row).action(label.action, rows.resolution);
-                    slot.reward_push[row] = label.reward_push;
-                    slot.reward_change[row] = label.reward_change;
-                    slot.present[row] = true;
-                }
-            }
-            slot
-        })
-        .collect()
 }
 
 /// Each row's free-space map, normalized so that an experience's weights sum to one (all zero

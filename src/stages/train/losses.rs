@@ -3,11 +3,11 @@
 //! the Gaussian kernel with its start-height window) plus the free-space term's exact labels.
 
 use burn::module::Module;
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::{Device, Int, Tensor};
 
 use super::batches::Batch;
 use crate::config::{LossTerm, TrainConfig};
-use crate::model::loss::{action_weights, weighted_bce_with_logits, weighted_mse};
+use crate::model::loss::LabelMaps;
 use crate::model::network::Outputs;
 use crate::model::saved::PushModel;
 
@@ -70,67 +70,50 @@ impl LossAssembly {
     }
 
     /// The loss terms on one batch's outputs; `kernel` applies the Gaussian kernel where configured.
-    pub(super) fn terms(&self, outputs: &Outputs, batch: &Batch, y: Vec<f32>, kernel: bool, device: &Device) -> Vec<(LossTerm, Tensor<1>)> {
-        let plain = action_weights(&batch.actions, self.resolution, None, None, device);
+    /// Each term's labels (the performed push, the probes, the free-space pushes) are folded into
+    /// one weight and one target map ([`LabelMaps`]), so probes add no pass over the outputs.
+    pub(super) fn terms(&self, outputs: &Outputs, batch: &Batch, y: Vec<f32>, kernel: bool) -> Vec<(LossTerm, Tensor<1>)> {
+        let plane = self.resolution * self.resolution;
         let same_start = match (&batch.start_heights, self.start_height_tolerance) {
             (Some(maps), Some(tolerance)) => Some((maps.as_slice(), tolerance)),
             _ => None,
         };
-        let kernel_weights = (kernel && self.sigma_px.is_some())
-            .then(|| action_weights(&batch.actions, self.resolution, self.sigma_px, same_start, device));
-        let weights_for = |term: LossTerm| match &kernel_weights {
-            Some(w) if self.kernel_terms.contains(&term) => w.clone(),
-            _ => plain.clone(),
+        // The maps of a weighting (kernel or plain) and a label (R^p / y, or R^c).
+        let maps = |with_kernel: bool, change: bool| -> LabelMaps {
+            let sigma = if with_kernel { self.sigma_px } else { None };
+            let mut maps = LabelMaps::new(batch.size, self.resolution);
+            for row in 0..batch.size {
+                let start = same_start
+                    .filter(|_| with_kernel)
+                    .map(|(heights, tolerance)| (&heights[row * plane..(row + 1) * plane], tolerance));
+                let target = if change { batch.reward_change[row] } else { y[row] };
+                maps.add_action(row, batch.actions[row], target, 1.0, sigma, start);
+                for probe in &batch.probes[row] {
+                    let target = if change { probe.reward_change } else { probe.reward_push };
+                    maps.add_action(row, probe.action, target, self.probe_weight, sigma, start);
+                }
+            }
+            // Free-space pushes have the exact labels y = 0 and R^c = 0.
+            if let Some(free) = &batch.free_weights {
+                maps.add_dense(free, 0.0, self.free_space_weight);
+            }
+            maps
         };
-        let y = Tensor::<1>::from_data(TensorData::new(y, [batch.size]), device);
-        let change = Tensor::<1>::from_data(TensorData::new(batch.reward_change.clone(), [batch.size]), device);
-        let term_loss = |term: LossTerm, target: Tensor<1>, label: Tensor<1>, weights: Tensor<4>| match term {
-            LossTerm::Q => weighted_mse(outputs.q.clone().expect("Q head"), target, weights),
-            LossTerm::Qm => weighted_mse(outputs.q_masked().expect("both heads"), target, weights),
-            LossTerm::M => weighted_bce_with_logits(outputs.mask_logits.clone().expect("mask head"), label, weights),
-        };
-        // Free-space pushes have the exact labels y = 0 and R^c = 0.
-        let free = batch.free_weights.as_ref().map(|w| {
-            let shape = [batch.size, crate::sim::ROTATIONS as usize, self.resolution, self.resolution];
-            (Tensor::<4>::from_data(TensorData::new(w.clone(), shape), device), Tensor::<1>::zeros([batch.size], device))
-        });
-        // Each probe slot: its actions' weights (kernel and start-height window as for the
-        // performed push, zero on rows without that probe), its rewards as labels.
-        let probes: Vec<(Tensor<4>, Tensor<4>, Tensor<1>, Tensor<1>)> = batch
-            .probe_slots
-            .iter()
-            .map(|slot| {
-                let present = Tensor::<1>::from_data(
-                    TensorData::new(slot.present.iter().map(|&p| p as u8 as f32).collect::<Vec<_>>(), [batch.size]),
-                    device,
-                )
-                .reshape([batch.size, 1, 1, 1]);
-                let plain = || action_weights(&slot.actions, self.resolution, None, None, device) * present.clone();
-                // Each map only where a trained term uses it: probes multiply this work by K.
-                let with_kernel = kernel && self.sigma_px.is_some();
-                let kernel_map = with_kernel
-                    .then(|| action_weights(&slot.actions, self.resolution, self.sigma_px, same_start, device) * present.clone());
-                let plain = match &kernel_map {
-                    Some(map) if self.losses.iter().all(|t| self.kernel_terms.contains(t)) => map.clone(),
-                    _ => plain(),
-                };
-                let kernel = kernel_map.unwrap_or_else(|| plain.clone());
-                let y = Tensor::<1>::from_data(TensorData::new(slot.reward_push.clone(), [batch.size]), device);
-                let c = Tensor::<1>::from_data(TensorData::new(slot.reward_change.clone(), [batch.size]), device);
-                (plain, kernel, y, c)
-            })
-            .collect();
+        let with_kernel = |term: LossTerm| kernel && self.sigma_px.is_some() && self.kernel_terms.contains(&term);
+        let mut built: Vec<((bool, bool), LabelMaps)> = Vec::new();
         self.losses
             .iter()
             .map(|&term| {
-                let mut value = term_loss(term, y.clone(), change.clone(), weights_for(term));
-                if let Some((weights, zeros)) = &free {
-                    value = value + term_loss(term, zeros.clone(), zeros.clone(), weights.clone()).mul_scalar(self.free_space_weight);
+                let key = (with_kernel(term), term == LossTerm::M);
+                if !built.iter().any(|(k, _)| *k == key) {
+                    built.push((key, maps(key.0, key.1)));
                 }
-                for (plain, kernel, y, c) in &probes {
-                    let weights = if self.kernel_terms.contains(&term) { kernel } else { plain };
-                    value = value + term_loss(term, y.clone(), c.clone(), weights.clone()).mul_scalar(self.probe_weight);
-                }
+                let labels = &built.iter().find(|(k, _)| *k == key).expect("just built").1;
+                let value = match term {
+                    LossTerm::Q => labels.mse(outputs.q.clone().expect("Q head")),
+                    LossTerm::Qm => labels.mse(outputs.q_masked().expect("both heads")),
+                    LossTerm::M => labels.bce_with_logits(outputs.mask_logits.clone().expect("mask head")),
+                };
                 (term, value)
             })
             .collect()
@@ -140,7 +123,8 @@ impl LossAssembly {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::stages::train::batches::ProbeSlot;
+    use crate::model::data::ProbeLabel;
+    use burn::tensor::TensorData;
 
     const RES: usize = 16;
 
@@ -154,7 +138,7 @@ mod tests {
         Outputs { q: Some(values(2.0)), mask: Some(burn::tensor::activation::sigmoid(logits.clone())), mask_logits: Some(logits) }
     }
 
-    fn batch(probe_slots: Vec<ProbeSlot>) -> Batch {
+    fn batch(probes: Vec<Vec<ProbeLabel>>) -> Batch {
         Batch {
             size: 2,
             input: vec![0.0; 2 * RES * RES],
@@ -166,7 +150,7 @@ mod tests {
             bootstrap: vec![1.0, 1.0],
             free_weights: None,
             start_heights: None,
-            probe_slots,
+            probes: if probes.is_empty() { vec![Vec::new(); 2] } else { probes },
         }
     }
 
@@ -188,30 +172,22 @@ mod tests {
     }
 
     #[test]
-    fn a_probe_label_adds_its_weight_times_the_loss_of_that_label_and_an_absent_probe_adds_nothing() {
+    fn a_probe_label_adds_its_weight_times_the_loss_of_that_label_and_no_probe_adds_nothing() {
         let device = Device::flex();
         let out = outputs(&device);
         for sigma in [None, Some(1.5)] {
-            let plain = values(assembly(0.0, sigma).terms(&out, &batch(vec![]), vec![1.5, 0.0], true, &device));
+            let plain = values(assembly(0.0, sigma).terms(&out, &batch(vec![]), vec![1.5, 0.0], true));
             // A probe that repeats each row's performed push and labels: the loss grows by 1 + w.
-            let same = ProbeSlot {
-                actions: vec![(3, 5, 6), (10, 1, 12)],
-                reward_push: vec![1.5, 0.0],
-                reward_change: vec![1.0, 0.0],
-                present: vec![true, true],
-            };
-            let with = values(assembly(0.25, sigma).terms(&out, &batch(vec![same]), vec![1.5, 0.0], true, &device));
+            let same = vec![
+                vec![ProbeLabel { action: (3, 5, 6), reward_push: 1.5, reward_change: 1.0 }],
+                vec![ProbeLabel { action: (10, 1, 12), reward_push: 0.0, reward_change: 0.0 }],
+            ];
+            let with = values(assembly(0.25, sigma).terms(&out, &batch(same), vec![1.5, 0.0], true));
             for (p, w) in plain.iter().zip(&with) {
                 assert!((w - 1.25 * p).abs() <= 1e-5 * p.abs().max(1.0), "sigma {sigma:?}: {w} vs 1.25 x {p}");
             }
-            // A slot where no row has a probe changes nothing.
-            let absent = ProbeSlot {
-                actions: vec![(0, 0, 0); 2],
-                reward_push: vec![9.0; 2],
-                reward_change: vec![1.0; 2],
-                present: vec![false, false],
-            };
-            let none = values(assembly(0.25, sigma).terms(&out, &batch(vec![absent]), vec![1.5, 0.0], true, &device));
+            // Rows without probes change nothing.
+            let none = values(assembly(0.25, sigma).terms(&out, &batch(vec![Vec::new(), Vec::new()]), vec![1.5, 0.0], true));
             assert_eq!(none, plain, "sigma {sigma:?}");
         }
     }

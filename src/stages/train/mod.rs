@@ -428,7 +428,7 @@ impl<'o> Trainer<'o> {
                     batch.heightmaps(&batch.input, self.resolution, &device),
                     batch.p_box(&device),
                 );
-                let terms = self.loss.terms(&outputs, &batch, y, true, &device);
+                let terms = self.loss.terms(&outputs, &batch, y, true);
                 let mut loss: Option<Tensor<1>> = None;
                 for (term, value) in &terms {
                     let scalar: f32 = value.clone().into_scalar();
@@ -537,7 +537,7 @@ impl<'o> Trainer<'o> {
                 let batch = Batch::new(&rows, &self.encoder, self.target.is_some(), None, None, None, None);
                 let y = self.loss.targets(&self.model, self.target.as_ref(), &batch, &self.inference_device);
                 let outputs = model.forward(batch.heightmaps(&batch.input, self.resolution, &device), batch.p_box(&device));
-                for (term, value) in self.loss.terms(&outputs, &batch, y, false, &device) {
+                for (term, value) in self.loss.terms(&outputs, &batch, y, false) {
                     let scalar: f32 = value.into_scalar();
                     let weighted = scalar as f64 * batch.size as f64;
                     *sums.term_mut(term) = Some(sums.term(term).unwrap_or(0.0) + weighted);
