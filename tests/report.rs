@@ -116,6 +116,47 @@ fn a_tiny_run_gives_a_complete_self_contained_report_that_a_browser_renders() {
     assert!(colours.len() > 50, "the screenshot shows only {} colours", colours.len());
 }
 
+/// An evaluation names its model relative to its own summary, so a report run from another
+/// working directory, where another model lies at the path evaluate was given, still finds the
+/// evaluated one.
+#[test]
+fn the_report_finds_the_evaluated_model_from_any_working_directory() {
+    let dir = tempfile::tempdir().unwrap();
+    simulate_and_extract(dir.path(), 3, 1);
+    let train = |cwd: &Path, extra: &[&str]| {
+        run_ok(
+            pushbox()
+                .current_dir(cwd)
+                .args(["train", "--config"])
+                .arg(tiny_config())
+                .arg("--data")
+                .arg(dir.path().join("experiences.parquet"))
+                .args(["--out", "models/m", "--epochs", "1"])
+                .args(extra),
+        );
+    };
+    train(dir.path(), &[]);
+    run_ok(
+        pushbox()
+            .current_dir(dir.path())
+            .args(["evaluate", "--config"])
+            .arg(tiny_config())
+            .args(["--model", "models/m", "--out", "eval/m"]),
+    );
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.path().join("eval/m/summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["model"]["dir"], "models/m");
+    assert_eq!(summary["model"]["dir_from_summary"], "../../models/m");
+    // Elsewhere, another model at the relative path evaluate was given.
+    let elsewhere = dir.path().join("elsewhere");
+    std::fs::create_dir_all(&elsewhere).unwrap();
+    train(&elsewhere, &["--model", "shead", "--encoding", "botenc"]);
+    let output = run_ok(pushbox().current_dir(&elsewhere).args(["report", "--out", "report"]).arg(dir.path().join("eval/m")));
+    let markdown = std::fs::read_to_string(elsewhere.join("report/report.md")).unwrap();
+    assert!(String::from_utf8_lossy(&output.stdout).contains("(1 models)"), "{}", String::from_utf8_lossy(&output.stdout));
+    assert!(!markdown.contains("is not the one evaluated") && !markdown.contains("not reachable"), "{markdown}");
+    assert!(markdown.contains("| mhead |") && !markdown.contains("| shead |"), "{markdown}");
+}
+
 #[test]
 fn unreachable_models_and_bad_lists_are_reported_clearly() {
     let dir = tempfile::tempdir().unwrap();

@@ -85,7 +85,12 @@ pub struct ModelIdentity {
     pub config_json_sha256: String,
     pub data_path: PathBuf,
     pub data_sha256: String,
+    /// The model directory as evaluate was given it (relative to evaluate's working directory).
     pub dir: PathBuf,
+    /// The model directory relative to this summary's own directory: what readers resolve, so
+    /// that the summary names its model wherever it is read from.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dir_from_summary: Option<PathBuf>,
     pub encoding: Encoding,
     #[serde(with = "crate::config::kernel_sigma")]
     pub kernel_sigma_px_224: Option<f64>,

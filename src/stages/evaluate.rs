@@ -326,15 +326,19 @@ fn roll_out(
     results.into_iter().collect()
 }
 
-/// The identity and provenance of an evaluated model, with the sha256 of its card and weights.
-fn model_identity(loaded: &LoadedModel) -> Result<ModelIdentity> {
+/// The identity and provenance of an evaluated model, with the sha256 of its card and weights
+/// and its directory as seen from `out`, the summary's directory.
+fn model_identity(loaded: &LoadedModel, out: &Path) -> Result<ModelIdentity> {
     let card = &loaded.card;
     let file_sha = |name: &str| -> Result<String> {
         let path = loaded.dir.join(name);
         std::fs::read(&path).map(|b| sha256_hex(&b)).map_err(|e| Error::io(&path, e))
     };
+    let absolute = |path: &Path| std::fs::canonicalize(path).map_err(|e| Error::io(path, e));
+    let dir_from_summary = pathdiff::diff_paths(absolute(&loaded.dir)?, absolute(out)?);
     Ok(ModelIdentity {
         dir: loaded.dir.clone(),
+        dir_from_summary,
         variant: card.variant,
         encoding: card.network.encoding,
         kernel_sigma_px_224: card.train.kernel_sigma_px_224,
@@ -405,7 +409,7 @@ fn summarize(
         pushbox_version: provenance::VERSION.into(),
         git_revision: provenance::git_revision().into(),
         policy: options.policy.name(),
-        model: model.map(model_identity).transpose()?,
+        model: model.map(|m| model_identity(m, &options.out)).transpose()?,
         config_file: options.config.path.clone(),
         config_file_sha256: options.config.file_sha256.clone(),
         seed: rules_config.seed,

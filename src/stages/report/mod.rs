@@ -20,7 +20,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::error::{Error, Result};
 use crate::formats::episode_read::EpisodeLog;
-use crate::formats::evaluation::{EvaluationSummary, Metric, SCENARIOS_FILE};
+use crate::formats::evaluation::{EvaluationSummary, Metric, ModelIdentity, SCENARIOS_FILE};
 use crate::formats::parquet_read::ProjectedTable;
 use crate::model::input::{BoxInfo, InputEncoder};
 use crate::model::policy::LearnedPolicy;
@@ -143,6 +143,15 @@ fn changed_model_file(dir: &Path, identity: &crate::formats::evaluation::ModelId
         .map(|(file, _)| file)
 }
 
+/// Where an evaluation's model is: relative to its summary's directory, or for a summary that
+/// does not record that, as evaluate was given it.
+fn model_dir(summary_dir: &Path, identity: &ModelIdentity) -> PathBuf {
+    match &identity.dir_from_summary {
+        Some(relative) => summary_dir.join(relative),
+        None => identity.dir.clone(),
+    }
+}
+
 fn load_evaluation(dir: &Path, gaps: &mut Vec<String>) -> Result<Evaluation> {
     let summary = EvaluationSummary::read(dir)?;
     let scenarios = read_scenarios(&dir.join(SCENARIOS_FILE))?;
@@ -151,10 +160,10 @@ fn load_evaluation(dir: &Path, gaps: &mut Vec<String>) -> Result<Evaluation> {
     if summary.is_model() {
         match &summary.model {
             None => gaps.push(format!("{}: summary.json names no model directory", dir.display())),
-            Some(identity) => match load_model(&identity.dir, &burn::tensor::Device::flex()) {
+            Some(identity) => match load_model(&model_dir(dir, identity), &burn::tensor::Device::flex()) {
                 Err(e) => gaps.push(format!("{name}: its model is not reachable ({e}); score maps and learning curve left out")),
-                // The directory is named as evaluate was given it; whatever is found there now must
-                // be the model that was evaluated, or its card would describe another model's rows.
+                // Whatever is found there now must be the model that was evaluated, or its card
+                // would describe another model's rows.
                 Ok(loaded) if let Some(changed) = changed_model_file(&loaded.dir, identity) => gaps.push(format!(
                     "{name}: the model found at {} is not the one evaluated (its {changed} differs from the sha256 \
                      in summary.json); its card, score maps and learning curve left out",
