@@ -53,4 +53,15 @@ fn an_extracted_table_loads_for_training_and_bad_tables_are_refused() {
     for wanted in ["edited.parquet", "`reward_push` holds NaN", &format!("push index {index}")] {
         assert!(err.contains(wanted), "{err} lacks {wanted}");
     }
+
+    // The same table rewritten with pyarrow's default compression (snappy) loads as it was.
+    let snappy = dir.path().join("snappy.parquet");
+    let script = "import sys, pyarrow.parquet as pq\n\
+                  pq.write_table(pq.read_table(sys.argv[1]), sys.argv[2])\n\
+                  assert pq.ParquetFile(sys.argv[2]).metadata.row_group(0).column(0).compression == 'SNAPPY'\n";
+    let output = std::process::Command::new(python()).args(["-c", script]).arg(&table).arg(&snappy).output().unwrap();
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let reread = pushbox::model::data::load_experiences(&snappy, 32).unwrap();
+    assert_eq!(reread.heightmap, data.heightmap);
+    assert_eq!(reread.reward_push, data.reward_push);
 }
