@@ -188,6 +188,48 @@ fn weights_of_another_training_run_are_refused() {
     evaluate_ok(&dir.path().join("eval-other"), &["--model", other.to_str().unwrap(), "--scenarios", "1"]);
 }
 
+/// A model named by a file in it, a model directory that does not exist and weights with a NaN
+/// are refused with what is wrong, not with advice to resume a training that never ran.
+#[test]
+fn a_model_path_that_is_a_file_or_missing_and_nan_weights_are_refused_clearly() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("eval");
+    let card = model_dir().join("config.json");
+    let output = evaluate(&out, &["--model", card.to_str().unwrap()]);
+    assert_refused(&output, &["config.json", "is a file", "its directory"]);
+    assert!(!String::from_utf8_lossy(&output.stderr).contains("--resume"));
+    let output = evaluate(&out, &["--model", dir.path().join("nowhere").to_str().unwrap()]);
+    assert_refused(&output, &["nowhere", "does not exist"]);
+    assert!(!String::from_utf8_lossy(&output.stderr).contains("--resume"));
+
+    // One weight set to NaN (the header and its metadata kept).
+    let broken = dir.path().join("broken");
+    std::fs::create_dir_all(&broken).unwrap();
+    for file in ["config.json", "metrics.parquet"] {
+        std::fs::copy(model_dir().join(file), broken.join(file)).unwrap();
+    }
+    let script = "import sys, math, numpy as np\n\
+                  from safetensors.numpy import load_file, save_file\n\
+                  from safetensors import safe_open\n\
+                  with safe_open(sys.argv[1], 'np') as f: meta = f.metadata()\n\
+                  t = load_file(sys.argv[1])\n\
+                  name = sorted(t)[0]\n\
+                  t[name] = t[name].copy(); t[name].flat[2] = np.nan\n\
+                  save_file(t, sys.argv[2], metadata=meta)\n\
+                  print(name)\n";
+    let output = std::process::Command::new(python())
+        .args(["-c", script])
+        .arg(model_dir().join("weights.safetensors"))
+        .arg(broken.join("weights.safetensors"))
+        .output()
+        .unwrap();
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let name = String::from_utf8_lossy(&output.stdout).trim().to_string();
+    let output = evaluate(&out, &["--model", broken.to_str().unwrap()]);
+    assert_refused(&output, &["weights.safetensors", "NaN at element 2", &format!("`{name}`"), "finite"]);
+    assert!(!out.join("summary.json").exists());
+}
+
 #[test]
 fn a_trained_model_evaluates_and_its_rollouts_pass_the_external_checks() {
     let dir = tempfile::tempdir().unwrap();

@@ -241,28 +241,44 @@ pub fn run_fingerprint(train: &TrainConfig, world: &WorldConfig, data_identity: 
     )
 }
 
-/// The `pushbox` entry of a safetensors file's header metadata, when it has one.
-fn weights_metadata(path: &Path) -> Result<Option<serde_json::Value>> {
+/// Refuses weights that cannot be `card`'s: weights written for another model (another variant,
+/// encoding or resolution, or, same architecture, another training run, by the `pushbox`
+/// metadata entry), or weights holding a value that is not a finite number, named by tensor.
+fn check_weights(path: &Path, card: &ModelCard) -> Result<()> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| Error::Input {
+    let not_safetensors = |e: safetensors::SafeTensorError| Error::Input {
         path: path.to_path_buf(),
         problem: format!("is not a safetensors file: {e}"),
-    })?;
-    let Some(entry) = header.metadata().as_ref().and_then(|m| m.get("pushbox")) else {
-        return Ok(None);
     };
-    serde_json::from_str(entry).map(Some).map_err(|e| Error::Input {
-        path: path.to_path_buf(),
-        problem: format!("has a `pushbox` metadata entry that is not JSON: {e}"),
-    })
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).map_err(not_safetensors)?;
+    if let Some(entry) = header.metadata().as_ref().and_then(|m| m.get("pushbox")) {
+        let metadata: serde_json::Value = serde_json::from_str(entry).map_err(|e| Error::Input {
+            path: path.to_path_buf(),
+            problem: format!("has a `pushbox` metadata entry that is not JSON: {e}"),
+        })?;
+        check_weights_metadata(path, &metadata, card)?;
+    }
+    let tensors = safetensors::SafeTensors::deserialize(&bytes).map_err(not_safetensors)?;
+    for (name, view) in tensors.iter() {
+        if view.dtype() != safetensors::Dtype::F32 {
+            continue;
+        }
+        let values = view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]));
+        if let Some((index, value)) = values.enumerate().find(|(_, v)| !v.is_finite()) {
+            return Err(Error::Input {
+                path: path.to_path_buf(),
+                problem: format!(
+                    "holds {value} at element {index} of tensor `{name}`: weights must be finite numbers (a diverged or \
+                     damaged model)"
+                ),
+            });
+        }
+    }
+    Ok(())
 }
 
-/// Refuses weights written for another model than `card` describes: another variant, encoding
-/// or resolution, or (same architecture) another training run.
-fn check_weights_belong(path: &Path, card: &ModelCard) -> Result<()> {
-    let Some(metadata) = weights_metadata(path)? else {
-        return Ok(());
-    };
+/// The `pushbox` metadata entry of the weights against the card.
+fn check_weights_metadata(path: &Path, metadata: &serde_json::Value, card: &ModelCard) -> Result<()> {
     let data_identity = match &card.data.probes {
         Some(probes) => format!("{}+{}", card.data.sha256, probes.sha256),
         None => card.data.sha256.clone(),
@@ -294,6 +310,21 @@ fn check_weights_belong(path: &Path, card: &ModelCard) -> Result<()> {
 pub fn load_model(dir: &Path, device: &Device) -> Result<LoadedModel> {
     let card_path = dir.join(CARD_FILE);
     let weights_path = dir.join(WEIGHTS_FILE);
+    if dir.is_file() {
+        return Err(Error::Input {
+            path: dir.to_path_buf(),
+            problem: format!(
+                "is a file; a model is named by its directory, the one that holds {CARD_FILE} and {WEIGHTS_FILE}{}",
+                dir.parent().filter(|p| !p.as_os_str().is_empty()).map_or(String::new(), |p| format!(" ({})", p.display()))
+            ),
+        });
+    }
+    if !dir.exists() {
+        return Err(Error::Input {
+            path: dir.to_path_buf(),
+            problem: "does not exist: no model directory at this path".into(),
+        });
+    }
     for path in [&card_path, &weights_path] {
         if !path.is_file() {
             return Err(Error::Input {
@@ -334,7 +365,7 @@ pub fn load_model(dir: &Path, device: &Device) -> Result<LoadedModel> {
             ),
         });
     }
-    check_weights_belong(&weights_path, &card)?;
+    check_weights(&weights_path, &card)?;
     let mut model = PushModel::new(&card.network, card.mask_network.as_ref(), device);
     model.load_safetensors(&weights_path)?;
     Ok(LoadedModel {
