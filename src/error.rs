@@ -27,6 +27,17 @@ pub enum Error {
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 impl Error {
+    /// A failure writing the MCAP file `path`: the operating system's error as such (a full
+    /// disk says "No space left on device"), anything else as a failed write, never as a
+    /// damaged input.
+    pub fn mcap_write(path: impl Into<PathBuf>, source: mcap::McapError) -> Self {
+        let path = path.into();
+        match source {
+            mcap::McapError::Io(error) => Error::Io { path, error },
+            other => Error::Output { path, problem: format!("writing MCAP failed: {other}") },
+        }
+    }
+
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Error::Io {
             path: path.into(),

@@ -159,10 +159,7 @@ impl EpisodeLogWriter {
     pub fn create(final_path: &Path, chunk_bytes: u64, with_probes: bool) -> Result<Self> {
         let temp_path = crate::output::temp_path(final_path);
         let file = File::create(&temp_path).map_err(|e| Error::io(&temp_path, e))?;
-        let mcap_err = |source| Error::Mcap {
-            path: temp_path.clone(),
-            error: source,
-        };
+        let mcap_err = |source| Error::mcap_write(&temp_path, source);
         let mut writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             .chunk_size(Some(chunk_bytes))
@@ -220,10 +217,7 @@ impl EpisodeLogWriter {
         channel.sequence += 1;
         self.writer
             .write_to_known_channel(&header, &self.buffer)
-            .map_err(|source| Error::Mcap {
-                path: self.temp_path.clone(),
-                error: source,
-            })
+            .map_err(|source| Error::mcap_write(&self.temp_path, source))
     }
 
     fn write_foxglove<M: Encode>(&mut self, topic: &'static str, time_ns: u64, message: &M) -> Result<()> {
@@ -285,10 +279,7 @@ impl EpisodeLogWriter {
     pub fn score_map(&mut self, time_ns: u64, resolution: usize, map: &[f32]) -> Result<()> {
         if !self.channels.contains_key(TOPIC_SCORE) {
             let raw_image = fg::RawImage::get_schema().expect("foxglove schemas are known");
-            let mcap_err = |source| Error::Mcap {
-                path: self.temp_path.clone(),
-                error: source,
-            };
+            let mcap_err = |source| Error::mcap_write(&self.temp_path, source);
             let schema = self
                 .writer
                 .add_schema(&raw_image.name, "protobuf", &raw_image.data)
@@ -536,10 +527,7 @@ impl EpisodeLogWriter {
     /// Writes the `episode` metadata and the `config.toml` attachment, finishes the file and
     /// renames it into place.
     pub fn finish(mut self, metadata: BTreeMap<String, String>, config_toml: &str, end_time_ns: u64) -> Result<PathBuf> {
-        let mcap_err = |path: &Path, source| Error::Mcap {
-            path: path.to_path_buf(),
-            error: source,
-        };
+        let mcap_err = |path: &Path, source| Error::mcap_write(path, source);
         self.writer
             .write_metadata(&mcap::records::Metadata {
                 name: EPISODE_METADATA.into(),
@@ -565,5 +553,32 @@ impl EpisodeLogWriter {
         drop(file);
         std::fs::rename(&self.temp_path, &self.final_path).map_err(|e| Error::io(&self.final_path, e))?;
         Ok(self.final_path)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A write that the disk refuses is reported as the operating system's error on the file
+    /// being written ("No space left on device"), not as a damaged MCAP file.
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn a_full_disk_is_reported_as_such() {
+        let dir = tempfile::tempdir().unwrap();
+        let final_path = dir.path().join("episode-000000.mcap");
+        // /dev/full takes the open and refuses every write with ENOSPC.
+        std::os::unix::fs::symlink("/dev/full", crate::output::temp_path(&final_path)).unwrap();
+        let map = vec![0.2f32; 64 * 64];
+        let result = EpisodeLogWriter::create(&final_path, 1 << 10, false).and_then(|mut writer| {
+            for step in 0..64 {
+                writer.heightmap(step, 64, &map)?;
+            }
+            writer.finish(BTreeMap::new(), "", 64).map(|_| ())
+        });
+        let message = result.expect_err("every write to /dev/full fails").to_string();
+        assert!(message.contains("No space left on device"), "{message}");
+        assert!(!message.contains("not a valid MCAP"), "{message}");
+        assert!(!final_path.exists());
     }
 }
