@@ -116,26 +116,29 @@ fn a_tiny_run_gives_a_complete_self_contained_report_that_a_browser_renders() {
     assert!(colours.len() > 50, "the screenshot shows only {} colours", colours.len());
 }
 
-/// An evaluation names its model relative to its own summary, so a report run from another
-/// working directory, where another model lies at the path evaluate was given, still finds the
-/// evaluated one.
+/// An evaluation names its model relative to its own summary and a model its data relative to
+/// itself, so a report run from another working directory, where another model and another
+/// table lie at the paths evaluate and train were given, still finds the evaluated ones.
 #[test]
 fn the_report_finds_the_evaluated_model_from_any_working_directory() {
     let dir = tempfile::tempdir().unwrap();
     simulate_and_extract(dir.path(), 3, 1);
-    let train = |cwd: &Path, extra: &[&str]| {
+    let train = |cwd: &Path, data: &Path, extra: &[&str]| {
         run_ok(
             pushbox()
                 .current_dir(cwd)
                 .args(["train", "--config"])
                 .arg(tiny_config())
                 .arg("--data")
-                .arg(dir.path().join("experiences.parquet"))
+                .arg(data)
                 .args(["--out", "models/m", "--epochs", "1"])
                 .args(extra),
         );
     };
-    train(dir.path(), &[]);
+    train(dir.path(), Path::new("experiences.parquet"), &[]);
+    let card: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.path().join("models/m/config.json")).unwrap()).unwrap();
+    assert_eq!(card["data"]["path"], "experiences.parquet");
+    assert_eq!(card["data"]["path_from_model"], "../../experiences.parquet");
     run_ok(
         pushbox()
             .current_dir(dir.path())
@@ -149,11 +152,14 @@ fn the_report_finds_the_evaluated_model_from_any_working_directory() {
     // Elsewhere, another model at the relative path evaluate was given.
     let elsewhere = dir.path().join("elsewhere");
     std::fs::create_dir_all(&elsewhere).unwrap();
-    train(&elsewhere, &["--model", "shead", "--encoding", "botenc"]);
+    train(&elsewhere, &dir.path().join("experiences.parquet"), &["--model", "shead", "--encoding", "botenc"]);
+    // And another table at the relative path train was given.
+    std::fs::copy(dir.path().join("episodes.parquet"), elsewhere.join("experiences.parquet")).unwrap();
     let output = run_ok(pushbox().current_dir(&elsewhere).args(["report", "--out", "report"]).arg(dir.path().join("eval/m")));
     let markdown = std::fs::read_to_string(elsewhere.join("report/report.md")).unwrap();
     assert!(String::from_utf8_lossy(&output.stdout).contains("(1 models)"), "{}", String::from_utf8_lossy(&output.stdout));
     assert!(!markdown.contains("is not the one evaluated") && !markdown.contains("not reachable"), "{markdown}");
+    assert!(!markdown.contains("Table I left out"), "{markdown}");
     assert!(markdown.contains("| mhead |") && !markdown.contains("| shead |"), "{markdown}");
 }
 

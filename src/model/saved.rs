@@ -152,7 +152,12 @@ pub fn check_complete(path: &Path, result: &burn::store::ApplyResult) -> Result<
 /// The training data a model was fitted on.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DataInfo {
+    /// The experience table as train was given it (relative to train's working directory).
     pub path: PathBuf,
+    /// The experience table relative to the model directory: what readers resolve, so that the
+    /// card names its data wherever it is read from.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub path_from_model: Option<PathBuf>,
     pub sha256: String,
     pub rows: usize,
     pub train_rows: usize,
@@ -275,6 +280,17 @@ fn check_weights(path: &Path, card: &ModelCard) -> Result<()> {
         }
     }
     Ok(())
+}
+
+impl DataInfo {
+    /// Where the experience table of the model in `model_dir` is: relative to the model
+    /// directory, or for a card that does not record that, as train was given it.
+    pub fn resolved_path(&self, model_dir: &Path) -> PathBuf {
+        match &self.path_from_model {
+            Some(relative) => model_dir.join(relative),
+            None => self.path.clone(),
+        }
+    }
 }
 
 /// The `pushbox` metadata entry of the weights against the card.

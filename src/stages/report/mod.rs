@@ -528,9 +528,20 @@ fn table_i_section(page: &mut Page, evaluations: &[Evaluation], gaps: &mut Vec<S
     let dataset = evaluations
         .iter()
         .filter_map(|e| e.model.as_ref())
-        .map(|m| m.loaded.card.data.path.clone())
+        .map(|m| (m.loaded.card.data.path.clone(), m.loaded.card.data.resolved_path(&m.loaded.dir), &m.loaded.card.data.sha256))
         .next();
-    match dataset.as_ref().map(|p| (p, crate::stats::dataset_stats(p))) {
+    // The table found must be the one the model was trained on, or Table I would describe
+    // another dataset.
+    let read = |found: &Path, sha256: &str| -> Result<crate::stats::DatasetStats> {
+        if crate::provenance::file_sha256(found)? != sha256 {
+            return Err(Error::Input {
+                path: found.to_path_buf(),
+                problem: "is not the table the model was trained on (its sha256 differs from the model card's)".into(),
+            });
+        }
+        crate::stats::dataset_stats(found)
+    };
+    match dataset.as_ref().map(|(path, found, sha256)| (path, read(found, sha256))) {
         Some((path, Ok(stats))) => {
             let t = &stats.table_i;
             let pct = |n: u64| format!("{n} ({:.1}%)", 100.0 * n as f64 / t.pushes.max(1) as f64);

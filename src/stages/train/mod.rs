@@ -607,6 +607,10 @@ impl<'o> Trainer<'o> {
             config_file_sha256: config.file_sha256.clone(),
             data: DataInfo {
                 path: self.options.data.clone(),
+                path_from_model: std::fs::canonicalize(&self.options.data)
+                    .ok()
+                    .zip(std::fs::canonicalize(&self.options.out).ok())
+                    .and_then(|(data, out)| pathdiff::diff_paths(data, out)),
                 sha256: self.data_sha256.clone(),
                 rows: self.table.rows(),
                 train_rows: self.train_rows.len(),
