@@ -3,6 +3,7 @@
 #   make -f pipelines/Makefile PROFILE=quick            # the main job; ends with the report's path
 #   make -f pipelines/Makefile PROFILE=quick ablation   # the paper's model grid (Tables II and III)
 #   make -j2 -f pipelines/Makefile PROFILE=quick JOBS=--jobs=1 ablation   # the same, two trainings at a time
+#   make -f pipelines/Makefile PROFILE=quick study      # N_ObjB against the budget, with and without probes
 #   make -f pipelines/Makefile PROFILE=tiny RUN=/tmp/x  # outputs under another directory
 #   make -f pipelines/Makefile PROFILE=paper FEATURES=cuda DEVICE=cuda   # train and evaluate on a GPU
 #
@@ -38,7 +39,7 @@ ABLATION_DIR := $(RUN)/ablation
 
 .DELETE_ON_ERROR:
 .SUFFIXES:
-.PHONY: all ablation clean-run
+.PHONY: all ablation budget study clean-run
 .SECONDARY:
 
 all: $(RUN)/report/index.html
@@ -79,11 +80,16 @@ $(STAMPS)/%.checked: $(CONFIG) | $(BIN)
 $(STAMPS)/%.sha: $(STAMPS)/%.checked ;
 
 # --- stages ----------------------------------------------------------------------------------
+# $(call TIMED,NAME,COMMAND): runs COMMAND and writes its wall-clock seconds to
+# $(RUN)/timing/NAME.seconds, which the report's budget study adds to the training time.
+TIMED = start=$$(date +%s.%N) && $(2) && mkdir -p $(RUN)/timing && \
+  awk -v a=$$start -v b=$$(date +%s.%N) 'BEGIN { printf "%.1f\n", b - a }' > $(RUN)/timing/$(1).seconds
+
 $(RUN)/episodes/simulate.json: $(STAMPS)/simulate.sha
-	$(BIN) simulate --config $(CONFIG) --out $(RUN)/episodes --force $(JOBS)
+	$(call TIMED,simulate,$(BIN) simulate --config $(CONFIG) --out $(RUN)/episodes --force $(JOBS))
 
 $(RUN)/experiences.parquet $(RUN)/episodes.parquet $(RUN)/dataset.json &: $(RUN)/episodes/simulate.json $(STAMPS)/extract.sha
-	$(BIN) extract --episodes $(RUN)/episodes --out $(RUN) --config $(CONFIG) --force $(JOBS)
+	$(call TIMED,extract,$(BIN) extract --episodes $(RUN)/episodes --out $(RUN) --config $(CONFIG) --force $(JOBS))
 
 # Model names and their flags: Table II (variant x encoding) and Table III (kernel, losses). The
 # Table II models use the profile's own kernel sigma (quick: 10, tiny and paper: 5), so the grid
@@ -145,6 +151,42 @@ $(RUN)/ablation-report/index.html: $(ABLATION_EVALS) $(BIN)
 
 ablation: $(RUN)/ablation-report/index.html
 	@echo "report: $(RUN)/ablation-report/index.html"
+
+# --- the budget study (docs/results.md, "Budget study") ------------------------------------
+# `budget`: the profile's model (MODEL) trained at each of STUDY_EPOCHS (cosine over each run)
+# and each of STUDY_SEEDS on the profile's data, each evaluated on the profile's scenarios.
+# `study`: `budget` for every arm of STUDY_PROFILES (the same world and scenarios, other
+# collection settings: no probes, probes by the exploration mix, probes aimed at objects), then
+# one report over all of them with the baselines; its budget section plots N_ObjB against
+# training samples and against wall-clock seconds, collection included.
+STUDY_EPOCHS ?= 15 30
+STUDY_SEEDS  ?= 1 2
+STUDY_PROFILES_quick := quick quick-probes quick-objects
+STUDY_PROFILES ?= $(STUDY_PROFILES_$(PROFILE))
+STUDY_DIR  := $(RUN)/study
+# Runs are named PROFILE.eEPOCHS.sSEED, so that a report over every arm tells them apart.
+STUDY_RUNS = $(foreach e,$(STUDY_EPOCHS),$(foreach s,$(STUDY_SEEDS),$(1).e$(e).s$(s)))
+# quick.e15.s2 -> --epochs 15 --seed 2
+study_flags = --epochs $(patsubst e%,%,$(word 2,$(subst ., ,$(1)))) --seed $(patsubst s%,%,$(word 3,$(subst ., ,$(1))))
+
+$(STUDY_DIR)/models/%/config.json: $(RUN)/experiences.parquet $(STAMPS)/train.sha
+	$(call RESUME_OR_TRAIN,$(STUDY_DIR),$(FLAGS_$(MODEL)) $(call study_flags,$*))
+
+$(STUDY_DIR)/eval/%/summary.json: $(STUDY_DIR)/models/%/config.json $(STAMPS)/evaluate.sha
+	$(call EVALUATE_MODEL,$(STUDY_DIR))
+
+budget: $(foreach r,$(call STUDY_RUNS,$(PROFILE)),$(STUDY_DIR)/eval/$(r)/summary.json)
+
+STUDY_REPORT := runs/$(PROFILE)-study/report
+study: $(MAIN_EVALS)
+	@[ -n "$(STUDY_PROFILES)" ] || { echo "no STUDY_PROFILES for profile $(PROFILE)"; exit 1; }
+	for arm in $(STUDY_PROFILES); do \
+	  $(MAKE) -f pipelines/Makefile PROFILE=$$arm BIN=$(BIN) JOBS=$(JOBS) DEVICE=$(DEVICE) STUDY_EPOCHS="$(STUDY_EPOCHS)" \
+	    STUDY_SEEDS="$(STUDY_SEEDS)" budget || exit 1; done
+	$(BIN) report --out $(STUDY_REPORT) --force \
+	  $(foreach arm,$(STUDY_PROFILES),$(foreach r,$(call STUDY_RUNS,$(arm)),runs/$(arm)/study/eval/$(r))) \
+	  $(BASELINES:%=$(RUN)/baselines/%)
+	@echo "report: $(STUDY_REPORT)/index.html"
 
 clean-run:
 	rm -rf $(RUN)

@@ -226,3 +226,27 @@ fn the_ablation_target_trains_the_whole_grid_and_builds_one_report_over_it() {
     assert!(up_to_date("ABLATION_EPOCHS=1"), "a second make of the same grid would rerun something");
     assert!(!up_to_date("ABLATION_EPOCHS="), "a new budget leaves the grid up to date");
 }
+
+/// `make budget` trains the profile's model at each budget and seed, with the epochs and seed
+/// its name says, evaluates each, times the collection, and a second make does nothing.
+#[test]
+fn the_budget_target_trains_each_budget_and_seed_and_times_the_collection() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let grid = ["STUDY_EPOCHS=1 2".to_string(), "STUDY_SEEDS=3".to_string(), "budget".to_string()];
+    run_ok(&mut make(&run, &grid));
+    for (name, epochs) in [("tiny.e1.s3", 1), ("tiny.e2.s3", 2)] {
+        let card: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(run.join("study/models").join(name).join("config.json")).unwrap()).unwrap();
+        assert_eq!(card["train"]["epochs"], epochs, "{name}");
+        assert_eq!(card["train"]["seed"], 3, "{name}");
+        assert!(run.join("study/eval").join(name).join("summary.json").is_file(), "{name}");
+    }
+    for stage in ["simulate", "extract"] {
+        let text = std::fs::read_to_string(run.join("timing").join(format!("{stage}.seconds"))).unwrap();
+        assert!(text.trim().parse::<f64>().is_ok_and(|s| s >= 0.0), "{stage}: {text:?}");
+    }
+    let mut again = grid.to_vec();
+    again.insert(0, "-q".into());
+    assert!(make(&run, &again).status().unwrap().success(), "a second make would run something");
+}

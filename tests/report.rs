@@ -163,6 +163,53 @@ fn the_report_finds_the_evaluated_model_from_any_working_directory() {
     assert!(markdown.contains("| mhead |") && !markdown.contains("| shead |"), "{markdown}");
 }
 
+/// Two or more models give the budget section: N_ObjB against samples and, where the pipeline
+/// timed the collection, against wall-clock time with the collection added to the training.
+#[test]
+fn models_at_several_budgets_get_the_budget_study_with_the_collection_time_added() {
+    let dir = tempfile::tempdir().unwrap();
+    simulate_and_extract(dir.path(), 3, 1);
+    let mut evals = Vec::new();
+    for epochs in ["1", "2"] {
+        let model = dir.path().join(format!("models/e{epochs}"));
+        run_ok(
+            pushbox()
+                .args(["train", "--config"])
+                .arg(tiny_config())
+                .arg("--data")
+                .arg(dir.path().join("experiences.parquet"))
+                .arg("--out")
+                .arg(&model)
+                .args(["--epochs", epochs]),
+        );
+        let out = dir.path().join(format!("eval/e{epochs}"));
+        run_ok(pushbox().args(["evaluate", "--config"]).arg(tiny_config()).arg("--model").arg(&model).arg("--out").arg(&out));
+        evals.push(out);
+    }
+    let out = dir.path().join("report-untimed");
+    run_ok(pushbox().args(["report", "--out"]).arg(&out).args(&evals));
+    let markdown = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(markdown.contains("Budget study") && markdown.contains("only the samples are plotted"), "{markdown}");
+    assert!(out.join("figures/budget-samples.svg").is_file() && !out.join("figures/budget-wall-clock.svg").exists());
+
+    std::fs::create_dir_all(dir.path().join("timing")).unwrap();
+    std::fs::write(dir.path().join("timing/simulate.seconds"), "100.0\n").unwrap();
+    std::fs::write(dir.path().join("timing/extract.seconds"), "20.0\n").unwrap();
+    let out = dir.path().join("report");
+    run_ok(pushbox().args(["report", "--out"]).arg(&out).args(&evals));
+    let markdown = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(out.join("figures/budget-wall-clock.svg").is_file(), "{markdown}");
+    let card: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.path().join("models/e2/config.json")).unwrap()).unwrap();
+    let train_seconds = card["result"]["train_seconds"].as_f64().unwrap();
+    let samples = card["result"]["optimizer_steps"].as_u64().unwrap() * card["train"]["batch_size"].as_u64().unwrap();
+    let row = markdown.lines().find(|l| l.starts_with("| e2 |") && l.contains("no probes")).unwrap_or_else(|| panic!("no row for e2:\n{markdown}"));
+    let cells: Vec<&str> = row.split('|').map(str::trim).collect();
+    assert_eq!(cells[4], samples.to_string(), "{row}");
+    assert_eq!(cells[5], "120", "{row}");
+    assert_eq!(cells[7], format!("{:.0}", 120.0 + train_seconds), "{row}");
+    assert!(cells[2].contains("no probes"), "{row}");
+}
+
 #[test]
 fn unreachable_models_and_bad_lists_are_reported_clearly() {
     let dir = tempfile::tempdir().unwrap();

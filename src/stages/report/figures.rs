@@ -93,6 +93,91 @@ pub fn line_chart(title: &str, y_label: &str, curves: &[Curve]) -> Result<String
     Ok(svg)
 }
 
+/// One series of a budget chart: its runs as (x, mean, [low, high]) and a line through the means
+/// of the runs that share an x (the seeds of one budget).
+pub struct BudgetSeries {
+    pub label: String,
+    pub points: Vec<(f64, f64, [f64; 2])>,
+}
+
+/// N_ObjB with its 95% interval against a budget, one colour per series, and the baselines as
+/// dashed horizontal lines, as an SVG document.
+pub fn budget_chart(title: &str, x_label: &str, series: &[BudgetSeries], baselines: &[(String, f64)]) -> Result<String> {
+    ensure_font();
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, (760, 440)).into_drawing_area();
+        root.fill(&WHITE).map_err(plot_error)?;
+        let xs = series.iter().flat_map(|s| s.points.iter().map(|p| p.0));
+        let x_max = xs.fold(1.0f64, f64::max) * 1.08;
+        let y_max = series
+            .iter()
+            .flat_map(|s| s.points.iter().map(|p| p.2[1]))
+            .chain(baselines.iter().map(|b| b.1))
+            .fold(1.0f64, f64::max)
+            .max(5.0);
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 20))
+            .margin(12)
+            .x_label_area_size(42)
+            .y_label_area_size(56)
+            .build_cartesian_2d(0.0f64..x_max, 0.0f64..y_max + 0.2)
+            .map_err(plot_error)?;
+        chart
+            .configure_mesh()
+            .x_desc(x_label)
+            .y_desc("N_ObjB (blocks in the box of 5)")
+            .label_style(("sans-serif", 13))
+            .draw()
+            .map_err(plot_error)?;
+        for (i, (label, value)) in baselines.iter().enumerate() {
+            let color = RGBColor(120, 120, 120).mix(0.5 + 0.25 * (i % 2) as f64);
+            let style = color.stroke_width(1);
+            chart
+                .draw_series(DashedLineSeries::new(vec![(0.0, *value), (x_max, *value)], 6, 4, style))
+                .map_err(plot_error)?;
+            chart
+                .draw_series(std::iter::once(Text::new(format!("{label} {value:.2}"), (x_max * 0.01, *value + 0.04), ("sans-serif", 12))))
+                .map_err(plot_error)?;
+        }
+        for (i, one) in series.iter().enumerate() {
+            let color = Palette99::pick(i).to_rgba();
+            let mut by_x: Vec<(f64, f64, usize)> = Vec::new();
+            for &(x, y, _) in &one.points {
+                match by_x.iter_mut().find(|(bx, _, _)| (*bx - x).abs() <= 1e-9 * x.abs().max(1.0)) {
+                    Some(entry) => {
+                        entry.1 += y;
+                        entry.2 += 1;
+                    }
+                    None => by_x.push((x, y, 1)),
+                }
+            }
+            by_x.sort_by(|a, b| a.0.total_cmp(&b.0));
+            chart
+                .draw_series(LineSeries::new(by_x.iter().map(|&(x, sum, n)| (x, sum / n as f64)), color.stroke_width(2)))
+                .map_err(plot_error)?
+                .label(one.label.clone())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2)));
+            chart
+                .draw_series(one.points.iter().map(|&(x, _, [low, high])| PathElement::new(vec![(x, low), (x, high)], color.stroke_width(1))))
+                .map_err(plot_error)?;
+            chart
+                .draw_series(one.points.iter().map(|&(x, y, _)| Circle::new((x, y), 3, color.filled())))
+                .map_err(plot_error)?;
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::LowerRight)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 13))
+            .draw()
+            .map_err(plot_error)?;
+        root.present().map_err(plot_error)?;
+    }
+    Ok(svg)
+}
+
 /// Encodes an RGB buffer as PNG.
 fn png(buffer: &[u8], (width, height): (u32, u32)) -> Result<Vec<u8>> {
     let image = image::RgbImage::from_raw(width, height, buffer.to_vec())

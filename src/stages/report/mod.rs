@@ -485,6 +485,7 @@ pub fn run(options: &ReportOptions) -> Result<ReportSummary> {
     table_i_section(&mut page, &evaluations, &mut gaps)?;
     policies_section(&mut page, &evaluations)?;
     learning_curves_section(&mut page, &evaluations)?;
+    budget_section(&mut page, &evaluations)?;
     score_maps_section(&mut page, &evaluations, &mut gaps)?;
     rollouts_section(&mut page, &evaluations, &mut gaps, options.rollouts_per_evaluation)?;
     provenance_section(&mut page, &evaluations, &gaps)?;
@@ -639,6 +640,123 @@ fn policies_section(page: &mut Page, evaluations: &[Evaluation]) -> Result<()> {
         page.paragraph(&format!("Settings that differ from the paper's method: {}.", deviations.join(". ")));
     }
     paired_differences(page, evaluations);
+    Ok(())
+}
+
+/// The wall-clock seconds `pipelines/Makefile` timed for a stage of the dataset in `data_dir`
+/// (`timing/STAGE.seconds`), when it did.
+fn stage_seconds(data_dir: &Path, stage: &str) -> Option<f64> {
+    let text = std::fs::read_to_string(data_dir.join("timing").join(format!("{stage}.seconds"))).ok()?;
+    text.trim().parse::<f64>().ok().filter(|v| v.is_finite() && *v >= 0.0)
+}
+
+/// The budget study (`make study`): N_ObjB of each evaluated model against the samples it trained
+/// on and against wall-clock time, its data's collection (simulate and extract, as the pipeline
+/// timed them) included, one series per training table. Shown for two or more models.
+fn budget_section(page: &mut Page, evaluations: &[Evaluation]) -> Result<()> {
+    struct Run<'a> {
+        evaluation: &'a Evaluation,
+        arm: String,
+        samples: u64,
+        train_seconds: f64,
+        collection_seconds: Option<f64>,
+    }
+    let runs: Vec<Run> = evaluations
+        .iter()
+        .filter_map(|e| e.model.as_ref().map(|m| (e, m)))
+        .map(|(evaluation, m)| {
+            let card = &m.loaded.card;
+            let table = card.data.resolved_path(&m.loaded.dir);
+            let table = std::fs::canonicalize(&table).unwrap_or(table);
+            let data_dir = table.parent().map(Path::to_path_buf).unwrap_or_default();
+            let name = data_dir.file_name().map_or_else(|| data_dir.display().to_string(), |n| n.to_string_lossy().into_owned());
+            let probes = match &card.data.probes {
+                Some(p) => format!("{} probes per state, weight {}", p.per_state, card.train.probe_weight),
+                None => "no probes".into(),
+            };
+            Run {
+                evaluation,
+                arm: format!("{name} ({probes})"),
+                samples: card.result.optimizer_steps * card.train.batch_size as u64,
+                train_seconds: card.result.train_seconds,
+                collection_seconds: stage_seconds(&data_dir, "simulate").zip(stage_seconds(&data_dir, "extract")).map(|(a, b)| a + b),
+            }
+        })
+        .collect();
+    if runs.len() < 2 {
+        return Ok(());
+    }
+    page.section("budget", "Budget study: N_ObjB against the training budget");
+    let mut arms: Vec<&str> = Vec::new();
+    for run in &runs {
+        if !arms.contains(&run.arm.as_str()) {
+            arms.push(&run.arm);
+        }
+    }
+    let n_obj_b = |run: &Run| (run.evaluation.summary.metrics.n_obj_b.mean, run.evaluation.summary.metrics.n_obj_b.ci95);
+    let series = |x: &dyn Fn(&Run) -> Option<f64>| -> Vec<figures::BudgetSeries> {
+        arms.iter()
+            .map(|arm| figures::BudgetSeries {
+                label: arm.to_string(),
+                points: runs
+                    .iter()
+                    .filter(|r| r.arm == *arm)
+                    .filter_map(|r| x(r).map(|x| (x, n_obj_b(r).0, n_obj_b(r).1)))
+                    .collect(),
+            })
+            .filter(|s| !s.points.is_empty())
+            .collect()
+    };
+    let baselines: Vec<(String, f64)> = evaluations
+        .iter()
+        .filter(|e| e.model.is_none())
+        .map(|e| (e.summary.policy.clone(), e.summary.metrics.n_obj_b.mean))
+        .collect();
+    page.paragraph(
+        "Each point is one trained model on the same held-out scenarios, with its 95% interval; the line joins the \
+         means of the seeds at each budget, one line per training table. Dashed: the baselines.",
+    );
+    page.svg(
+        "budget-samples.svg",
+        "N_ObjB against the labelled pushes trained on (optimizer steps x batch size; probes are extra labels of the same samples)",
+        figures::budget_chart("N_ObjB against training samples", "training samples (thousands)", &series(&|r| Some(r.samples as f64 / 1000.0)), &baselines)?,
+    );
+    if runs.iter().any(|r| r.collection_seconds.is_some()) {
+        page.svg(
+            "budget-wall-clock.svg",
+            "N_ObjB against wall-clock minutes: the data's collection (simulate and extract) plus the training",
+            figures::budget_chart(
+                "N_ObjB against wall-clock time",
+                "minutes (collection + training)",
+                &series(&|r| r.collection_seconds.map(|c| (c + r.train_seconds) / 60.0)),
+                &baselines,
+            )?,
+        );
+    } else {
+        page.paragraph("No training table has its collection timed (timing/*.seconds, written by pipelines/Makefile), so only the samples are plotted.");
+    }
+    let seconds = |s: Option<f64>| s.map_or("-".into(), |s| format!("{s:.0}"));
+    page.table(&Table {
+        header: ["evaluation", "training table", "train seed", "samples", "collection s", "training s", "total s", "N_ObjB"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect(),
+        rows: runs
+            .iter()
+            .map(|r| {
+                vec![
+                    r.evaluation.name.clone(),
+                    r.arm.clone(),
+                    r.evaluation.model.as_ref().map_or(String::new(), |m| m.loaded.card.train.seed.to_string()),
+                    r.samples.to_string(),
+                    seconds(r.collection_seconds),
+                    format!("{:.0}", r.train_seconds),
+                    seconds(r.collection_seconds.map(|c| c + r.train_seconds)),
+                    metric_cell(&r.evaluation.summary.metrics.n_obj_b, false),
+                ]
+            })
+            .collect(),
+    });
     Ok(())
 }
 
