@@ -257,3 +257,24 @@ fn unreachable_models_and_bad_lists_are_reported_clearly() {
     assert!(!output.status.success());
     assert!(String::from_utf8_lossy(&output.stderr).contains("--force"));
 }
+
+/// A summary whose metrics no evaluation can give (more blocks in the box than a scenario has, a
+/// mean outside its interval) is left out naming the field, not printed as a result.
+#[test]
+fn a_summary_with_impossible_metrics_is_left_out_naming_the_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = dir.path().join("toward-box");
+    run_ok(pushbox().args(["evaluate", "--config"]).arg(tiny_config()).arg("--out").arg(&good).args(["--policy", "toward-box", "--scenarios", "2"]));
+    for (name, field, value) in [("seven", "n_obj_b", serde_json::json!(7.5)), ("outside", "n_act", serde_json::json!(1e6))] {
+        let bad = dir.path().join(name);
+        std::fs::create_dir_all(&bad).unwrap();
+        for file in ["summary.json", "scenarios.parquet"] {
+            std::fs::copy(good.join(file), bad.join(file)).unwrap();
+        }
+        let mut summary: serde_json::Value = serde_json::from_slice(&std::fs::read(bad.join("summary.json")).unwrap()).unwrap();
+        summary["metrics"][field]["mean"] = value;
+        std::fs::write(bad.join("summary.json"), serde_json::to_vec(&summary).unwrap()).unwrap();
+        let output = pushbox().args(["report", "--out"]).arg(dir.path().join(format!("report-{name}"))).arg(&bad).output().unwrap();
+        assert_refused(&output, &["summary.json", &format!("metrics.{field}")]);
+    }
+}

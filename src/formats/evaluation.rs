@@ -144,7 +144,28 @@ impl EvaluationSummary {
             }
             None => return Err(input_error(format!("has no \"format\" field; expected \"{SUMMARY_FORMAT}\""))),
         }
-        serde_json::from_value(value).map_err(|e| input_error(format!("is not an evaluation summary: {e}")))
+        let summary: Self = serde_json::from_value(value).map_err(|e| input_error(format!("is not an evaluation summary: {e}")))?;
+        // Numbers a report would print as results must be ones an evaluation can give.
+        let blocks = summary.blocks_per_scenario as f64;
+        let m = &summary.metrics;
+        for (name, metric, most) in [
+            ("n_obj_b", &m.n_obj_b, blocks),
+            ("n_obj_g", &m.n_obj_g, blocks),
+            ("n_obj_t", &m.n_obj_t, blocks),
+            ("n_act", &m.n_act, f64::INFINITY),
+        ] {
+            let [low, high] = metric.ci95;
+            let within = |v: f64| v.is_finite() && (0.0..=most).contains(&v);
+            if !(within(metric.mean) && within(low) && within(high) && low <= metric.mean + 1e-9 && metric.mean <= high + 1e-9) {
+                return Err(input_error(format!(
+                    "metrics.{name} is mean {} with interval [{low}, {high}]: expected finite counts{} with the mean \
+                     inside its interval",
+                    metric.mean,
+                    if most.is_finite() { format!(" between 0 and {most}") } else { " of at least 0".into() }
+                )));
+            }
+        }
+        Ok(summary)
     }
 
     /// Whether a learned model (not a baseline) was evaluated.
