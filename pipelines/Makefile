@@ -161,7 +161,7 @@ ablation: $(RUN)/ablation-report/index.html
 # training samples and against wall-clock seconds, collection included.
 STUDY_EPOCHS ?= 15 30
 STUDY_SEEDS  ?= 1 2
-STUDY_PROFILES_quick := quick quick-probes quick-objects
+STUDY_PROFILES_quick := quick-no-probes quick quick-objects
 STUDY_PROFILES ?= $(STUDY_PROFILES_$(PROFILE))
 STUDY_DIR  := $(RUN)/study
 # Runs are named PROFILE.eEPOCHS.sSEED, so that a report over every arm tells them apart.

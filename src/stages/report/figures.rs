@@ -93,11 +93,19 @@ pub fn line_chart(title: &str, y_label: &str, curves: &[Curve]) -> Result<String
     Ok(svg)
 }
 
-/// One series of a budget chart: its runs as (x, mean, [low, high]) and a line through the means
-/// of the runs that share an x (the seeds of one budget).
+/// One run of a budget chart: where it lies, its N_ObjB with the interval, and its budget (the
+/// runs of one budget, its seeds, are averaged into one point of the series' line).
+pub struct BudgetPoint {
+    pub x: f64,
+    pub mean: f64,
+    pub ci95: [f64; 2],
+    pub budget: u64,
+}
+
+/// One series of a budget chart: its runs and a line through the mean of each budget's runs.
 pub struct BudgetSeries {
     pub label: String,
-    pub points: Vec<(f64, f64, [f64; 2])>,
+    pub points: Vec<BudgetPoint>,
 }
 
 /// N_ObjB with its 95% interval against a budget, one colour per series, and the baselines as
@@ -108,11 +116,11 @@ pub fn budget_chart(title: &str, x_label: &str, series: &[BudgetSeries], baselin
     {
         let root = SVGBackend::with_string(&mut svg, (760, 440)).into_drawing_area();
         root.fill(&WHITE).map_err(plot_error)?;
-        let xs = series.iter().flat_map(|s| s.points.iter().map(|p| p.0));
+        let xs = series.iter().flat_map(|s| s.points.iter().map(|p| p.x));
         let x_max = xs.fold(1.0f64, f64::max) * 1.08;
         let y_max = series
             .iter()
-            .flat_map(|s| s.points.iter().map(|p| p.2[1]))
+            .flat_map(|s| s.points.iter().map(|p| p.ci95[1]))
             .chain(baselines.iter().map(|b| b.1))
             .fold(1.0f64, f64::max)
             .max(5.0);
@@ -142,27 +150,34 @@ pub fn budget_chart(title: &str, x_label: &str, series: &[BudgetSeries], baselin
         }
         for (i, one) in series.iter().enumerate() {
             let color = Palette99::pick(i).to_rgba();
-            let mut by_x: Vec<(f64, f64, usize)> = Vec::new();
-            for &(x, y, _) in &one.points {
-                match by_x.iter_mut().find(|(bx, _, _)| (*bx - x).abs() <= 1e-9 * x.abs().max(1.0)) {
+            // (budget, sum of x, sum of N_ObjB, runs)
+            let mut budgets: Vec<(u64, f64, f64, usize)> = Vec::new();
+            for p in &one.points {
+                match budgets.iter_mut().find(|b| b.0 == p.budget) {
                     Some(entry) => {
-                        entry.1 += y;
-                        entry.2 += 1;
+                        entry.1 += p.x;
+                        entry.2 += p.mean;
+                        entry.3 += 1;
                     }
-                    None => by_x.push((x, y, 1)),
+                    None => budgets.push((p.budget, p.x, p.mean, 1)),
                 }
             }
-            by_x.sort_by(|a, b| a.0.total_cmp(&b.0));
+            budgets.sort_by_key(|b| b.0);
+            let means: Vec<(f64, f64)> = budgets.iter().map(|&(_, x, y, n)| (x / n as f64, y / n as f64)).collect();
+            // The means also as rings, so that a series of one budget shows its mean too.
             chart
-                .draw_series(LineSeries::new(by_x.iter().map(|&(x, sum, n)| (x, sum / n as f64)), color.stroke_width(2)))
+                .draw_series(means.iter().map(|&p| Circle::new(p, 7, color.stroke_width(2))))
+                .map_err(plot_error)?;
+            chart
+                .draw_series(LineSeries::new(means, color.stroke_width(2)))
                 .map_err(plot_error)?
                 .label(one.label.clone())
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2)));
             chart
-                .draw_series(one.points.iter().map(|&(x, _, [low, high])| PathElement::new(vec![(x, low), (x, high)], color.stroke_width(1))))
+                .draw_series(one.points.iter().map(|p| PathElement::new(vec![(p.x, p.ci95[0]), (p.x, p.ci95[1])], color.stroke_width(1))))
                 .map_err(plot_error)?;
             chart
-                .draw_series(one.points.iter().map(|&(x, y, _)| Circle::new((x, y), 3, color.filled())))
+                .draw_series(one.points.iter().map(|p| Circle::new((p.x, p.mean), 3, color.filled())))
                 .map_err(plot_error)?;
         }
         chart

@@ -701,7 +701,7 @@ fn budget_section(page: &mut Page, evaluations: &[Evaluation]) -> Result<()> {
                 points: runs
                     .iter()
                     .filter(|r| r.arm == *arm)
-                    .filter_map(|r| x(r).map(|x| (x, n_obj_b(r).0, n_obj_b(r).1)))
+                    .filter_map(|r| x(r).map(|x| figures::BudgetPoint { x, mean: n_obj_b(r).0, ci95: n_obj_b(r).1, budget: r.samples }))
                     .collect(),
             })
             .filter(|s| !s.points.is_empty())
@@ -714,7 +714,7 @@ fn budget_section(page: &mut Page, evaluations: &[Evaluation]) -> Result<()> {
         .collect();
     page.paragraph(
         "Each point is one trained model on the same held-out scenarios, with its 95% interval; the line joins the \
-         means of the seeds at each budget, one line per training table. Dashed: the baselines.",
+         mean of each budget's seeds (rings, at their mean time), one line per training table. Dashed: the baselines.",
     );
     page.svg(
         "budget-samples.svg",
@@ -752,7 +752,10 @@ fn budget_section(page: &mut Page, evaluations: &[Evaluation]) -> Result<()> {
                     seconds(r.collection_seconds),
                     format!("{:.0}", r.train_seconds),
                     seconds(r.collection_seconds.map(|c| c + r.train_seconds)),
-                    metric_cell(&r.evaluation.summary.metrics.n_obj_b, false),
+                    {
+                        let m = &r.evaluation.summary.metrics.n_obj_b;
+                        format!("{:.2} [{:.2}, {:.2}]", m.mean, m.ci95[0], m.ci95[1])
+                    },
                 ]
             })
             .collect(),
