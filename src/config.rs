@@ -1057,7 +1057,7 @@ mod tests {
         let fields: Vec<&str> = quick.iter().map(|w| w.rsplit('(').next().unwrap().trim_end_matches(')')).collect();
         assert_eq!(
             fields,
-            ["train.free_space_weight", "train.kernel_start_height_tolerance_m", "train.ema_decay", "train.learning_rate_schedule"],
+            ["train.free_space_weight", "train.probe_weight", "train.kernel_start_height_tolerance_m", "train.ema_decay", "train.learning_rate_schedule"],
             "{quick:?}"
         );
     }
