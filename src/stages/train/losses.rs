@@ -100,15 +100,13 @@ impl LossAssembly {
             maps
         };
         let with_kernel = |term: LossTerm| kernel && self.sigma_px.is_some() && self.kernel_terms.contains(&term);
-        let mut built: Vec<((bool, bool), LabelMaps)> = Vec::new();
+        // Built once per (kernel, label) pair that a term uses: Q and Q_m share theirs.
+        let mut built: [[Option<LabelMaps>; 2]; 2] = Default::default();
         self.losses
             .iter()
             .map(|&term| {
-                let key = (with_kernel(term), term == LossTerm::M);
-                if !built.iter().any(|(k, _)| *k == key) {
-                    built.push((key, maps(key.0, key.1)));
-                }
-                let labels = &built.iter().find(|(k, _)| *k == key).expect("just built").1;
+                let (with_kernel, change) = (with_kernel(term), term == LossTerm::M);
+                let labels = built[with_kernel as usize][change as usize].get_or_insert_with(|| maps(with_kernel, change));
                 let value = match term {
                     LossTerm::Q => labels.mse(outputs.q.clone().expect("Q head")),
                     LossTerm::Qm => labels.mse(outputs.q_masked().expect("both heads")),
