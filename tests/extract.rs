@@ -57,6 +57,12 @@ fn extracted_tables_are_read_by_pyarrow_and_duckdb_and_match_the_logs() {
         serde_json::from_slice(&std::fs::read(episodes.join("simulate.json")).unwrap()).unwrap();
     assert_eq!(report["rows"], manifest["pushes"], "one row per logged push");
     assert_eq!(report["episodes"], 4);
+    // Every reward was recomputed from the logged heightmaps, and the rows include pushes with
+    // each kind of reward, so the recomputation is not of zeros only.
+    assert_eq!(report["rewards_recomputed"], manifest["pushes"]);
+    for kind in ["with_change", "with_distance_reward"] {
+        assert!(report[kind].as_u64().unwrap() > 0, "no push {kind} among the checked rows: {report}");
+    }
 
     // stats agrees with dataset.json and with the simulator's own counts.
     let stats = run_ok(pushbox().arg("stats").arg(dir.path().join("experiences.parquet")).arg("--json"));

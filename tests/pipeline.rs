@@ -6,7 +6,7 @@ mod common;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
-use std::time::{Duration, Instant, SystemTime};
+use std::time::SystemTime;
 
 use common::*;
 
@@ -111,12 +111,7 @@ fn a_killed_stage_leaves_no_target_that_make_considers_up_to_date() {
         make(&run, &extra).stdout(Stdio::null()).stderr(Stdio::null()).process_group(0).spawn().unwrap()
     };
     let checkpoint = run.join("models/mhead-visenc/checkpoint/state.json");
-    let started = Instant::now();
-    while !checkpoint.exists() {
-        assert!(started.elapsed() < Duration::from_secs(240), "training never wrote a checkpoint");
-        assert!(child.try_wait().unwrap().is_none(), "make ended before training was under way");
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    wait_while_running(&mut child, "training wrote a checkpoint", || checkpoint.exists());
     // Kill the whole job (make and the running stage) without any chance to clean up.
     let status = Command::new("sh").arg("-c").arg(format!("kill -s KILL -- -{}", child.id())).status().unwrap();
     assert!(status.success());

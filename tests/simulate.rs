@@ -186,11 +186,7 @@ fn an_interrupted_run_leaves_nothing_that_looks_finished() {
         .spawn()
         .unwrap();
     // Kill it once it has finished a few episodes but long before the end.
-    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
-    while mcap_files(&out).len() < 3 {
-        assert!(std::time::Instant::now() < deadline, "no episode finished within a minute");
-        std::thread::sleep(std::time::Duration::from_millis(20));
-    }
+    wait_while_running(&mut child, "three episodes were finished", || mcap_files(&out).len() >= 3);
     child.kill().unwrap();
     child.wait().unwrap();
     assert!(!out.join("simulate.json").exists(), "the manifest exists although the run was killed");

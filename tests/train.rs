@@ -333,6 +333,101 @@ fn resume_reaches_the_same_result(settings: &[&str]) {
     assert_eq!(losses(&whole_view), losses(&paused_view));
 }
 
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        std::fs::copy(entry.path(), to.join(entry.file_name())).unwrap();
+    }
+}
+
+/// A SIGKILL, not a clean stop: once during an epoch and once as the next checkpoint appears,
+/// then every state a kill inside the checkpoint's write can leave on disk (the new one half
+/// written beside the old one, complete beside it, or complete alone). Each resumed run ends
+/// with the bytes of the uninterrupted one.
+#[test]
+fn resume_after_a_kill_at_any_moment_reaches_the_same_bytes() {
+    let dir = tempfile::tempdir().unwrap();
+    let sed = std::fs::read_to_string(tiny_config()).unwrap().replace("patience = 2", "patience = 10");
+    let config = dir.path().join("tiny-patient.toml");
+    std::fs::write(&config, sed).unwrap();
+    let command = |out: &Path, extra: &[&str]| {
+        let mut command = pushbox();
+        command
+            .args(["train", "--config"])
+            .arg(&config)
+            .arg("--data")
+            .arg(experiences())
+            .arg("--out")
+            .arg(out)
+            .args(["--epochs", "3", "--jobs", "1"])
+            .args(extra);
+        command
+    };
+    let whole = dir.path().join("whole");
+    run_ok(&mut command(&whole, &[]));
+    let weights = std::fs::read(whole.join("weights.safetensors")).unwrap();
+    let resumed_to_the_same_bytes = |out: &Path, what: &str| {
+        run_ok(&mut command(out, &["--resume"]));
+        assert!(std::fs::read(out.join("weights.safetensors")).unwrap() == weights, "{what}: other weights than the uninterrupted run");
+        assert!(!out.join("checkpoint").exists() && !out.join("checkpoint.tmp").exists(), "{what}: a checkpoint is left");
+    };
+
+    // Real kills: after the first checkpoint (inside epoch 2), and as the second one is written.
+    for (what, moment) in [("killed in epoch 2", "checkpoint/state.json"), ("killed as checkpoint 2 appears", "checkpoint.tmp")] {
+        let out = dir.path().join(what.replace(' ', "-"));
+        let mut child = command(&out, &[]).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
+        let first = out.join("checkpoint/state.json");
+        wait_while_running(&mut child, "the first checkpoint was written", || first.is_file());
+        let target = out.join(moment);
+        let mut seen = false;
+        if moment == "checkpoint.tmp" {
+            // Polled without sleeping, so the kill lands as close to the write as a test can get.
+            let guard = std::time::Instant::now() + std::time::Duration::from_secs(600);
+            while !target.exists() && child.try_wait().unwrap().is_none() {
+                assert!(std::time::Instant::now() < guard, "{what}: still waiting after ten minutes");
+            }
+            seen = target.exists();
+        }
+        child.kill().unwrap();
+        child.wait().unwrap();
+        assert!(!out.join("config.json").exists() || seen, "{what}: the run finished before the kill");
+        if !out.join("config.json").exists() {
+            resumed_to_the_same_bytes(&out, what);
+        }
+    }
+
+    // What a kill inside the second checkpoint's write leaves, made exactly.
+    let paused = |epochs: &str| {
+        let out = dir.path().join(format!("paused-{epochs}"));
+        run_ok(&mut command(&out, &["--stop-after", epochs]));
+        out.join("checkpoint")
+    };
+    let (one, two) = (paused("1"), paused("2"));
+    for (what, old, new_files) in [
+        ("the new checkpoint half written beside the old", true, Some(false)),
+        ("the new checkpoint complete beside the old", true, Some(true)),
+        ("the new checkpoint complete, the old removed", false, Some(true)),
+    ] {
+        let out = dir.path().join(what.replace(' ', "-").replace(',', ""));
+        if old {
+            copy_dir(&one, &out.join("checkpoint"));
+        }
+        let temp = out.join("checkpoint.tmp");
+        copy_dir(&two, &temp);
+        if new_files == Some(false) {
+            // Killed while writing the live weights: that file cut short, the later ones missing.
+            let model = temp.join("model.bpk");
+            let bytes = std::fs::read(&model).unwrap();
+            std::fs::write(&model, &bytes[..bytes.len() / 2]).unwrap();
+            for later in ["best.bpk", "average.bpk", "target.bpk", "optimizer.bpk", "state.json"] {
+                let _ = std::fs::remove_file(temp.join(later));
+            }
+        }
+        resumed_to_the_same_bytes(&out, what);
+    }
+}
+
 #[test]
 fn gamma_above_zero_and_streaming_by_row_group_train() {
     let dir = tempfile::tempdir().unwrap();

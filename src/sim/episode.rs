@@ -298,17 +298,22 @@ pub fn run_episode(spec: &EpisodeSpec, policy: &mut dyn PushPolicy, observer: &m
         std::mem::swap(&mut hm, &mut next);
     }
     summary.n_left_on_table = world.blocks_on_table() as u32;
-    summary.end_reason = if summary.n_left_on_table == 0 {
-        EndReason::TableEmpty
-    } else if end_reason == EndReason::MaxPushes
-        && rules.no_change_limit.is_some_and(|limit| no_change_streak >= limit)
-    {
-        EndReason::NoChange
-    } else {
-        end_reason
-    };
+    summary.end_reason = final_end_reason(summary.n_left_on_table, end_reason, no_change_streak, rules.no_change_limit);
     observer.episode_end(world.time_ns(), &world, &hm, &mut summary)?;
     Ok(summary)
+}
+
+/// Why an episode ended, from what the loop saw: an empty table comes first (the last push may
+/// both empty the table and end a no-change streak); a streak that reached the limit on the
+/// last allowed push counts as the stop rule, not the push cap.
+fn final_end_reason(left_on_table: u32, loop_reason: EndReason, no_change_streak: u32, no_change_limit: Option<u32>) -> EndReason {
+    if left_on_table == 0 {
+        EndReason::TableEmpty
+    } else if loop_reason == EndReason::MaxPushes && no_change_limit.is_some_and(|limit| no_change_streak >= limit) {
+        EndReason::NoChange
+    } else {
+        loop_reason
+    }
 }
 
 #[cfg(test)]
@@ -422,5 +427,119 @@ mod tests {
             changed += (bits(after) != bits(&probed.states[*step as usize])) as usize;
         }
         assert!(changed > 0, "{rule:?}: no probe changed the scene, so the replay check compares unchanged maps only");
+    }
+
+    /// What a scripted push must do to the scene.
+    #[derive(Debug, Clone, Copy, PartialEq)]
+    enum Wanted {
+        Nothing,
+        Change,
+    }
+
+    /// Pushes, in turn, the first push of a fixed grid that does what the script wants (tried
+    /// on an exact copy of the world first) and that the episode does not ban; keeps the ban
+    /// list each push was chosen under.
+    struct Outcomes {
+        script: Vec<Wanted>,
+        rewards: RewardModel,
+        banned_seen: Vec<Vec<Action>>,
+        chosen: Vec<Action>,
+    }
+
+    impl Outcomes {
+        fn new(config: &Config, script: &[Wanted]) -> Self {
+            Self { script: script.to_vec(), rewards: RewardModel::new(&config.rewards, &config.world), banned_seen: Vec::new(), chosen: Vec::new() }
+        }
+    }
+
+    impl PushPolicy for Outcomes {
+        fn choose(&mut self, context: &PolicyContext, _rng: &mut ChaCha8Rng) -> Result<Choice> {
+            let wanted = self.script.remove(0);
+            self.banned_seen.push(context.banned.to_vec());
+            let resolution = context.world.frame.resolution as u32;
+            let mut after = Vec::new();
+            for rotation in (0..crate::sim::ROTATIONS).step_by(4) {
+                for row in (2..resolution).step_by(3) {
+                    for col in (2..resolution).step_by(3) {
+                        let action = Action { rotation, row, col };
+                        if context.banned.contains(&action) {
+                            continue;
+                        }
+                        let mut copy = context.world.snapshot();
+                        let plan = copy.plan_push(action, context.hm1);
+                        copy.push(&plan, |_| {});
+                        copy.render_hm1(&mut after);
+                        let changed = self.rewards.change_reward(self.rewards.change_pixels(context.hm1, &after)) > 0.0;
+                        if changed == (wanted == Wanted::Change) {
+                            self.chosen.push(action);
+                            return Ok(Choice::plain(action, PushSource::Policy));
+                        }
+                    }
+                }
+            }
+            panic!("no push of the grid does {wanted:?}");
+        }
+    }
+
+    fn stop_rule_episode(script: &[Wanted], max_pushes: u32, avoid_failed_repeats: bool) -> (EpisodeSummary, Outcomes) {
+        let config = tiny_config();
+        let rules = EpisodeRules { max_pushes, no_change_limit: Some(5), avoid_failed_repeats, probes_per_state: 0, probe_rule: ProbeRule::Exploration };
+        let mut policy = Outcomes::new(&config, script);
+        let summary = run_episode(&EpisodeSpec { config: &config, index: 0, seed: 5, rules }, &mut policy, &mut ()).unwrap();
+        (summary, policy)
+    }
+
+    use Wanted::{Change, Nothing};
+
+    #[test]
+    fn five_pushes_in_a_row_that_change_nothing_end_the_episode() {
+        let (summary, _) = stop_rule_episode(&[Nothing; 12], 60, false);
+        assert_eq!((summary.pushes, summary.pushes_with_change), (5, 0));
+        assert_eq!(summary.end_reason, EndReason::NoChange);
+    }
+
+    #[test]
+    fn a_push_that_changes_the_scene_restarts_the_count() {
+        let script = [Nothing, Nothing, Nothing, Nothing, Change, Nothing, Nothing, Nothing, Nothing, Nothing, Nothing, Nothing];
+        let (summary, _) = stop_rule_episode(&script, 60, false);
+        assert_eq!((summary.pushes, summary.pushes_with_change), (10, 1), "four, one change, then five more");
+        assert_eq!(summary.end_reason, EndReason::NoChange);
+    }
+
+    #[test]
+    fn the_push_cap_ends_an_episode_before_the_stop_rule() {
+        let (summary, _) = stop_rule_episode(&[Nothing; 12], 3, false);
+        assert_eq!(summary.pushes, 3);
+        assert_eq!(summary.end_reason, EndReason::MaxPushes);
+        // A streak that reaches the limit on the last allowed push is the stop rule.
+        let (summary, _) = stop_rule_episode(&[Nothing; 12], 5, false);
+        assert_eq!((summary.pushes, summary.end_reason), (5, EndReason::NoChange));
+    }
+
+    #[test]
+    fn the_banned_repeats_are_the_failed_pushes_since_the_last_change() {
+        let script = [Nothing, Nothing, Change, Nothing, Nothing, Nothing];
+        let (summary, policy) = stop_rule_episode(&script, 6, true);
+        assert_eq!(summary.pushes, 6);
+        let seen: Vec<usize> = policy.banned_seen.iter().map(|b| b.len()).collect();
+        assert_eq!(seen, [0, 1, 2, 0, 1, 2], "the list grows with each failed push and empties after a change");
+        // The banned pushes are the failed ones since the change, in order.
+        let chosen = &policy.chosen;
+        assert_eq!(policy.banned_seen[2], chosen[0..2]);
+        assert_eq!(policy.banned_seen[5], chosen[3..5]);
+        let (_, without) = stop_rule_episode(&script, 6, false);
+        assert!(without.banned_seen.iter().all(|b| b.is_empty()), "no list without avoid_failed_repeats");
+    }
+
+    #[test]
+    fn an_empty_table_ends_with_table_empty_whatever_else_happened() {
+        use EndReason::*;
+        for (loop_reason, streak) in [(MaxPushes, 5), (MaxPushes, 0), (NoChange, 5)] {
+            assert_eq!(final_end_reason(0, loop_reason, streak, Some(5)), TableEmpty);
+        }
+        assert_eq!(final_end_reason(2, MaxPushes, 5, Some(5)), NoChange);
+        assert_eq!(final_end_reason(2, MaxPushes, 4, Some(5)), MaxPushes);
+        assert_eq!(final_end_reason(2, MaxPushes, 9, None), MaxPushes);
+        assert_eq!(final_end_reason(2, NoChange, 5, Some(5)), NoChange);
     }
 }

@@ -5,7 +5,10 @@ Usage: check_dataset.py RUN_DIR EPISODES_DIR
 Reads experiences.parquet, episodes.parquet and dataset.json with pyarrow and DuckDB, checks the
 documented columns and types, one row per logged push, heightmaps equal to the MCAP logs' (decoded
 with the official mcap readers), and is_first / is_last / terminated / truncated consistent with
-episodes.parquet. Prints a JSON summary; exits non-zero on any problem.
+episodes.parquet, and every reward recomputed here with numpy from the logged heightmaps and the
+documented formulas (Eqs. 1-3: c_t, R^c, d^M before and after, R^d, R^box, the floor rule, R^p),
+with new_in_box and new_on_floor taken from the logs' /outcome messages. Prints a JSON summary;
+exits non-zero on any problem.
 """
 
 import json
@@ -17,6 +20,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 
 EXPERIENCE_COLUMNS = {
@@ -49,6 +53,70 @@ def mcap_heightmaps(path):
             image.ParseFromString(message.data)
             maps.append(np.frombuffer(image.data, dtype="<f4"))
     return maps
+
+
+def mcap_outcomes(path):
+    """(new_in_box, new_on_floor) of each /outcome, in step order."""
+    outcomes = []
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
+        for _, _, _, outcome in reader.iter_decoded_messages(topics=["/outcome"]):
+            outcomes.append((outcome.step, outcome.new_in_box, outcome.new_on_floor))
+    return [(box, floor) for _, box, floor in sorted(outcomes)]
+
+
+class Rewards:
+    """The paper's rewards (Sec. II-C) from dataset.json's geometry, written from the formulas."""
+
+    def __init__(self, info):
+        r = info["rewards"]
+        self.res = info["resolution"]
+        pixel = info["workspace_side_m"] / self.res
+        self.change_threshold = np.float32(r["change_threshold_m"])
+        # tau_mask is given in 224-scale pixels (2 mm each), scaled by the pixel area.
+        self.tau_mask = r["tau_mask_px_224"] * (r["distance_unit_m"] / pixel) ** 2
+        self.box_reward = r["box_reward"]
+        self.to_paper_px = pixel / r["distance_unit_m"]
+        # Object pixels: centre on the table top and above it by the object threshold.
+        half_ws, half_table = info["workspace_side_m"] / 2, info["table_side_m"] / 2
+        centres = (np.arange(self.res) + 0.5) * pixel - half_ws
+        on_table = (centres >= -half_table - 1e-12) & (centres <= half_table + 1e-12)
+        self.on_table = on_table[:, None] & on_table[None, :]
+        self.object_height = np.float32(info["table_height_m"]) + np.float32(r["object_threshold_m"])
+        self.rows, self.cols = np.meshgrid(np.arange(self.res, dtype=np.float64), np.arange(self.res, dtype=np.float64), indexing="ij")
+
+    def change_pixels(self, before, after):
+        return int(np.count_nonzero(np.abs(before - after) >= self.change_threshold))
+
+    def mean_distance(self, heightmap, u, v):
+        objects = self.on_table & (heightmap.reshape(self.res, self.res) > self.object_height)
+        if not objects.any():
+            return float("nan")
+        d = np.sqrt((self.cols[objects] - u) ** 2 + (self.rows[objects] - v) ** 2)
+        return d.mean() * self.to_paper_px
+
+    def transition(self, before, after, u, v, new_in_box, new_on_floor):
+        c = self.change_pixels(before, after)
+        d0, d1 = self.mean_distance(before, u, v), self.mean_distance(after, u, v)
+        r_dist = 0.0 if np.isnan(d0) or np.isnan(d1) else max(d0 - d1, 0.0)
+        r_box = self.box_reward * new_in_box
+        return {
+            "change_pixels": c,
+            "reward_change": 1.0 if c >= self.tau_mask else 0.0,
+            "mean_dist": d0,
+            "next_mean_dist": d1,
+            "reward_dist": r_dist,
+            "reward_box": r_box,
+            "reward_push": 0.0 if new_on_floor > 0 else r_dist + r_box,
+        }
+
+
+def close(got, wanted):
+    """Equal for counts; within float32 rounding of the table's values (computed in f64 and stored
+    as f32), NaN matching NaN."""
+    if np.isnan(wanted) or np.isnan(got):
+        return np.isnan(wanted) and np.isnan(got)
+    return abs(got - wanted) <= 1e-4 * max(1.0, abs(wanted))
 
 
 def main():
@@ -104,16 +172,40 @@ def main():
     nxt = experiences.column("next_heightmap").combine_chunks().flatten().to_numpy().reshape(-1, res * res)
     ep_col = experiences.column("episode_index").to_numpy()
     step_col = experiences.column("step").to_numpy()
+    rewards = Rewards(info)
+    columns = {name: experiences.column(name).to_numpy() for name in (
+        "new_in_box", "new_on_floor", "change_pixels", "reward_change", "mean_dist",
+        "next_mean_dist", "reward_dist", "reward_box", "reward_push")}
+    checked = {"rewards_recomputed": 0, "with_change": 0, "with_distance_reward": 0, "into_box": 0, "onto_floor": 0}
     for record in episodes.to_pylist():
-        maps = mcap_heightmaps(os.path.join(episodes_dir, record["source_file"]))
+        path = os.path.join(episodes_dir, record["source_file"])
+        maps = mcap_heightmaps(path)
         if len(maps) != record["length"] + 1:
             fail(f"{record['source_file']}: {len(maps)} heightmaps for {record['length']} pushes")
+        outcomes = mcap_outcomes(path)
+        if len(outcomes) != record["length"]:
+            fail(f"{record['source_file']}: {len(outcomes)} /outcome messages for {record['length']} pushes")
         rows_of = np.nonzero(ep_col == record["episode_index"])[0]
         for r in rows_of:
             t = step_col[r]
             if not (np.array_equal(hm[r], maps[t]) and np.array_equal(nxt[r], maps[t + 1])):
                 fail(f"row {r}: heightmaps differ from {record['source_file']} step {t}")
-    print(json.dumps({"rows": experiences.num_rows, "episodes": episodes.num_rows, "resolution": res}))
+            in_box, on_floor = outcomes[t]
+            if (columns["new_in_box"][r], columns["new_on_floor"][r]) != (in_box, on_floor):
+                fail(f"row {r}: new_in_box / new_on_floor are {columns['new_in_box'][r]} / {columns['new_on_floor'][r]}, "
+                     f"the log's /outcome of step {t} says {in_box} / {on_floor}")
+            # The episode table keeps p_box at full precision (the experience table as float32).
+            wanted = rewards.transition(maps[t], maps[t + 1], record["box_u"], record["box_v"], in_box, on_floor)
+            for name, value in wanted.items():
+                got = float(columns[name][r])
+                if not close(got, value):
+                    fail(f"row {r} ({record['source_file']} step {t}): {name} is {got}, recomputed {value}")
+            checked["rewards_recomputed"] += 1
+            checked["with_change"] += int(wanted["reward_change"] > 0)
+            checked["with_distance_reward"] += int(wanted["reward_dist"] > 0)
+            checked["into_box"] += int(in_box > 0)
+            checked["onto_floor"] += int(on_floor > 0)
+    print(json.dumps({"rows": experiences.num_rows, "episodes": episodes.num_rows, "resolution": res, **checked}))
 
 
 if __name__ == "__main__":

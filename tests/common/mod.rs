@@ -109,3 +109,17 @@ pub fn tiny_config_with_probes(dir: &Path, probes: u32) -> PathBuf {
     std::fs::write(&config, base.replacen(line, &format!("{line}\nprobes_per_state = {probes}"), 1)).unwrap();
     config
 }
+
+/// Waits until `done()` holds while `child` runs, polling every 20 ms. Fails with `what` when
+/// the child ends first, and after ten minutes as a guard against a hang (on any machine the
+/// tiny profile gets there in seconds; the limit measures nothing).
+pub fn wait_while_running(child: &mut std::process::Child, what: &str, mut done: impl FnMut() -> bool) {
+    let guard = std::time::Instant::now() + std::time::Duration::from_secs(600);
+    while !done() {
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("the process ended ({status}) before {what}");
+        }
+        assert!(std::time::Instant::now() < guard, "still waiting after ten minutes for {what}: hung?");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+}

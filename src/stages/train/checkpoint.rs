@@ -147,8 +147,11 @@ fn burnpack_bytes(model: &PushModel) -> Result<Vec<u8>> {
     Ok(bytes.to_vec())
 }
 
+/// Reads the whole file first: a file-backed store reads tensor data lazily, and the next
+/// checkpoint's swap removes the files a resumed run was loaded from.
 fn load_burnpack(model: &mut PushModel, path: &Path) -> Result<()> {
-    let mut store = BurnpackStore::from_file(path);
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let mut store = BurnpackStore::from_bytes(Some(burn::tensor::Bytes::from_bytes_vec(bytes)));
     let result = model.load_from(&mut store).map_err(|e| Error::Input {
         path: path.to_path_buf(),
         problem: format!("is not a readable checkpoint: {e}"),

@@ -189,4 +189,50 @@ mod tests {
             assert_eq!(none, plain, "sigma {sigma:?}");
         }
     }
+
+    /// The double-DQN target of Eq. 4 on a hand-made batch: after a truncated push (bootstrap 1)
+    /// y = R^p + gamma Q_target(s', a'), with a' the argmax of the live network's score map on
+    /// s', found here by a plain scan of the maps; after a terminated push y = R^p exactly.
+    #[test]
+    fn the_double_dqn_target_bootstraps_after_a_truncated_push_only() {
+        use crate::model::network::{Encoding, NetworkConfig};
+        let device = Device::flex();
+        let config = NetworkConfig {
+            resolution: RES,
+            front_channels: 4,
+            channels: 8,
+            head_kernel: 3,
+            encoding: Encoding::VisEnc,
+            q_head: true,
+            mask_head: true,
+        };
+        device.seed(3);
+        let live = PushModel::new(&config, None, &device);
+        let target = PushModel::new(&config, None, &device);
+        let next: Vec<f32> = (0..2 * RES * RES).map(|i| ((i * 53 % 97) as f32 / 97.0) - 0.4).collect();
+        let mut batch = batch(vec![]);
+        batch.next_input = Some(next.clone());
+        batch.reward_push = vec![1.5, -0.5];
+        batch.bootstrap = vec![1.0, 0.0];
+        let assembly = LossAssembly { gamma: 0.9, ..assembly(0.0, None) };
+        let y = assembly.targets(&live, Some(&target), &batch, &device);
+
+        let maps = |model: &PushModel| -> (Vec<f32>, Vec<f32>) {
+            let out = model.forward(batch.heightmaps(&next, RES, &device), batch.p_box(&device));
+            let flat = |t: Tensor<4>| t.into_data().try_to_vec::<f32>().unwrap();
+            (flat(out.score()), flat(out.q.unwrap()))
+        };
+        let (live_score, _) = maps(&live);
+        let (target_score, target_q) = maps(&target);
+        let plane = 16 * RES * RES;
+        let argmax = |v: &[f32]| (0..v.len()).fold(0, |best, i| if v[i] > v[best] { i } else { best });
+        let chosen = argmax(&live_score[..plane]);
+        assert_ne!(chosen, argmax(&target_score[..plane]), "the test needs the two networks to choose differently");
+        let expected = 1.5 + 0.9 * target_q[chosen];
+        assert!((y[0] - expected).abs() <= 1e-6 * expected.abs().max(1.0), "truncated: {} vs {expected}", y[0]);
+        assert!((y[0] - 1.5).abs() > 1e-4, "the bootstrap term is present");
+        assert_eq!(y[1], -0.5, "terminated: no bootstrap term");
+        // Without a target network the target is R^p.
+        assert_eq!(assembly.targets(&live, None, &batch, &device), vec![1.5, -0.5]);
+    }
 }
