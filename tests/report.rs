@@ -94,6 +94,19 @@ fn a_tiny_run_gives_a_complete_self_contained_report_that_a_browser_renders() {
     }
     assert!(markdown.contains("| evaluation | model |"));
 
+    // Its numbers agree with an independent computation from the tables it was made from.
+    let checked = run_ok(
+        Command::new(python())
+            .arg(repo_root().join("tests/checkers/check_report.py"))
+            .arg(&out)
+            .arg(dir.path().join("experiences.parquet"))
+            .args(&evals),
+    );
+    let checked: serde_json::Value = serde_json::from_slice(&checked.stdout).unwrap();
+    assert_eq!(checked["table_i_rows"], 4);
+    assert_eq!(checked["intervals"], 3 * 4, "four metrics of three evaluations");
+    assert_eq!(checked["paired"], 3, "every pair of three evaluations");
+
     // A real browser renders it to something that is not blank.
     let shot = dir.path().join("shot.png");
     let profile = dir.path().join("chromium-profile");
