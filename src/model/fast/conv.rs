@@ -580,9 +580,29 @@ mod tests {
         }
     }
 
-    /// Shapes the direct kernels take on an AVX-512 machine (c_out a multiple of 8, k > 1):
-    /// partial 16-pixel vectors, a kernel wider than the image, several row tiles and channel
-    /// blocks, and (c_in a multiple of 8) the input gradient through the direct path too.
+    use super::super::direct::{self, DirectCopy};
+
+    /// The copies of the direct kernels this CPU runs: the portable one always, the AVX-512 one
+    /// where the CPU has AVX-512F. Printed, so a test log says what ran.
+    fn direct_copies_here() -> Vec<DirectCopy> {
+        let features: Vec<&str> = [
+            ("avx512f", std::arch::is_x86_feature_detected!("avx512f")),
+            ("avx2", std::arch::is_x86_feature_detected!("avx2")),
+            ("fma", std::arch::is_x86_feature_detected!("fma")),
+        ]
+        .into_iter()
+        .filter_map(|(name, has)| has.then_some(name))
+        .collect();
+        let copies: Vec<DirectCopy> = [DirectCopy::Portable, DirectCopy::Avx512]
+            .into_iter()
+            .filter(|&copy| copy == DirectCopy::Portable || direct::available())
+            .collect();
+        println!("CPU vector features: {features:?}; direct kernel copies tested: {copies:?}");
+        copies
+    }
+
+    /// Shapes the direct kernels take (c_out a multiple of 8, k > 1): partial 16-pixel
+    /// vectors, a kernel wider than the image, several row tiles and channel blocks.
     const DIRECT_SHAPES: [SameConv; 6] = [
         SameConv { batch: 2, c_in: 3, c_out: 8, height: 6, width: 7, kernel: 3 },
         SameConv { batch: 1, c_in: 5, c_out: 16, height: 9, width: 21, kernel: 5 },
@@ -592,8 +612,65 @@ mod tests {
         SameConv { batch: 1, c_in: 8, c_out: 8, height: 5, width: 17, kernel: 3 },
     ];
 
+    /// Each copy of the direct kernels, called directly (not through the dispatch, which takes
+    /// GEMM where AVX-512 is missing): the forward pass against the definition, the weight
+    /// gradient against finite differences.
     #[test]
-    fn direct_shapes_match_the_definition_and_finite_differences() {
+    fn direct_kernels_match_the_definition_and_finite_differences_on_every_copy_here() {
+        for copy in direct_copies_here() {
+            for (i, shape) in DIRECT_SHAPES.iter().enumerate() {
+                assert!(direct::fits_forward(shape) && direct::fits_weight_gradient(shape), "{shape:?} is a direct shape");
+                let x = values(shape.input_len(), 20 + i as u32);
+                let weight = values(shape.weight_len(), 120 + i as u32);
+                let bias = values(shape.c_out, 220 + i as u32);
+                let g = values(shape.output_len(), 320 + i as u32);
+                assert_close(
+                    &direct::forward_on(copy, shape, &x, &weight, Some(&bias)),
+                    &naive_forward(shape, &x, &weight, &bias),
+                    &format!("{copy:?} y {shape:?}"),
+                );
+                let objective = |weight: &[f32]| -> f64 {
+                    naive_forward(shape, &x, weight, &bias).iter().zip(&g).map(|(y, g)| *y as f64 * *g as f64).sum()
+                };
+                let base = objective(&weight);
+                let numeric_w: Vec<f32> = (0..weight.len())
+                    .map(|j| {
+                        let mut w2 = weight.clone();
+                        w2[j] += 1.0;
+                        (objective(&w2) - base) as f32
+                    })
+                    .collect();
+                assert_close(&direct::weight_gradient_on(copy, shape, &x, &g), &numeric_w, &format!("{copy:?} dW {shape:?}"));
+            }
+        }
+    }
+
+    /// The AVX-512 registers compute what the portable copy computes, bit for bit (same
+    /// operations, same order), on the direct shapes and a head shape. On a CPU without
+    /// AVX-512F only the portable copy exists, and the test says so.
+    #[test]
+    fn the_avx512_copy_equals_the_portable_copy_bit_for_bit() {
+        if !direct_copies_here().contains(&DirectCopy::Avx512) {
+            println!("no AVX-512F on this CPU: the AVX-512 copy cannot run; the portable copy is tested alone");
+            return;
+        }
+        let head = SameConv { batch: 2, c_in: 64, c_out: 16, height: 20, width: 20, kernel: 7 };
+        for (i, shape) in DIRECT_SHAPES.iter().chain([&head]).enumerate() {
+            let x = values(shape.input_len(), 40 + i as u32);
+            let weight = values(shape.weight_len(), 140 + i as u32);
+            let bias = values(shape.c_out, 240 + i as u32);
+            let g = values(shape.output_len(), 340 + i as u32);
+            let bits = |v: Vec<f32>| v.into_iter().map(f32::to_bits).collect::<Vec<_>>();
+            let run = |copy| (bits(direct::forward_on(copy, shape, &x, &weight, Some(&bias))), bits(direct::weight_gradient_on(copy, shape, &x, &g)));
+            assert!(run(DirectCopy::Avx512) == run(DirectCopy::Portable), "{shape:?}: the copies differ");
+        }
+    }
+
+    /// Shapes the GEMM path takes (1x1 kernels, other channel counts) and the dispatch: forward
+    /// and backward of `SameConv` against the definition and finite differences on whatever path
+    /// this CPU dispatches to, for the direct shapes too.
+    #[test]
+    fn the_dispatched_paths_match_the_definition_on_the_direct_shapes() {
         for (i, shape) in DIRECT_SHAPES.iter().enumerate() {
             let x = values(shape.input_len(), 20 + i as u32);
             let weight = values(shape.weight_len(), 120 + i as u32);
@@ -632,8 +709,8 @@ mod tests {
         }
     }
 
-    /// The push network's head shape (C 64 -> 16, 7x7) at a small size: the direct kernels
-    /// agree with im2col + GEMM.
+    /// The push network's head shape (C 64 -> 16, 7x7) at a small size: every copy of the direct
+    /// kernels here agrees with im2col + GEMM.
     #[test]
     fn direct_and_gemm_paths_agree_on_a_head_shape() {
         let shape = SameConv { batch: 2, c_in: 64, c_out: 16, height: 20, width: 20, kernel: 7 };
@@ -648,20 +725,14 @@ mod tests {
                 assert!((a - b).abs() <= tolerance, "{what}[{i}]: {a} vs {b}");
             }
         };
-        close(
-            &shape.forward(&x, &weight, Some(&bias)),
-            &shape.forward_gemm(&x, &weight, Some(&bias)),
-            "y",
-        );
-        close(
-            &shape.backward(&x, &weight, &g, [false, true, false]).weight.unwrap(),
-            &shape.weight_gradient_gemm(&x, &g),
-            "dW",
-        );
-        let transposed = SameConv { c_in: 16, c_out: 64, ..shape };
-        let w2 = values(transposed.weight_len(), 11);
-        let x2 = values(transposed.input_len(), 12);
-        close(&transposed.forward(&x2, &w2, None), &transposed.forward_gemm(&x2, &w2, None), "dx path");
+        for copy in direct_copies_here() {
+            close(&direct::forward_on(copy, &shape, &x, &weight, Some(&bias)), &shape.forward_gemm(&x, &weight, Some(&bias)), &format!("{copy:?} y"));
+            close(&direct::weight_gradient_on(copy, &shape, &x, &g), &shape.weight_gradient_gemm(&x, &g), &format!("{copy:?} dW"));
+            let transposed = SameConv { c_in: 16, c_out: 64, ..shape };
+            let w2 = values(transposed.weight_len(), 11);
+            let x2 = values(transposed.input_len(), 12);
+            close(&direct::forward_on(copy, &transposed, &x2, &w2, None), &transposed.forward_gemm(&x2, &w2, None), &format!("{copy:?} dx path"));
+        }
     }
 
     #[test]

@@ -12,6 +12,13 @@
 //!
 //! Every sum runs in an order fixed by the shapes alone (items, vectors, channels), so results
 //! are bit for bit the same for any thread count.
+//!
+//! The kernels are written once over a 16-lane vector type ([`Lanes`]) and compiled twice: on
+//! AVX-512 registers ([`DirectCopy::Avx512`], what training runs where the CPU has AVX-512F) and
+//! on plain arrays with a fused multiply-add per lane and the same reduction tree
+//! ([`DirectCopy::Portable`]). Both do the same operations in the same order, so they agree bit
+//! for bit; the portable copy lets any CPU test the kernels' tiling, masks and indexing, and an
+//! AVX-512 CPU test its registers against it.
 
 use rayon::prelude::*;
 
@@ -35,6 +42,120 @@ thread_local! {
     static TILE: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
+/// Which compiled copy of the direct kernels runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DirectCopy {
+    /// AVX-512 registers: needs a CPU with AVX-512F ([`available`]).
+    Avx512,
+    /// Plain arrays, on any CPU (slow: for tests and reference).
+    Portable,
+}
+
+/// 16 f32 lanes and the operations the kernels use on them. The methods are unsafe because the
+/// AVX-512 copy may only run on a CPU that has it and every pointer must hold 16 values (or the
+/// masked lanes).
+trait Lanes: Copy {
+    unsafe fn zero() -> Self;
+    unsafe fn splat(value: f32) -> Self;
+    unsafe fn load(at: *const f32) -> Self;
+    /// The lanes of `mask` from `at`, zero elsewhere; only those lanes are read.
+    unsafe fn load_masked(mask: u16, at: *const f32) -> Self;
+    /// a * b + c per lane, rounded once.
+    unsafe fn mul_add(a: Self, b: Self, c: Self) -> Self;
+    /// Writes the lanes of `mask` to `at`; only those lanes are written.
+    unsafe fn store_masked(self, mask: u16, at: *mut f32);
+    /// The sum of the lanes: lanes i + 8, then i + 4, then i + 2, then the two left.
+    unsafe fn sum(self) -> f32;
+}
+
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+struct Avx512Lanes(std::arch::x86_64::__m512);
+
+#[cfg(target_arch = "x86_64")]
+impl Lanes for Avx512Lanes {
+    #[inline(always)]
+    unsafe fn zero() -> Self {
+        Self(std::arch::x86_64::_mm512_setzero_ps())
+    }
+    #[inline(always)]
+    unsafe fn splat(value: f32) -> Self {
+        Self(std::arch::x86_64::_mm512_set1_ps(value))
+    }
+    #[inline(always)]
+    unsafe fn load(at: *const f32) -> Self {
+        Self(std::arch::x86_64::_mm512_loadu_ps(at))
+    }
+    #[inline(always)]
+    unsafe fn load_masked(mask: u16, at: *const f32) -> Self {
+        Self(std::arch::x86_64::_mm512_maskz_loadu_ps(mask, at))
+    }
+    #[inline(always)]
+    unsafe fn mul_add(a: Self, b: Self, c: Self) -> Self {
+        Self(std::arch::x86_64::_mm512_fmadd_ps(a.0, b.0, c.0))
+    }
+    #[inline(always)]
+    unsafe fn store_masked(self, mask: u16, at: *mut f32) {
+        std::arch::x86_64::_mm512_mask_storeu_ps(at, mask, self.0)
+    }
+    #[inline(always)]
+    unsafe fn sum(self) -> f32 {
+        std::arch::x86_64::_mm512_reduce_add_ps(self.0)
+    }
+}
+
+#[derive(Clone, Copy)]
+struct PortableLanes([f32; LANES]);
+
+impl Lanes for PortableLanes {
+    #[inline(always)]
+    unsafe fn zero() -> Self {
+        Self([0.0; LANES])
+    }
+    #[inline(always)]
+    unsafe fn splat(value: f32) -> Self {
+        Self([value; LANES])
+    }
+    #[inline(always)]
+    unsafe fn load(at: *const f32) -> Self {
+        Self(std::ptr::read_unaligned(at as *const [f32; LANES]))
+    }
+    #[inline(always)]
+    unsafe fn load_masked(mask: u16, at: *const f32) -> Self {
+        let mut lanes = [0.0; LANES];
+        for (i, lane) in lanes.iter_mut().enumerate() {
+            if mask & (1 << i) != 0 {
+                *lane = *at.add(i);
+            }
+        }
+        Self(lanes)
+    }
+    #[inline(always)]
+    unsafe fn mul_add(a: Self, b: Self, c: Self) -> Self {
+        let mut lanes = [0.0; LANES];
+        for i in 0..LANES {
+            lanes[i] = a.0[i].mul_add(b.0[i], c.0[i]);
+        }
+        Self(lanes)
+    }
+    #[inline(always)]
+    unsafe fn store_masked(self, mask: u16, at: *mut f32) {
+        for i in 0..LANES {
+            if mask & (1 << i) != 0 {
+                *at.add(i) = self.0[i];
+            }
+        }
+    }
+    #[inline(always)]
+    unsafe fn sum(self) -> f32 {
+        let a = self.0;
+        let eight: [f32; 8] = std::array::from_fn(|i| a[i] + a[i + 8]);
+        let four: [f32; 4] = std::array::from_fn(|i| eight[i] + eight[i + 4]);
+        let two = [four[0] + four[2], four[1] + four[3]];
+        two[0] + two[1]
+    }
+}
+
 /// Whether this CPU runs the direct kernels (checked once).
 pub fn available() -> bool {
     #[cfg(target_arch = "x86_64")]
@@ -50,15 +171,27 @@ pub fn available() -> bool {
 
 /// Whether the direct forward kernel handles `shape` on this CPU.
 pub fn handles_forward(shape: &SameConv) -> bool {
-    available() && shape.kernel > 1 && shape.c_out % BLOCK == 0 && shape.c_in > 0
+    available() && fits_forward(shape)
+}
+
+/// Whether the direct forward kernel's tiling takes `shape` (on any copy).
+pub fn fits_forward(shape: &SameConv) -> bool {
+    shape.kernel > 1 && shape.c_out % BLOCK == 0 && shape.c_in > 0
 }
 
 /// Whether the direct weight-gradient kernel handles `shape` on this CPU.
 pub fn handles_weight_gradient(shape: &SameConv) -> bool {
-    available()
-        && matches!(shape.kernel, 3 | 5 | 7)
-        && shape.c_out % gradient_block(shape.kernel) == 0
-        && shape.c_in > 0
+    available() && fits_weight_gradient(shape)
+}
+
+/// Whether the direct weight-gradient kernel's tiling takes `shape` (on any copy).
+pub fn fits_weight_gradient(shape: &SameConv) -> bool {
+    matches!(shape.kernel, 3 | 5 | 7) && shape.c_out % gradient_block(shape.kernel) == 0 && shape.c_in > 0
+}
+
+/// Whether `copy` can run on this CPU.
+fn runs_here(copy: DirectCopy) -> bool {
+    copy == DirectCopy::Portable || available()
 }
 
 /// Output channels per weight-gradient block: CB x k sums stay in 32 registers.
@@ -168,7 +301,12 @@ fn pack_weight(shape: &SameConv, weight: &[f32]) -> Vec<f32> {
 /// y = conv(x, weight) + bias, as `SameConv::forward` (the caller checked the lengths and
 /// `handles_forward`).
 pub fn forward(shape: &SameConv, x: &[f32], weight: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
-    assert!(handles_forward(shape), "direct forward cannot run {shape:?}");
+    forward_on(DirectCopy::Avx512, shape, x, weight, bias)
+}
+
+/// [`forward`] on the given copy of the kernels.
+pub fn forward_on(copy: DirectCopy, shape: &SameConv, x: &[f32], weight: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
+    assert!(fits_forward(shape) && runs_here(copy), "direct forward ({copy:?}) cannot run {shape:?} here");
     let packed = pack_weight(shape, weight);
     let plane = shape.height * shape.width;
     let image_len = shape.c_in * plane;
@@ -185,7 +323,7 @@ pub fn forward(shape: &SameConv, x: &[f32], weight: &[f32], bias: Option<&[f32]>
                     tile.fill(shape, &x[image * image_len..][..image_len], row0, buffer);
                     let list = vectors(shape.width, rows);
                     let out = y.0.add(image * shape.c_out * plane + row0 * shape.width);
-                    forward_item(shape, &tile, buffer, &packed, bias, &list, out);
+                    forward_item(copy, shape, &tile, buffer, &packed, bias, &list, out);
                 })
             })
         })
@@ -194,8 +332,10 @@ pub fn forward(shape: &SameConv, x: &[f32], weight: &[f32], bias: Option<&[f32]>
 
 /// # Safety
 /// `out` points at (channel 0, first row) of the item in an NCHW output with `c_out` channels
-/// and room for all its vectors; `buffer` holds the item's filled tile.
+/// and room for all its vectors; `buffer` holds the item's filled tile; `copy` runs here.
+#[allow(clippy::too_many_arguments)]
 unsafe fn forward_item(
+    copy: DirectCopy,
     shape: &SameConv,
     tile: &Tile,
     buffer: &[f32],
@@ -204,40 +344,65 @@ unsafe fn forward_item(
     list: &[Vector],
     out: *mut f32,
 ) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        let plane = shape.height * shape.width;
-        let block_len = shape.c_in * shape.kernel * shape.kernel * BLOCK;
-        for block in 0..shape.c_out / BLOCK {
-            let weights = packed[block * block_len..][..block_len].as_ptr();
-            let mut b = [0.0f32; BLOCK];
-            if let Some(bias) = bias {
-                b.copy_from_slice(&bias[block * BLOCK..][..BLOCK]);
-            }
-            let out = out.add(block * BLOCK * plane);
-            let mut groups = list.chunks_exact(3);
-            for group in &mut groups {
-                forward_group::<3>(shape, tile, buffer, weights, b, group, out);
-            }
-            match groups.remainder() {
-                [] => {}
-                [one] => forward_group::<1>(shape, tile, buffer, weights, b, &[*one], out),
-                rest => forward_group::<2>(shape, tile, buffer, weights, b, rest, out),
-            }
-        }
+    match copy {
+        #[cfg(target_arch = "x86_64")]
+        DirectCopy::Avx512 => forward_item_avx512(shape, tile, buffer, packed, bias, list, out),
+        #[cfg(not(target_arch = "x86_64"))]
+        DirectCopy::Avx512 => unreachable!("the AVX-512 copy only runs where `available()`"),
+        DirectCopy::Portable => forward_blocks::<PortableLanes>(shape, tile, buffer, packed, bias, list, out),
     }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = (shape, tile, buffer, packed, bias, list, out);
-        unreachable!("the direct kernels only run where `available()`");
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn forward_item_avx512(
+    shape: &SameConv,
+    tile: &Tile,
+    buffer: &[f32],
+    packed: &[f32],
+    bias: Option<&[f32]>,
+    list: &[Vector],
+    out: *mut f32,
+) {
+    forward_blocks::<Avx512Lanes>(shape, tile, buffer, packed, bias, list, out)
+}
+
+/// Every block of 8 output channels of an item, its vectors three at a time.
+#[inline(always)]
+unsafe fn forward_blocks<V: Lanes>(
+    shape: &SameConv,
+    tile: &Tile,
+    buffer: &[f32],
+    packed: &[f32],
+    bias: Option<&[f32]>,
+    list: &[Vector],
+    out: *mut f32,
+) {
+    let plane = shape.height * shape.width;
+    let block_len = shape.c_in * shape.kernel * shape.kernel * BLOCK;
+    for block in 0..shape.c_out / BLOCK {
+        let weights = packed[block * block_len..][..block_len].as_ptr();
+        let mut b = [0.0f32; BLOCK];
+        if let Some(bias) = bias {
+            b.copy_from_slice(&bias[block * BLOCK..][..BLOCK]);
+        }
+        let out = out.add(block * BLOCK * plane);
+        let mut groups = list.chunks_exact(3);
+        for group in &mut groups {
+            forward_group::<V, 3>(shape, tile, buffer, weights, b, group, out);
+        }
+        match groups.remainder() {
+            [] => {}
+            [one] => forward_group::<V, 1>(shape, tile, buffer, weights, b, &[*one], out),
+            rest => forward_group::<V, 2>(shape, tile, buffer, weights, b, rest, out),
+        }
     }
 }
 
 /// 8 output channels x NB vectors: for every input channel and tap, NB shifted loads of the
 /// tile and 8 weight broadcasts feed 8 x NB fused multiply-adds.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn forward_group<const NB: usize>(
+#[inline(always)]
+unsafe fn forward_group<V: Lanes, const NB: usize>(
     shape: &SameConv,
     tile: &Tile,
     buffer: &[f32],
@@ -246,7 +411,6 @@ unsafe fn forward_group<const NB: usize>(
     group: &[Vector],
     out: *mut f32,
 ) {
-    use std::arch::x86_64::*;
     let (k, stride, tile_plane) = (shape.kernel, tile.stride, tile.plane());
     let plane = shape.height * shape.width;
     let base = buffer.as_ptr();
@@ -254,10 +418,10 @@ unsafe fn forward_group<const NB: usize>(
     for n in 0..NB {
         starts[n] = base.add(group[n].row * stride + group[n].col);
     }
-    let mut acc = [[_mm512_setzero_ps(); NB]; BLOCK];
+    let mut acc = [[V::zero(); NB]; BLOCK];
     for c in 0..BLOCK {
         for n in 0..NB {
-            acc[c][n] = _mm512_set1_ps(bias[c]);
+            acc[c][n] = V::splat(bias[c]);
         }
     }
     let mut w = weights;
@@ -265,14 +429,14 @@ unsafe fn forward_group<const NB: usize>(
         for ky in 0..k {
             let offset = ci * tile_plane + ky * stride;
             for kx in 0..k {
-                let mut xv = [_mm512_setzero_ps(); NB];
+                let mut xv = [V::zero(); NB];
                 for n in 0..NB {
-                    xv[n] = _mm512_loadu_ps(starts[n].add(offset + kx));
+                    xv[n] = V::load(starts[n].add(offset + kx));
                 }
                 for c in 0..BLOCK {
-                    let wv = _mm512_set1_ps(*w.add(c));
+                    let wv = V::splat(*w.add(c));
                     for n in 0..NB {
-                        acc[c][n] = _mm512_fmadd_ps(wv, xv[n], acc[c][n]);
+                        acc[c][n] = V::mul_add(wv, xv[n], acc[c][n]);
                     }
                 }
                 w = w.add(BLOCK);
@@ -282,7 +446,7 @@ unsafe fn forward_group<const NB: usize>(
     for c in 0..BLOCK {
         for n in 0..NB {
             let at = out.add(c * plane + group[n].row * shape.width + group[n].col);
-            _mm512_mask_storeu_ps(at, group[n].mask, acc[c][n]);
+            acc[c][n].store_masked(group[n].mask, at);
         }
     }
 }
@@ -290,9 +454,14 @@ unsafe fn forward_group<const NB: usize>(
 /// dW = sum over pixels of dy * (the shifted input), as `SameConv`'s weight gradient (the
 /// caller checked the lengths and `handles_weight_gradient`).
 pub fn weight_gradient(shape: &SameConv, x: &[f32], grad_y: &[f32]) -> Vec<f32> {
+    weight_gradient_on(DirectCopy::Avx512, shape, x, grad_y)
+}
+
+/// [`weight_gradient`] on the given copy of the kernels.
+pub fn weight_gradient_on(copy: DirectCopy, shape: &SameConv, x: &[f32], grad_y: &[f32]) -> Vec<f32> {
     assert!(
-        handles_weight_gradient(shape),
-        "direct weight gradient cannot run {shape:?}"
+        fits_weight_gradient(shape) && runs_here(copy),
+        "direct weight gradient ({copy:?}) cannot run {shape:?} here"
     );
     let plane = shape.height * shape.width;
     let image_len = shape.c_in * plane;
@@ -305,15 +474,17 @@ pub fn weight_gradient(shape: &SameConv, x: &[f32], grad_y: &[f32]) -> Vec<f32> 
                 let list = vectors(shape.width, rows);
                 let dy = &grad_y[image * shape.c_out * plane + row0 * shape.width..];
                 // SAFETY: dy holds all c_out channels of the item's rows from this offset.
-                unsafe { weight_item(shape, &tile, buffer, dy, &list, partial) };
+                unsafe { weight_item(copy, shape, &tile, buffer, dy, &list, partial) };
             }
         })
     })
 }
 
 /// # Safety
-/// `dy` starts at (channel 0, first row) of the item in an NCHW gradient with `c_out` channels.
+/// `dy` starts at (channel 0, first row) of the item in an NCHW gradient with `c_out` channels;
+/// `copy` runs here.
 unsafe fn weight_item(
+    copy: DirectCopy,
     shape: &SameConv,
     tile: &Tile,
     buffer: &[f32],
@@ -321,24 +492,34 @@ unsafe fn weight_item(
     list: &[Vector],
     partial: &mut [f32],
 ) {
-    #[cfg(target_arch = "x86_64")]
-    match shape.kernel {
-        3 => weight_blocks::<3, 8>(shape, tile, buffer, dy, list, partial),
-        5 => weight_blocks::<5, 4>(shape, tile, buffer, dy, list, partial),
-        _ => weight_blocks::<7, 4>(shape, tile, buffer, dy, list, partial),
+    match copy {
+        #[cfg(target_arch = "x86_64")]
+        DirectCopy::Avx512 => weight_item_avx512(shape, tile, buffer, dy, list, partial),
+        #[cfg(not(target_arch = "x86_64"))]
+        DirectCopy::Avx512 => unreachable!("the AVX-512 copy only runs where `available()`"),
+        DirectCopy::Portable => weight_kernel::<PortableLanes>(shape, tile, buffer, dy, list, partial),
     }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = (shape, tile, buffer, dy, list, partial);
-        unreachable!("the direct kernels only run where `available()`");
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn weight_item_avx512(shape: &SameConv, tile: &Tile, buffer: &[f32], dy: &[f32], list: &[Vector], partial: &mut [f32]) {
+    weight_kernel::<Avx512Lanes>(shape, tile, buffer, dy, list, partial)
+}
+
+#[inline(always)]
+unsafe fn weight_kernel<V: Lanes>(shape: &SameConv, tile: &Tile, buffer: &[f32], dy: &[f32], list: &[Vector], partial: &mut [f32]) {
+    match shape.kernel {
+        3 => weight_blocks::<V, 3, 8>(shape, tile, buffer, dy, list, partial),
+        5 => weight_blocks::<V, 5, 4>(shape, tile, buffer, dy, list, partial),
+        _ => weight_blocks::<V, 7, 4>(shape, tile, buffer, dy, list, partial),
     }
 }
 
 /// For each block of CB output channels, input channel and kernel row: K x CB vector sums over
 /// the item's pixels of dy[c] * tile[ci, row + ky, col + kx .. + 16], reduced into `partial`.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn weight_blocks<const K: usize, const CB: usize>(
+#[inline(always)]
+unsafe fn weight_blocks<V: Lanes, const K: usize, const CB: usize>(
     shape: &SameConv,
     tile: &Tile,
     buffer: &[f32],
@@ -346,7 +527,6 @@ unsafe fn weight_blocks<const K: usize, const CB: usize>(
     list: &[Vector],
     partial: &mut [f32],
 ) {
-    use std::arch::x86_64::*;
     let (stride, tile_plane) = (tile.stride, tile.plane());
     let plane = shape.height * shape.width;
     let base = buffer.as_ptr();
@@ -356,18 +536,18 @@ unsafe fn weight_blocks<const K: usize, const CB: usize>(
         for ci in 0..shape.c_in {
             for ky in 0..K {
                 let rows = base.add(ci * tile_plane + ky * stride);
-                let mut acc = [[_mm512_setzero_ps(); K]; CB];
+                let mut acc = [[V::zero(); K]; CB];
                 for v in list {
                     let x_at = rows.add(v.row * stride + v.col);
-                    let mut xv = [_mm512_setzero_ps(); K];
+                    let mut xv = [V::zero(); K];
                     for kx in 0..K {
-                        xv[kx] = _mm512_loadu_ps(x_at.add(kx));
+                        xv[kx] = V::load(x_at.add(kx));
                     }
                     let dy_at = dy_block.add(v.row * shape.width + v.col);
                     for c in 0..CB {
-                        let g = _mm512_maskz_loadu_ps(v.mask, dy_at.add(c * plane));
+                        let g = V::load_masked(v.mask, dy_at.add(c * plane));
                         for kx in 0..K {
-                            acc[c][kx] = _mm512_fmadd_ps(g, xv[kx], acc[c][kx]);
+                            acc[c][kx] = V::mul_add(g, xv[kx], acc[c][kx]);
                         }
                     }
                 }
@@ -375,7 +555,7 @@ unsafe fn weight_blocks<const K: usize, const CB: usize>(
                     let co = block * CB + c;
                     let at = ((co * shape.c_in + ci) * K + ky) * K;
                     for kx in 0..K {
-                        partial[at + kx] += _mm512_reduce_add_ps(acc[c][kx]);
+                        partial[at + kx] += acc[c][kx].sum();
                     }
                 }
             }

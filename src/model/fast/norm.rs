@@ -476,9 +476,12 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn vectorized_and_portable_channels_agree_bit_for_bit() {
+        // The portable copy is what the other tests here run on a CPU without AVX-512F.
         if !crate::model::fast::direct::available() {
+            println!("no AVX-512F on this CPU: the AVX-512 copy of batch norm cannot run; the portable copy is tested alone");
             return;
         }
+        println!("batch norm: the AVX-512 copy against the portable copy");
         // A plane that is not a multiple of 16 exercises the scalar tails too.
         let layout = ChannelLayout { batch: 2, channels: 3, plane: 77 };
         let (x, y, g) = (values(layout.len(), 9), values(layout.len(), 10), values(layout.len(), 11));
