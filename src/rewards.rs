@@ -225,14 +225,16 @@ mod tests {
         };
         let mut after = table_map(&m);
         after[30 * 64 + 20] = 0.25;
-        // One block gone (closer objects remain): R^d > 0 ...
+        // One block gone (closer objects remain): pixels 30 and 10 px from p_box (mean 20 px at
+        // 64, 7 mm each: 70 paper pixels) become one 10 px away (35), so R^d = 35 ...
         let r = m.transition(&before, &after, 10.0, 30.0, 0, 0);
-        assert!(r.reward_dist > 0.0 && r.reward_push == r.reward_dist);
+        assert_eq!((r.mean_dist, r.next_mean_dist, r.reward_dist), (70.0, 35.0, 35.0));
+        assert_eq!(r.reward_push, r.reward_dist);
         // ... but on the floor R^p = 0, and into the box it earns 10 each.
         assert_eq!(m.transition(&before, &after, 10.0, 30.0, 0, 1).reward_push, 0.0);
         let r = m.transition(&before, &after, 10.0, 30.0, 1, 0);
         assert_eq!(r.reward_box, 10.0);
-        assert!((r.reward_push - (r.reward_dist + 10.0)).abs() < 1e-6);
+        assert_eq!(r.reward_push, 45.0);
         assert_eq!(m.transition(&before, &after, 10.0, 30.0, 1, 1).reward_push, 0.0);
     }
 

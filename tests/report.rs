@@ -81,13 +81,13 @@ fn a_tiny_run_gives_a_complete_self_contained_report_that_a_browser_renders() {
         }
     }
     let svgs = dom.query_selector("svg").map(|q| q.count()).unwrap_or(0);
-    assert!(svgs >= 2, "the two learning curves are inline SVG ({svgs})");
-    assert!(images >= 1 + 3 * 2, "score maps and two rollouts per evaluation ({images} images)");
+    assert_eq!(svgs, 2, "the two learning curves are inline SVG");
+    assert_eq!(images, 1 + 3 * 2, "one score-map figure, two recorded rollouts per evaluation");
 
     // The Markdown twin points at files that exist.
     let markdown = std::fs::read_to_string(out.join("report.md")).unwrap();
     let figures: Vec<&str> = markdown.split("](figures/").skip(1).map(|rest| rest.split(')').next().unwrap()).collect();
-    assert!(figures.len() >= 9, "{figures:?}");
+    assert_eq!(figures.len(), 2 + 1 + 3 * 2, "the learning curves, the score maps and the rollouts: {figures:?}");
     for figure in &figures {
         let path = out.join("figures").join(figure);
         assert!(path.is_file() && std::fs::metadata(&path).unwrap().len() > 1000, "{} is missing or empty", path.display());

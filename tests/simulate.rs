@@ -49,6 +49,11 @@ fn tiny_logs_pass_the_official_mcap_and_rerun_readers() {
         assert_eq!(r["resolution"], 32);
         assert_eq!(r["pushes"], episode["pushes"]);
         assert_eq!(r["counts"]["/heightmap"].as_u64().unwrap(), episode["pushes"].as_u64().unwrap() + 1);
+        for topic in ["/push", "/outcome"] {
+            assert_eq!(r["counts"][topic], episode["pushes"], "one {topic} per push");
+        }
+        // Pose samples run at a fixed rate through pushes and settling, whose durations the
+        // physics decides, so their count is only known to be positive.
         assert!(r["counts"]["/tf"].as_u64().unwrap() > 0);
         pushes += r["pushes"].as_u64().unwrap();
     }

@@ -274,11 +274,15 @@ fn fast_kernels_and_burn_ops_train_to_the_same_losses() {
         }
     }
     assert!(compared.len() >= 8, "only {} numbers compared", compared.len());
-    // Measured worst relative differences: under 1e-4 on AVX-512 machines, 1.7e-4 (the second
-    // epoch's training L_Q) on an AVX2-only AMD EPYC, where the matrix kernels block differently;
-    // batch statistics of 16-row batches amplify that noise. A wrong kernel is off by far more.
+    // Measured worst relative differences: 2.2e-4 on an AVX-512 machine (direct kernels), 1.7e-4
+    // on an AVX2-only AMD EPYC (im2col + GEMM, whose microkernels block differently); batch
+    // statistics of 16-row batches amplify the float-order noise. A direct kernel that drops its
+    // bias gives 1.9e-2. (These losses barely see a uniformly scaled convolution: batch norm
+    // follows it and the targets dominate an untrained Q head; the unit tests in `model::fast`
+    // compare kernels directly.)
     let worst = compared.iter().map(|c| c.3).fold(0.0, f64::max);
-    assert!(worst <= 1e-3, "fast vs burn (name, fast, burn, relative difference): {compared:#?}");
+    let tolerance = if std::arch::is_x86_feature_detected!("avx512f") { 5e-4 } else { 1e-3 };
+    assert!(worst <= tolerance, "fast vs burn (name, fast, burn, relative difference), worst {worst:e}: {compared:#?}");
 }
 
 /// With and without the weight average, whose state is part of the checkpoint, and with the

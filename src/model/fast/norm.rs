@@ -407,27 +407,17 @@ mod tests {
             .collect()
     }
 
-    /// The objective sum(y * w) in f64 from the definition.
-    fn objective(
-        layout: &ChannelLayout,
-        x: &[f32],
-        gamma: &[f32],
-        beta: &[f32],
-        relu: bool,
-        w: &[f32],
-    ) -> f64 {
+    /// The objective sum(y * w) in f64 from the definition, on f64 inputs.
+    fn objective(layout: &ChannelLayout, x: &[f64], gamma: &[f64], beta: &[f64], relu: bool, w: &[f32]) -> f64 {
         let eps = 1e-5f64;
         let mut total = 0.0;
         for c in 0..layout.channels {
-            let values: Vec<f64> = (0..layout.batch)
-                .flat_map(|b| x[layout.segment(b, c)].iter().map(|&v| v as f64))
-                .collect();
+            let values: Vec<f64> = (0..layout.batch).flat_map(|b| x[layout.segment(b, c)].iter().copied()).collect();
             let mean = values.iter().sum::<f64>() / values.len() as f64;
             let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / values.len() as f64;
             for b in 0..layout.batch {
                 for i in layout.segment(b, c) {
-                    let mut y = (x[i] as f64 - mean) / (var + eps).sqrt() * gamma[c] as f64
-                        + beta[c] as f64;
+                    let mut y = (x[i] - mean) / (var + eps).sqrt() * gamma[c] + beta[c];
                     if relu {
                         y = y.max(0.0);
                     }
@@ -436,6 +426,22 @@ mod tests {
             }
         }
         total
+    }
+
+    /// The normalized pre-activations in f64, to find the ReLU's kinks.
+    fn pre_activations(layout: &ChannelLayout, x: &[f32], gamma: &[f32], beta: &[f32]) -> Vec<f64> {
+        let mut out = vec![0.0; layout.len()];
+        for c in 0..layout.channels {
+            let values: Vec<f64> = (0..layout.batch).flat_map(|b| x[layout.segment(b, c)].iter().map(|&v| v as f64)).collect();
+            let mean = values.iter().sum::<f64>() / values.len() as f64;
+            let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / values.len() as f64;
+            for b in 0..layout.batch {
+                for i in layout.segment(b, c) {
+                    out[i] = (x[i] as f64 - mean) / (var + 1e-5).sqrt() * gamma[c] as f64 + beta[c] as f64;
+                }
+            }
+        }
+        out
     }
 
     fn run_both(layout: &ChannelLayout, relu: bool, threads: usize) -> (NormForward, NormGradients) {
@@ -534,23 +540,35 @@ mod tests {
                 relu,
                 &w,
             );
-            let h = 1e-3f32;
+            // Central differences of the f64 definition, stepped in f64: truncation O(h^2) ~ 1e-10,
+            // so what remains is the kernel's own f32 rounding, a few units of f32's 6e-8 over
+            // the 111 elements of a channel (under 1e-6 measured); the bound leaves 10x of that.
+            // Steps that would cross the ReLU's kink are skipped.
+            let h = 1e-5f64;
+            let wide = |v: &[f32]| v.iter().map(|&a| a as f64).collect::<Vec<f64>>();
+            let (x64, gamma64, beta64) = (wide(&x), wide(&gamma), wide(&beta));
             let numeric = |which: usize, i: usize| -> f32 {
-                let (mut xp, mut gp, mut bp) = (x.clone(), gamma.clone(), beta.clone());
-                let (mut xm, mut gm, mut bm) = (x.clone(), gamma.clone(), beta.clone());
+                let (mut xp, mut gp, mut bp) = (x64.clone(), gamma64.clone(), beta64.clone());
+                let (mut xm, mut gm, mut bm) = (x64.clone(), gamma64.clone(), beta64.clone());
                 match which {
                     0 => (xp[i] += h, xm[i] -= h),
                     1 => (gp[i] += h, gm[i] -= h),
                     _ => (bp[i] += h, bm[i] -= h),
                 };
-                ((objective(&layout, &xp, &gp, &bp, relu, &w)
-                    - objective(&layout, &xm, &gm, &bm, relu, &w))
-                    / (2.0 * h as f64)) as f32
+                ((objective(&layout, &xp, &gp, &bp, relu, &w) - objective(&layout, &xm, &gm, &bm, relu, &w)) / (2.0 * h)) as f32
             };
+            let near_kink = {
+                let pre = pre_activations(&layout, &x, &gamma, &beta);
+                move |i: usize| relu && pre[i].abs() < 1e-3
+            };
+            const TOLERANCE: f32 = 1e-5;
             for i in (0..x.len()).step_by(7) {
+                if near_kink(i) {
+                    continue;
+                }
                 let want = numeric(0, i);
                 assert!(
-                    (grads.x[i] - want).abs() < 2e-2 * (1.0 + want.abs()),
+                    (grads.x[i] - want).abs() < TOLERANCE * (1.0 + want.abs()),
                     "relu {relu} dx[{i}] {} vs {want}",
                     grads.x[i]
                 );
@@ -558,12 +576,12 @@ mod tests {
             for c in 0..layout.channels {
                 let (dg, db) = (numeric(1, c), numeric(2, c));
                 assert!(
-                    (grads.gamma[c] - dg).abs() < 2e-2 * (1.0 + dg.abs()),
+                    (grads.gamma[c] - dg).abs() < TOLERANCE * (1.0 + dg.abs()),
                     "relu {relu} dgamma[{c}] {} vs {dg}",
                     grads.gamma[c]
                 );
                 assert!(
-                    (grads.beta[c] - db).abs() < 2e-2 * (1.0 + db.abs()),
+                    (grads.beta[c] - db).abs() < TOLERANCE * (1.0 + db.abs()),
                     "relu {relu} dbeta[{c}] {} vs {db}",
                     grads.beta[c]
                 );

@@ -158,9 +158,16 @@ mod tests {
         let planes = Planes { planes: 2, height: 3, width: 5 };
         let x: Vec<f32> = (0..planes.len()).map(|i| ((i * 7919) % 13) as f32 - 6.0).collect();
         let g: Vec<f32> = (0..4 * planes.len()).map(|i| ((i * 104729) % 11) as f32 - 5.0).collect();
-        let lhs: f64 = planes.upsample2x(&x).iter().zip(&g).map(|(a, b)| (*a as f64) * (*b as f64)).sum();
-        let rhs: f64 = x.iter().zip(planes.upsample2x_backward(&g)).map(|(a, b)| (*a as f64) * (b as f64)).sum();
-        assert!((lhs - rhs).abs() < 1e-3 * (1.0 + lhs.abs()), "{lhs} vs {rhs}");
+        let terms = |a: &[f32], b: &[f32]| -> (f64, f64) {
+            a.iter().zip(b).fold((0.0, 0.0), |(sum, size), (u, v)| (sum + *u as f64 * *v as f64, size + (*u as f64 * *v as f64).abs()))
+        };
+        let (lhs, lhs_size) = terms(&planes.upsample2x(&x), &g);
+        let (rhs, rhs_size) = terms(&x, &planes.upsample2x_backward(&g));
+        // Integer data: the only rounding is each f32 output of up and up^T (two interpolation
+        // terms, each rounded once: at most 2 ulps, 2 x 2^-23 of its size) and the f64 sums (none
+        // that matters), so the sides differ by at most that much of their terms' sizes.
+        let bound = 2.0 * f32::EPSILON as f64 * (lhs_size + rhs_size);
+        assert!((lhs - rhs).abs() <= bound, "{lhs} vs {rhs} (bound {bound})");
     }
 
     #[test]
