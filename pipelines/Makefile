@@ -29,7 +29,7 @@ STAMPS := $(RUN)/stamps
 MODEL  ?= mhead-visenc
 BASELINES := random edge toward-box greedy-oracle
 # The ablation grid's epochs per model (empty: the profile's train.epochs). On the quick profile
-# ten of the main job's fifteen epochs run all seventeen models, their evaluations and the one
+# ten of the main job's thirty epochs run all seventeen models, their evaluations and the one
 # report in about an hour on 2 cores (make -j2 JOBS=--jobs=1; see README); five epochs left most
 # models untrained. ABLATION_EPOCHS= on the command line gives every model the profile's budget.
 # The grid lives in $(RUN)/ablation/, apart from the main job's model.
