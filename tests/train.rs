@@ -281,7 +281,7 @@ fn fast_kernels_and_burn_ops_train_to_the_same_losses() {
     // follows it and the targets dominate an untrained Q head; the unit tests in `model::fast`
     // compare kernels directly.)
     let worst = compared.iter().map(|c| c.3).fold(0.0, f64::max);
-    let tolerance = if std::arch::is_x86_feature_detected!("avx512f") { 5e-4 } else { 1e-3 };
+    let tolerance = if pushbox::model::fast::direct::available() { 5e-4 } else { 1e-3 };
     assert!(worst <= tolerance, "fast vs burn (name, fast, burn, relative difference), worst {worst:e}: {compared:#?}");
 }
 
@@ -295,28 +295,34 @@ fn resume_after_an_interruption_reaches_the_same_result() {
     resume_reaches_the_same_result(&["--learning-rate-schedule", "cosine"]);
 }
 
+/// The tiny config with patience above the epoch count, so every epoch runs and later ones
+/// depend on the restored optimizer state; written into `dir`.
+fn patient_config(dir: &Path) -> PathBuf {
+    let text = std::fs::read_to_string(tiny_config()).unwrap().replace("patience = 2", "patience = 10");
+    let config = dir.join("tiny-patient.toml");
+    std::fs::write(&config, text).unwrap();
+    config
+}
+
+/// `train` of three epochs with `config` on the tiny dataset into `out`.
+fn patient_train(config: &Path, out: &Path) -> std::process::Command {
+    let mut command = pushbox();
+    command
+        .args(["train", "--config"])
+        .arg(config)
+        .arg("--data")
+        .arg(experiences())
+        .arg("--out")
+        .arg(out)
+        .args(["--epochs", "3"]);
+    command
+}
+
 fn resume_reaches_the_same_result(settings: &[&str]) {
     let dir = tempfile::tempdir().unwrap();
     let (whole, paused) = (dir.path().join("whole"), dir.path().join("paused"));
-    // Patience above the epoch count, so every epoch runs and later ones depend on the restored
-    // optimizer state.
-    let sed = std::fs::read_to_string(tiny_config()).unwrap().replace("patience = 2", "patience = 10");
-    let config = dir.path().join("tiny-patient.toml");
-    std::fs::write(&config, sed).unwrap();
-    let run = |out: &Path, extra: &[&str]| {
-        run_ok(
-            pushbox()
-                .args(["train", "--config"])
-                .arg(&config)
-                .arg("--data")
-                .arg(experiences())
-                .arg("--out")
-                .arg(out)
-                .args(["--epochs", "3"])
-                .args(settings)
-                .args(extra),
-        )
-    };
+    let config = patient_config(dir.path());
+    let run = |out: &Path, extra: &[&str]| run_ok(patient_train(&config, out).args(settings).args(extra));
     run(&whole, &[]);
     let first = run(&paused, &["--stop-after", "1"]);
     assert!(String::from_utf8_lossy(&first.stdout).contains("--resume"));
@@ -352,20 +358,10 @@ fn copy_dir(from: &Path, to: &Path) {
 #[test]
 fn resume_after_a_kill_at_any_moment_reaches_the_same_bytes() {
     let dir = tempfile::tempdir().unwrap();
-    let sed = std::fs::read_to_string(tiny_config()).unwrap().replace("patience = 2", "patience = 10");
-    let config = dir.path().join("tiny-patient.toml");
-    std::fs::write(&config, sed).unwrap();
+    let config = patient_config(dir.path());
     let command = |out: &Path, extra: &[&str]| {
-        let mut command = pushbox();
-        command
-            .args(["train", "--config"])
-            .arg(&config)
-            .arg("--data")
-            .arg(experiences())
-            .arg("--out")
-            .arg(out)
-            .args(["--epochs", "3", "--jobs", "1"])
-            .args(extra);
+        let mut command = patient_train(&config, out);
+        command.args(["--jobs", "1"]).args(extra);
         command
     };
     let whole = dir.path().join("whole");

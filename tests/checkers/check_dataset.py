@@ -21,7 +21,6 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
-from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 
 EXPERIENCE_COLUMNS = {
     "index": pa.uint64(), "episode_index": pa.uint32(), "step": pa.uint32(),
@@ -45,24 +44,18 @@ def fail(problem):
     sys.exit(1)
 
 
-def mcap_heightmaps(path):
-    maps = []
-    with open(path, "rb") as f:
-        for _, channel, message in make_reader(f, validate_crcs=True).iter_messages(topics=["/heightmap"]):
-            image = RawImage()
-            image.ParseFromString(message.data)
-            maps.append(np.frombuffer(image.data, dtype="<f4"))
-    return maps
-
-
-def mcap_outcomes(path):
-    """(new_in_box, new_on_floor) of each /outcome, in step order."""
-    outcomes = []
+def mcap_log(path):
+    """The /heightmap maps and, per step, the /outcome's (new_in_box, new_on_floor), read in one
+    pass with CRCs validated."""
+    maps, outcomes = [], []
     with open(path, "rb") as f:
         reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
-        for _, _, _, outcome in reader.iter_decoded_messages(topics=["/outcome"]):
-            outcomes.append((outcome.step, outcome.new_in_box, outcome.new_on_floor))
-    return [(box, floor) for _, box, floor in sorted(outcomes)]
+        for _, channel, message, decoded in reader.iter_decoded_messages(topics=["/heightmap", "/outcome"]):
+            if channel.topic == "/heightmap":
+                maps.append(np.frombuffer(decoded.data, dtype="<f4"))
+            else:
+                outcomes.append((decoded.step, decoded.new_in_box, decoded.new_on_floor))
+    return maps, [(box, floor) for _, box, floor in sorted(outcomes)]
 
 
 class Rewards:
@@ -95,9 +88,10 @@ class Rewards:
         d = np.sqrt((self.cols[objects] - u) ** 2 + (self.rows[objects] - v) ** 2)
         return d.mean() * self.to_paper_px
 
-    def transition(self, before, after, u, v, new_in_box, new_on_floor):
+    def transition(self, before, after, d0, d1, new_in_box, new_on_floor):
+        """The rewards of one push, with d^M of both maps given (each map of an episode is the
+        "after" of one push and the "before" of the next)."""
         c = self.change_pixels(before, after)
-        d0, d1 = self.mean_distance(before, u, v), self.mean_distance(after, u, v)
         r_dist = 0.0 if np.isnan(d0) or np.isnan(d1) else max(d0 - d1, 0.0)
         r_box = self.box_reward * new_in_box
         return {
@@ -179,10 +173,11 @@ def main():
     checked = {"rewards_recomputed": 0, "with_change": 0, "with_distance_reward": 0, "into_box": 0, "onto_floor": 0}
     for record in episodes.to_pylist():
         path = os.path.join(episodes_dir, record["source_file"])
-        maps = mcap_heightmaps(path)
+        maps, outcomes = mcap_log(path)
         if len(maps) != record["length"] + 1:
             fail(f"{record['source_file']}: {len(maps)} heightmaps for {record['length']} pushes")
-        outcomes = mcap_outcomes(path)
+        # The episode table keeps p_box at full precision (the experience table as float32).
+        distances = [rewards.mean_distance(m, record["box_u"], record["box_v"]) for m in maps]
         if len(outcomes) != record["length"]:
             fail(f"{record['source_file']}: {len(outcomes)} /outcome messages for {record['length']} pushes")
         rows_of = np.nonzero(ep_col == record["episode_index"])[0]
@@ -194,8 +189,7 @@ def main():
             if (columns["new_in_box"][r], columns["new_on_floor"][r]) != (in_box, on_floor):
                 fail(f"row {r}: new_in_box / new_on_floor are {columns['new_in_box'][r]} / {columns['new_on_floor'][r]}, "
                      f"the log's /outcome of step {t} says {in_box} / {on_floor}")
-            # The episode table keeps p_box at full precision (the experience table as float32).
-            wanted = rewards.transition(maps[t], maps[t + 1], record["box_u"], record["box_v"], in_box, on_floor)
+            wanted = rewards.transition(maps[t], maps[t + 1], distances[t], distances[t + 1], in_box, on_floor)
             for name, value in wanted.items():
                 got = float(columns[name][r])
                 if not close(got, value):

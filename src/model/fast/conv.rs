@@ -585,6 +585,7 @@ mod tests {
     /// The copies of the direct kernels this CPU runs: the portable one always, the AVX-512 one
     /// where the CPU has AVX-512F. Printed, so a test log says what ran.
     fn direct_copies_here() -> Vec<DirectCopy> {
+        #[cfg(target_arch = "x86_64")]
         let features: Vec<&str> = [
             ("avx512f", std::arch::is_x86_feature_detected!("avx512f")),
             ("avx2", std::arch::is_x86_feature_detected!("avx2")),
@@ -593,6 +594,8 @@ mod tests {
         .into_iter()
         .filter_map(|(name, has)| has.then_some(name))
         .collect();
+        #[cfg(not(target_arch = "x86_64"))]
+        let features: Vec<&str> = Vec::new();
         let copies: Vec<DirectCopy> = [DirectCopy::Portable, DirectCopy::Avx512]
             .into_iter()
             .filter(|&copy| copy == DirectCopy::Portable || direct::available())

@@ -346,25 +346,11 @@ unsafe fn forward_item(
 ) {
     match copy {
         #[cfg(target_arch = "x86_64")]
-        DirectCopy::Avx512 => forward_item_avx512(shape, tile, buffer, packed, bias, list, out),
+        DirectCopy::Avx512 => super::with_avx512(|| forward_blocks::<Avx512Lanes>(shape, tile, buffer, packed, bias, list, out)),
         #[cfg(not(target_arch = "x86_64"))]
         DirectCopy::Avx512 => unreachable!("the AVX-512 copy only runs where `available()`"),
         DirectCopy::Portable => forward_blocks::<PortableLanes>(shape, tile, buffer, packed, bias, list, out),
     }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn forward_item_avx512(
-    shape: &SameConv,
-    tile: &Tile,
-    buffer: &[f32],
-    packed: &[f32],
-    bias: Option<&[f32]>,
-    list: &[Vector],
-    out: *mut f32,
-) {
-    forward_blocks::<Avx512Lanes>(shape, tile, buffer, packed, bias, list, out)
 }
 
 /// Every block of 8 output channels of an item, its vectors three at a time.
@@ -494,17 +480,11 @@ unsafe fn weight_item(
 ) {
     match copy {
         #[cfg(target_arch = "x86_64")]
-        DirectCopy::Avx512 => weight_item_avx512(shape, tile, buffer, dy, list, partial),
+        DirectCopy::Avx512 => super::with_avx512(|| weight_kernel::<Avx512Lanes>(shape, tile, buffer, dy, list, partial)),
         #[cfg(not(target_arch = "x86_64"))]
         DirectCopy::Avx512 => unreachable!("the AVX-512 copy only runs where `available()`"),
         DirectCopy::Portable => weight_kernel::<PortableLanes>(shape, tile, buffer, dy, list, partial),
     }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn weight_item_avx512(shape: &SameConv, tile: &Tile, buffer: &[f32], dy: &[f32], list: &[Vector], partial: &mut [f32]) {
-    weight_kernel::<Avx512Lanes>(shape, tile, buffer, dy, list, partial)
 }
 
 #[inline(always)]

@@ -13,6 +13,18 @@ pub mod direct;
 pub mod norm;
 pub mod resample;
 
+/// Runs `body` (inlined) in a function compiled with AVX-512F enabled, so that the code it holds,
+/// and the intrinsics that code inlines, are compiled for it.
+///
+/// # Safety
+/// The CPU must support AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+pub(crate) unsafe fn with_avx512<R>(body: impl FnOnce() -> R) -> R {
+    body()
+}
+
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;

@@ -153,10 +153,9 @@ impl ChannelLayout {
     /// # Safety
     /// The CPU must support AVX-512F.
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    #[inline]
+    #[inline(always)]
     unsafe fn avx512<R>(&self, body: impl FnOnce(&Self) -> R) -> R {
-        body(self)
+        super::with_avx512(|| body(self))
     }
 
     /// Statistics of channel `c`, then its normalized (and rectified) output written at `out`.
