@@ -141,7 +141,51 @@ $(ABLATION_DIR)/eval/%/summary.json: $(ABLATION_DIR)/models/%/config.json $(STAM
 $(RUN)/baselines/%/summary.json: $(STAMPS)/evaluate.sha
 	$(BIN) evaluate --config $(CONFIG) --policy $* --out $(RUN)/baselines/$* --force $(JOBS)
 
-MAIN_EVALS := $(RUN)/eval/$(MODEL)/summary.json $(BASELINES:%=$(RUN)/baselines/%/summary.json)
+# --- iterated collection (docs/results.md, "Iterated collection") ---------------------------
+# With ROUNDS > 1 the main job collects in rounds. Round 1 is the collection above and its model
+# $(RUN)/models/$(MODEL). Each later round r simulates simulation.episodes new scenarios
+# (`simulate --round r`) driven by round r-1's model (simulation.model_push_fraction of the
+# pushes, the rest from the exploration mix) into $(RUN)/round<r>/episodes, extracts every round
+# so far into $(RUN)/round<r>/, and trains $(RUN)/models/$(MODEL).round<r> from round r-1's
+# weights (`train --init`) with ROUND_TRAIN_FLAGS. The report shows every round's model; the last
+# is the main job's result. The ablation grid and the budget study train on round 1's data.
+ROUNDS_quick :=
+ROUNDS ?= $(or $(ROUNDS_$(PROFILE)),1)
+ROUND_TRAIN_FLAGS_quick := --epochs 15 --learning-rate 0.001
+ROUND_TRAIN_FLAGS ?= $(ROUND_TRAIN_FLAGS_$(PROFILE))
+# The flags are not in the config, so a stamp holds them, rewritten only when they change.
+ROUND_FLAGS_STAMP := $(STAMPS)/round-train-flags
+$(shell mkdir -p $(STAMPS); \
+  [ -f $(ROUND_FLAGS_STAMP) ] && [ "$$(cat $(ROUND_FLAGS_STAMP))" = '$(ROUND_TRAIN_FLAGS)' ] || \
+  echo '$(ROUND_TRAIN_FLAGS)' > $(ROUND_FLAGS_STAMP))
+ROUND_NUMBERS := 1 2 3 4 5 6 7 8 9
+LATER_ROUNDS := $(wordlist 2,$(ROUNDS),$(ROUND_NUMBERS))
+previous_round = $(word $(1),0 $(ROUND_NUMBERS))
+round_model = $(RUN)/models/$(MODEL)$(if $(filter 1,$(1)),,.round$(1))
+round_episodes = $(if $(filter 1,$(1)),$(RUN)/episodes,$(RUN)/round$(1)/episodes)
+rounds_up_to = $(wordlist 1,$(1),$(ROUND_NUMBERS))
+
+# $(call ROUND_RULES,r): the collection, dataset and model of round r.
+define ROUND_RULES
+$(RUN)/round$(1)/episodes/simulate.json: $(call round_model,$(call previous_round,$(1)))/config.json $(STAMPS)/simulate.sha
+	$$(call TIMED,simulate-round$(1),$(BIN) simulate --config $(CONFIG) --out $(RUN)/round$(1)/episodes --round $(1) \
+	  --model $(call round_model,$(call previous_round,$(1))) --force $(JOBS))
+
+$(RUN)/round$(1)/experiences.parquet $(RUN)/round$(1)/episodes.parquet $(RUN)/round$(1)/dataset.json &: \
+    $(foreach k,$(call rounds_up_to,$(1)),$(call round_episodes,$(k))/simulate.json) $(STAMPS)/extract.sha
+	$$(call TIMED,extract-round$(1),$(BIN) extract $(foreach k,$(call rounds_up_to,$(1)),--episodes $(call round_episodes,$(k))) \
+	  --out $(RUN)/round$(1) --config $(CONFIG) --force $(JOBS))
+
+$(call round_model,$(1))/config.json: $(RUN)/round$(1)/experiences.parquet $(STAMPS)/train.sha $(ROUND_FLAGS_STAMP) \
+    $(call round_model,$(call previous_round,$(1)))/config.json
+	ROUND_TRAIN="$(BIN) train --config $(CONFIG) --data $(RUN)/round$(1)/experiences.parquet --out $(call round_model,$(1)) \
+	  $(FLAGS_$(MODEL)) --init $(call round_model,$(call previous_round,$(1))) $(ROUND_TRAIN_FLAGS) --device $(DEVICE) $(JOBS)"; \
+	if [ -f $(call round_model,$(1))/checkpoint/state.json ] && $$$$ROUND_TRAIN --resume; then :; else $$$$ROUND_TRAIN --force; fi
+endef
+$(foreach r,$(LATER_ROUNDS),$(eval $(call ROUND_RULES,$(r))))
+
+ROUND_EVALS := $(foreach r,$(LATER_ROUNDS),$(RUN)/eval/$(MODEL).round$(r)/summary.json)
+MAIN_EVALS := $(RUN)/eval/$(MODEL)/summary.json $(ROUND_EVALS) $(BASELINES:%=$(RUN)/baselines/%/summary.json)
 $(RUN)/report/index.html: $(MAIN_EVALS) $(BIN)
 	$(BIN) report --out $(RUN)/report --force $(dir $(MAIN_EVALS))
 

@@ -648,6 +648,10 @@ pub struct SimulationConfig {
     /// Who picks the probe pushes (with `probes_per_state` > 0).
     #[serde(skip_serializing_if = "ProbeRule::is_default")]
     pub probe_rule: ProbeRule,
+    /// With `simulate --model` (a round of collection driven by a trained model): the share of
+    /// pushes the model picks, the rest drawn from the exploration mix.
+    #[serde(skip_serializing_if = "is_one_f64")]
+    pub model_push_fraction: f64,
 }
 
 /// The most probes per state: each costs a push's physics, and a log holds every probe's map.
@@ -655,6 +659,10 @@ pub const MAX_PROBES_PER_STATE: u32 = 256;
 
 fn is_zero(value: &u32) -> bool {
     *value == 0
+}
+
+fn is_one_f64(value: &f64) -> bool {
+    *value == 1.0
 }
 
 fn is_zero_f64(value: &f64) -> bool {
@@ -704,6 +712,7 @@ impl Default for SimulationConfig {
             skip_untouched_pushes: true,
             probes_per_state: 0,
             probe_rule: ProbeRule::default(),
+            model_push_fraction: 1.0,
         }
     }
 }
@@ -937,6 +946,12 @@ impl SimulationConfig {
                 format!("is {}; expected a share in [0, 1]", s.random_push_fraction),
             );
         }
+        if !(0.0..=1.0).contains(&s.model_push_fraction) {
+            return field(
+                "simulation.model_push_fraction",
+                format!("is {}; expected a share in [0, 1]", s.model_push_fraction),
+            );
+        }
         if !(s.canny_low > 0.0 && s.canny_low <= s.canny_high) {
             return field(
                 "simulation.canny_low",
@@ -1088,6 +1103,7 @@ mod tests {
             ("[world]\nbox_inner_width_m = 0.4\n", "world.box_inner_width_m"),
             ("[world]\nbox_inner_width_range_m = [0.1, 0.5]\n", "world.box_inner_width_range_m"),
             ("[simulation]\nrandom_push_fraction = 1.5\n", "simulation.random_push_fraction"),
+            ("[simulation]\nmodel_push_fraction = -0.1\n", "simulation.model_push_fraction"),
         ];
         for (text, name) in cases {
             let err = parse(text).unwrap_err();

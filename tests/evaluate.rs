@@ -11,17 +11,7 @@ use common::*;
 
 /// Trains a one-epoch tiny model on the committed tiny dataset into `out`.
 fn train_tiny(out: &Path, extra: &[&str]) {
-    run_ok(
-        pushbox()
-            .args(["train", "--config"])
-            .arg(tiny_config())
-            .arg("--data")
-            .arg(tiny_dataset().join("experiences.parquet"))
-            .arg("--out")
-            .arg(out)
-            .args(["--epochs", "1"])
-            .args(extra),
-    );
+    run_ok(&mut train_tiny_command(out, extra));
 }
 
 /// A model trained on the committed tiny dataset (run seed 1), made once for this file.

@@ -245,3 +245,35 @@ fn the_budget_target_trains_each_budget_and_seed_and_times_the_collection() {
     again.insert(0, "-q".into());
     assert!(make(&run, &again).status().unwrap().success(), "a second make would run something");
 }
+
+/// `ROUNDS=3`: each later round is simulated by the previous round's model on new scenarios,
+/// extracted with every earlier round, and trained from the previous weights; the report shows
+/// every round's model, and a second make does nothing.
+#[test]
+fn the_rounds_of_an_iterated_collection_run_through_make() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("tiny");
+    let rounds = ["ROUNDS=3".to_string(), "ROUND_TRAIN_FLAGS=--epochs 1".to_string()];
+    run_ok(&mut make(&run, &rounds));
+    let json = |path: &str| -> serde_json::Value { serde_json::from_slice(&std::fs::read(run.join(path)).unwrap()).unwrap() };
+    let episodes = json("episodes/simulate.json")["episodes"].as_u64().unwrap();
+    for (round, previous) in [(2, "models/mhead-visenc"), (3, "models/mhead-visenc.round2")] {
+        let manifest = json(&format!("round{round}/episodes/simulate.json"));
+        assert_eq!(manifest["first_episode"].as_u64().unwrap(), (round - 1) * episodes);
+        assert_eq!(manifest["model"]["dir"], run.join(previous).display().to_string());
+        let card = json(&format!("models/mhead-visenc.round{round}/config.json"));
+        assert_eq!(card["init"]["dir"], run.join(previous).display().to_string());
+        assert_eq!(card["result"]["epochs_run"], 1);
+        assert_eq!(card["data"]["rows"], json(&format!("round{round}/dataset.json"))["total_pushes"]);
+        assert!(run.join(format!("eval/mhead-visenc.round{round}/summary.json")).is_file());
+    }
+    assert_eq!(json("round3/dataset.json")["total_episodes"].as_u64().unwrap(), 3 * episodes);
+    let markdown = std::fs::read_to_string(run.join("report/report.md")).unwrap();
+    assert!(markdown.contains("mhead-visenc.round3") && markdown.contains("mhead-visenc.round2"), "{markdown}");
+    let share = format!("iterated collection: {} of the {} episodes of its data", 2 * episodes, 3 * episodes);
+    assert!(markdown.contains(&share), "the report does not say how round 3 was made:\n{markdown}");
+
+    let before = mtimes(&run);
+    run_ok(&mut make(&run, &rounds));
+    assert_eq!(mtimes(&run), before, "a second make touched files");
+}

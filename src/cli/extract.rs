@@ -11,8 +11,10 @@ use super::load_config;
 pub struct ExtractArgs {
     /// Directory of episode logs (*.mcap) written by `simulate`, or the parent of shard
     /// directories (`simulate --shard`); logs in its immediate subdirectories are read too.
-    #[arg(long)]
-    pub episodes: PathBuf,
+    /// Repeat it for several collections (the rounds of an iterated collection), whose episode
+    /// indices must not repeat.
+    #[arg(long, required = true)]
+    pub episodes: Vec<PathBuf>,
     /// Run directory: experiences.parquet, episodes.parquet and dataset.json are written here.
     #[arg(long)]
     pub out: PathBuf,
@@ -38,7 +40,7 @@ pub struct ExtractArgs {
 pub fn run(args: ExtractArgs) -> Result<()> {
     let config = args.config.as_deref().map(load_config).transpose()?;
     let options = pushbox::stages::extract::ExtractOptions {
-        episodes_dir: args.episodes.clone(),
+        episodes_dirs: args.episodes.clone(),
         out: args.out.clone(),
         config,
         force: args.force,
@@ -48,7 +50,10 @@ pub fn run(args: ExtractArgs) -> Result<()> {
         progress: true,
     };
     let summary = pushbox::stages::extract::run(&options)
-        .with_context(|| format!("extract from {} failed", args.episodes.display()))?;
+        .with_context(|| {
+            let dirs: Vec<String> = args.episodes.iter().map(|d| d.display().to_string()).collect();
+            format!("extract from {} failed", dirs.join(", "))
+        })?;
     let t = &summary.table_i;
     let pct = |n: u64| 100.0 * n as f64 / t.pushes.max(1) as f64;
     println!("episodes {}, pushes {}", summary.episodes, t.pushes);

@@ -79,6 +79,10 @@ pub struct TrainArgs {
     /// (for time-limited jobs).
     #[arg(long)]
     pub stop_after: Option<u32>,
+    /// Start from the weights of this trained model directory (same networks) instead of a fresh
+    /// initialization: the retraining of an iterated collection.
+    #[arg(long, value_name = "DIR")]
+    pub init: Option<PathBuf>,
 }
 
 /// Applies the command-line overrides to the [train] section and validates the result.
@@ -145,6 +149,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         force: args.force,
         resume: args.resume,
         stop_after: args.stop_after,
+        init: args.init.clone(),
         jobs: args.jobs,
         device: args.network.device,
         progress: true,

@@ -40,6 +40,10 @@ pub struct RunSummary {
     /// Counterfactual probe pushes logged on `/probe` (absent without probes).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub probes: u64,
+    /// The trained model that picked `simulation.model_push_fraction` of the pushes (`simulate
+    /// --model`); absent for the exploration mix alone.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model: Option<crate::formats::evaluation::ModelIdentity>,
     pub episode_files: Vec<EpisodeSummary>,
 }
 

@@ -190,6 +190,10 @@ pub struct InputRecord {
     pub episode_index: u32,
     /// The scenario seed: `evaluate` refuses scenarios a model was trained on.
     pub seed: u64,
+    /// The sha256 of the weights of the model that drove the episode (`simulate --model`);
+    /// absent for the exploration mix alone.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub driving_model_sha256: Option<String>,
 }
 
 /// The reward parameters (Eqs. 1-3) the rewards were computed with.

@@ -330,6 +330,45 @@ pub fn split_by_episode(episodes: &[u32], validation_fraction: f64, seed: u64) -
     order.shuffle(&mut ChaCha8Rng::seed_from_u64(seed));
     let n_val = ((order.len() as f64 * validation_fraction).round() as usize).clamp(1, order.len() - 1);
     let validation: BTreeSet<u32> = order[..n_val].iter().copied().collect();
+    Ok(rows_of(episodes, &validation))
+}
+
+/// Like [`split_by_episode`], for a training that starts from a model fitted on some of the
+/// episodes (a warm start): those keep the side they had, so the earlier model's validation
+/// episodes stay unseen, and only the other episodes are split, by the seed and the fraction.
+pub fn split_extending(
+    episodes: &[u32],
+    validation_fraction: f64,
+    seed: u64,
+    earlier_validation: &BTreeSet<u32>,
+    earlier_train: &BTreeSet<u32>,
+) -> std::result::Result<(Vec<usize>, Vec<usize>), String> {
+    let distinct: BTreeSet<u32> = episodes.iter().copied().collect();
+    let mut new: Vec<u32> = distinct
+        .iter()
+        .copied()
+        .filter(|e| !earlier_validation.contains(e) && !earlier_train.contains(e))
+        .collect();
+    new.shuffle(&mut ChaCha8Rng::seed_from_u64(seed));
+    let n_val = (new.len() as f64 * validation_fraction).round() as usize;
+    let validation: BTreeSet<u32> = distinct
+        .iter()
+        .copied()
+        .filter(|e| earlier_validation.contains(e))
+        .chain(new[..n_val].iter().copied())
+        .collect();
+    if validation.is_empty() || validation.len() == distinct.len() {
+        return Err(format!(
+            "{} episode(s), {} of them for validation: both sets must be non-empty",
+            distinct.len(),
+            validation.len()
+        ));
+    }
+    Ok(rows_of(episodes, &validation))
+}
+
+/// (training rows, validation rows) of a split by episode.
+fn rows_of(episodes: &[u32], validation: &BTreeSet<u32>) -> (Vec<usize>, Vec<usize>) {
     let (mut train, mut val) = (Vec::new(), Vec::new());
     for (row, episode) in episodes.iter().enumerate() {
         if validation.contains(episode) {
@@ -338,12 +377,30 @@ pub fn split_by_episode(episodes: &[u32], validation_fraction: f64, seed: u64) -
             train.push(row);
         }
     }
-    Ok((train, val))
+    (train, val)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_extending_split_keeps_the_earlier_sides_and_splits_only_the_new_episodes() {
+        let episodes: Vec<u32> = (0..60u32).flat_map(|e| std::iter::repeat_n(e, 2)).collect();
+        let (train, val) = split_by_episode(&episodes[..80], 0.25, 3).unwrap();
+        let side = |rows: &[usize]| rows.iter().map(|&r| episodes[r]).collect::<BTreeSet<u32>>();
+        let (earlier_train, earlier_val) = (side(&train), side(&val));
+        let (train2, val2) = split_extending(&episodes, 0.25, 3, &earlier_val, &earlier_train).unwrap();
+        let (train2, val2) = (side(&train2), side(&val2));
+        assert!(earlier_val.is_subset(&val2) && earlier_train.is_subset(&train2));
+        assert!(train2.is_disjoint(&val2) && train2.len() + val2.len() == 60);
+        // A quarter of the 20 new episodes, by the seed.
+        assert_eq!(val2.len() - earlier_val.len(), 5);
+        let (_, other) = split_extending(&episodes, 0.25, 4, &earlier_val, &earlier_train).unwrap();
+        assert_ne!(side(&other), val2, "the seed does not pick the new validation episodes");
+        // Nothing new and nothing validated before: no validation set.
+        assert!(split_extending(&episodes[..80], 0.25, 3, &BTreeSet::new(), &side(&(0..80).collect::<Vec<_>>())).is_err());
+    }
 
     #[test]
     fn the_split_keeps_episodes_whole_and_follows_the_seed() {

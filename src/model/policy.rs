@@ -106,3 +106,35 @@ impl PushPolicy for LearnedPolicy {
         Ok(choice)
     }
 }
+
+/// A round of collection driven by a trained model: with probability `model_push_fraction` the
+/// model's push, else one from the exploration mix, so that the next round's data holds the
+/// states the model itself reaches (with their probes) besides the exploration's.
+pub struct ModelExplorationPolicy {
+    model: LearnedPolicy,
+    exploration: crate::sim::policy::ExplorationPolicy,
+    model_push_fraction: f64,
+}
+
+impl ModelExplorationPolicy {
+    pub fn new(model: LearnedPolicy, model_push_fraction: f64) -> Self {
+        Self {
+            model,
+            exploration: crate::sim::policy::ExplorationPolicy::new(None),
+            model_push_fraction,
+        }
+    }
+}
+
+impl PushPolicy for ModelExplorationPolicy {
+    fn choose(&mut self, context: &PolicyContext, rng: &mut ChaCha8Rng) -> Result<Choice> {
+        // One draw per push whatever the fraction, so that the episode's random stream does not
+        // depend on which side won.
+        let draw: f64 = rand::Rng::random(rng);
+        if draw < self.model_push_fraction {
+            self.model.choose(context, rng)
+        } else {
+            self.exploration.choose(context, rng)
+        }
+    }
+}

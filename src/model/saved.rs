@@ -182,6 +182,17 @@ pub struct ProbesInfo {
     pub per_state: usize,
 }
 
+/// The weights a warm-started training began from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct InitInfo {
+    /// The model directory as train was given it.
+    pub dir: PathBuf,
+    pub weights_sha256: String,
+    /// That model's own training seed and data.
+    pub train_seed: u64,
+    pub data_sha256: String,
+}
+
 /// How training went.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainResult {
@@ -218,6 +229,10 @@ pub struct ModelCard {
     pub config_file: PathBuf,
     pub config_file_sha256: String,
     pub data: DataInfo,
+    /// The model whose weights training started from (`train --init`); absent for a fresh
+    /// initialization.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<InitInfo>,
     pub result: TrainResult,
     /// What the tensor names in weights.safetensors mean.
     pub tensors: String,
@@ -229,6 +244,20 @@ pub struct LoadedModel {
     pub dir: PathBuf,
     pub card: ModelCard,
     pub model: PushModel,
+}
+
+/// What a run was fitted to, for its fingerprint: the experience table's sha256, then `+PROBES`
+/// with the probes' and `+init:WEIGHTS` for a warm start, so that a checkpoint or weights of
+/// another start are refused.
+pub fn data_identity(data_sha256: &str, probes_sha256: Option<&str>, init_weights_sha256: Option<&str>) -> String {
+    let mut identity = data_sha256.to_string();
+    if let Some(probes) = probes_sha256 {
+        identity.push_str(&format!("+{probes}"));
+    }
+    if let Some(init) = init_weights_sha256 {
+        identity.push_str(&format!("+init:{init}"));
+    }
+    identity
 }
 
 /// The identity of a training run: its train section, world and data (the experience table's
@@ -295,10 +324,11 @@ impl DataInfo {
 
 /// The `pushbox` metadata entry of the weights against the card.
 fn check_weights_metadata(path: &Path, metadata: &serde_json::Value, card: &ModelCard) -> Result<()> {
-    let data_identity = match &card.data.probes {
-        Some(probes) => format!("{}+{}", card.data.sha256, probes.sha256),
-        None => card.data.sha256.clone(),
-    };
+    let data_identity = data_identity(
+        &card.data.sha256,
+        card.data.probes.as_ref().map(|p| p.sha256.as_str()),
+        card.init.as_ref().map(|i| i.weights_sha256.as_str()),
+    );
     let expected = [
         ("variant", serde_json::json!(card.variant.name())),
         ("encoding", serde_json::json!(card.train.encoding)),

@@ -328,7 +328,7 @@ fn roll_out(
 
 /// The identity and provenance of an evaluated model, with the sha256 of its card and weights
 /// and its directory as seen from `out`, the summary's directory.
-fn model_identity(loaded: &LoadedModel, out: &Path) -> Result<ModelIdentity> {
+pub(crate) fn model_identity(loaded: &LoadedModel, out: &Path) -> Result<ModelIdentity> {
     let card = &loaded.card;
     let file_sha = |name: &str| -> Result<String> {
         let path = loaded.dir.join(name);

@@ -39,7 +39,9 @@ const ROW_GROUP_BYTES: usize = 16 << 20;
 
 #[derive(Debug, Clone)]
 pub struct ExtractOptions {
-    pub episodes_dir: PathBuf,
+    /// Directories of episode logs (each with its shard subdirectories), e.g. the rounds of an
+    /// iterated collection; their episode indices must not repeat.
+    pub episodes_dirs: Vec<PathBuf>,
     pub out: PathBuf,
     /// Reward parameters override; by default they come from the logs' attached config.
     pub config: Option<LoadedConfig>,
@@ -537,7 +539,7 @@ fn logs_config(options: &ExtractOptions, files: &[PathBuf]) -> Result<(Config, S
         }
     }
     Err(Error::Input {
-        path: options.episodes_dir.clone(),
+        path: options.episodes_dirs[0].clone(),
         problem: "holds no readable episode log".into(),
     })
 }
@@ -587,7 +589,15 @@ fn episode_row(name: &str, rows: &EpisodeRows, episode_index: u32, first_index: 
 
 /// Runs the whole stage.
 pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
-    let files = list_logs(&options.episodes_dir)?;
+    if options.episodes_dirs.is_empty() {
+        return Err(Error::Invalid("no episode directory given".into()));
+    }
+    let mut files = Vec::new();
+    for dir in &options.episodes_dirs {
+        files.extend(list_logs(dir)?);
+    }
+    // Episode order across directories as within one: by the global index in the file name.
+    files.sort_by(|a, b| a.file_name().cmp(&b.file_name()).then_with(|| a.cmp(b)));
     let incomplete = check_collections(&files, options.allow_incomplete)?;
     let outputs = prepare_outputs(options)?;
     let mut skipped = Vec::new();
@@ -622,7 +632,7 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
     let mut probe_writer: Option<ArrowWriter<File>> = None;
     let mut probe_table_i = TableI::default();
     let mut episode_rows: Vec<EpisodeRow> = Vec::new();
-    let mut used_inputs: Vec<(String, String, u32, u64)> = Vec::new();
+    let mut used_inputs: Vec<InputRecord> = Vec::new();
     let mut table_i = TableI::default();
     let (mut next_index, mut input_bytes, mut last_episode) = (0u64, 0u64, None::<(u32, String)>);
 
@@ -666,7 +676,13 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
             table_i.with_object_on_floor += rows.log.outcomes.iter().filter(|o| o.new_on_floor > 0).count() as u64;
             table_i.with_object_in_box += rows.log.outcomes.iter().filter(|o| o.new_in_box > 0).count() as u64;
             input_bytes += rows.log.bytes;
-            used_inputs.push((name.clone(), rows.log.sha256.clone(), ep, rows.log.meta("seed")?));
+            used_inputs.push(InputRecord {
+                file: name.clone(),
+                sha256: rows.log.sha256.clone(),
+                episode_index: ep,
+                seed: rows.log.meta("seed")?,
+                driving_model_sha256: rows.log.metadata.get("model_weights_sha256").cloned(),
+            });
             if !rows.log.probes.is_empty() {
                 let first = table_i.pushes - n;
                 add_probe_table_i(&mut probe_table_i, rows);
@@ -713,7 +729,7 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
     progress.finish_and_clear();
     if used_inputs.is_empty() {
         return Err(Error::Input {
-            path: options.episodes_dir.clone(),
+            path: options.episodes_dirs[0].clone(),
             problem: "no episode log could be used".into(),
         });
     }
@@ -726,15 +742,7 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
         config_source: config_origin.clone(),
         config_sha256: config_sha.clone(),
         rewards: rewards_record(&model),
-        inputs: used_inputs
-            .iter()
-            .map(|(file, sha256, episode_index, seed)| InputRecord {
-                file: file.clone(),
-                sha256: sha256.clone(),
-                episode_index: *episode_index,
-                seed: *seed,
-            })
-            .collect(),
+        inputs: used_inputs,
         skipped: skipped.clone(),
         incomplete,
     };

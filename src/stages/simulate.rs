@@ -1,5 +1,6 @@
 //! The `simulate` stage: runs collection episodes (drop five blocks, push with the exploration
-//! policy until the table is empty or `max_pushes`) in parallel and writes one MCAP log each.
+//! policy, or a trained model mixed with it, until the table is empty or `max_pushes`) in
+//! parallel and writes one MCAP log each.
 
 use std::path::{Path, PathBuf};
 
@@ -14,7 +15,12 @@ use crate::progress::{progress_bar, worker_pool};
 use crate::provenance;
 use crate::seed::episode_seed;
 use crate::sim::episode::{run_episode, EpisodeRules, EpisodeSpec, EpisodeSummary};
-use crate::sim::policy::ExplorationPolicy;
+use crate::model::device::ComputeDevice;
+use crate::model::input::InputEncoder;
+use crate::model::policy::{LearnedPolicy, ModelExplorationPolicy};
+use crate::model::saved::{load_model, LoadedModel, CARD_FILE};
+use crate::sim::policy::{ExplorationPolicy, PushPolicy};
+use crate::stages::evaluate::model_identity;
 
 pub use crate::formats::collection::{episode_file_name, RunSummary, MANIFEST};
 /// What `simulate` is asked to do; the CLI builds it from flags and the config.
@@ -28,8 +34,49 @@ pub struct SimulateOptions {
     /// collection runs as independent jobs; logs keep their global indices.
     pub shard: Option<(u32, u32)>,
     pub jobs: Option<usize>,
+    /// A trained model that picks `simulation.model_push_fraction` of the pushes (on the CPU):
+    /// a later round of collection that visits the states the model reaches.
+    pub model: Option<PathBuf>,
     pub force: bool,
     pub progress: bool,
+}
+
+/// The driving model of a collection round, loaded once and cloned into each worker.
+struct DrivingModel {
+    loaded: LoadedModel,
+    encoder: InputEncoder,
+    device: burn::tensor::Device,
+}
+
+impl DrivingModel {
+    fn load(dir: &Path, config: &Config) -> Result<Self> {
+        let device = ComputeDevice::Cpu.burn()?;
+        let loaded = load_model(dir, &device)?;
+        let (trained, resolution) = (loaded.card.world.heightmap_resolution, config.world.heightmap_resolution);
+        if trained != resolution {
+            return Err(Error::Input {
+                path: dir.join(CARD_FILE),
+                problem: format!(
+                    "describes a model trained on {trained} x {trained} heightmaps, but the config sets \
+                     world.heightmap_resolution = {resolution}; collect with the world the model was trained in"
+                ),
+            });
+        }
+        if loaded.card.world != config.world {
+            tracing::warn!("the [world] of the config differs from the driving model's training world");
+        }
+        let encoder = InputEncoder::new(&loaded.card.world, &loaded.card.train, loaded.card.network.encoding);
+        Ok(Self { loaded, encoder, device })
+    }
+
+    fn policy(&self, config: &Config) -> Box<dyn PushPolicy> {
+        let learned = LearnedPolicy::new(
+            self.loaded.model.clone().with_kernels(self.loaded.card.train.kernels),
+            self.encoder.clone(),
+            self.device.clone(),
+        );
+        Box::new(ModelExplorationPolicy::new(learned, config.simulation.model_push_fraction))
+    }
 }
 
 fn is_owned_output(name: &str) -> bool {
@@ -41,12 +88,26 @@ pub fn run(options: &SimulateOptions) -> Result<RunSummary> {
     if options.episodes == 0 {
         return Err(Error::Invalid("--episodes must be at least 1".into()));
     }
+    // A model that cannot drive is refused before anything in --out is touched.
+    let driving = options.model.as_deref().map(|dir| DrivingModel::load(dir, &options.config.config)).transpose()?;
     output::prepare_dir(&options.out, options.force, is_owned_output)?;
     let mut config = options.config.config.clone();
     config.simulation.episodes = options.episodes;
     config.simulation.seed = options.seed;
     let config_toml = config.to_toml();
     let config_sha = sha256_hex(config_toml.as_bytes());
+    let identity = match &driving {
+        Some(d) => Some(model_identity(&d.loaded, &options.out)?),
+        None => None,
+    };
+    let extra_metadata: Vec<(String, String)> = match &identity {
+        Some(id) => vec![
+            ("policy".into(), "model".into()),
+            ("model".into(), id.dir.display().to_string()),
+            ("model_weights_sha256".into(), id.weights_sha256.clone()),
+        ],
+        None => Vec::new(),
+    };
 
     let (first, end) = match options.shard {
         None => (0, options.episodes),
@@ -66,7 +127,16 @@ pub fn run(options: &SimulateOptions) -> Result<RunSummary> {
             .into_par_iter()
             .map(|index| {
                 let path = options.out.join(episode_file_name(index));
-                let summary = simulate_episode(&config, &config_sha, &config_toml, index, &path);
+                let episode = EpisodeRun {
+                    config: &config,
+                    config_sha: &config_sha,
+                    config_toml: &config_toml,
+                    extra_metadata: &extra_metadata,
+                };
+                let summary = match &driving {
+                    Some(d) => episode.run(index, &path, d.policy(&config).as_mut(), true),
+                    None => episode.run(index, &path, &mut ExplorationPolicy::new(None), false),
+                };
                 if let Ok(s) = &summary {
                     let total = pushes_done.fetch_add(s.pushes as u64, std::sync::atomic::Ordering::Relaxed)
                         + s.pushes as u64;
@@ -97,6 +167,7 @@ pub fn run(options: &SimulateOptions) -> Result<RunSummary> {
         pushes_onto_floor: sum(|e| e.pushes_onto_floor),
         settle_cap_hits: sum(|e| e.settle_cap_hits),
         probes: sum(|e| e.probes),
+        model: identity,
         episode_files,
     };
     let manifest = serde_json::to_vec_pretty(&summary).expect("the manifest serializes");
@@ -104,7 +175,46 @@ pub fn run(options: &SimulateOptions) -> Result<RunSummary> {
     Ok(summary)
 }
 
-/// Simulates one collection episode and writes its log to `path` (via a temporary file).
+/// What every episode of one run shares.
+struct EpisodeRun<'a> {
+    config: &'a Config,
+    config_sha: &'a str,
+    config_toml: &'a str,
+    extra_metadata: &'a [(String, String)],
+}
+
+impl EpisodeRun<'_> {
+    /// Simulates episode `index` with `policy` and writes its log to `path` (via a temporary
+    /// file). `avoid_failed_repeats`: a model, unlike the exploration mix, would repeat a push
+    /// that changed nothing, logging the same state again and again.
+    fn run(&self, index: u32, path: &Path, policy: &mut dyn PushPolicy, avoid_failed_repeats: bool) -> Result<EpisodeSummary> {
+        let config = self.config;
+        let spec = EpisodeSpec {
+            config,
+            index,
+            seed: episode_seed(config.simulation.seed, index as u64),
+            rules: EpisodeRules {
+                max_pushes: config.simulation.max_pushes,
+                no_change_limit: None,
+                avoid_failed_repeats,
+                probes_per_state: config.simulation.probes_per_state,
+                probe_rule: config.simulation.probe_rule,
+            },
+        };
+        let context = RecordingContext {
+            config,
+            config_sha: self.config_sha,
+            config_toml: self.config_toml,
+            extra_metadata: self.extra_metadata,
+            probes_per_state: config.simulation.probes_per_state,
+        };
+        let mut recorder = McapRecorder::create(path, context)?;
+        run_episode(&spec, policy, &mut recorder)
+    }
+}
+
+/// Simulates one collection episode with the exploration mix and writes its log to `path` (via
+/// a temporary file).
 pub fn simulate_episode(
     config: &Config,
     config_sha: &str,
@@ -112,25 +222,6 @@ pub fn simulate_episode(
     index: u32,
     path: &Path,
 ) -> Result<EpisodeSummary> {
-    let spec = EpisodeSpec {
-        config,
-        index,
-        seed: episode_seed(config.simulation.seed, index as u64),
-        rules: EpisodeRules {
-            max_pushes: config.simulation.max_pushes,
-            no_change_limit: None,
-            avoid_failed_repeats: false,
-            probes_per_state: config.simulation.probes_per_state,
-            probe_rule: config.simulation.probe_rule,
-        },
-    };
-    let context = RecordingContext {
-        config,
-        config_sha,
-        config_toml,
-        extra_metadata: &[],
-        probes_per_state: config.simulation.probes_per_state,
-    };
-    let mut recorder = McapRecorder::create(path, context)?;
-    run_episode(&spec, &mut ExplorationPolicy::new(None), &mut recorder)
+    let run = EpisodeRun { config, config_sha, config_toml, extra_metadata: &[] };
+    run.run(index, path, &mut ExplorationPolicy::new(None), false)
 }

@@ -73,16 +73,32 @@ pub fn assert_refused(output: &Output, wanted: &[&str]) {
     }
 }
 
+/// `pushbox simulate --config CONFIG --out OUT` and `extra`, not yet run.
+pub fn simulate_command(out: &Path, config: &Path, extra: &[&str]) -> Command {
+    let mut command = pushbox();
+    command.args(["simulate", "--config"]).arg(config).arg("--out").arg(out).args(extra);
+    command
+}
+
 /// Simulates `episodes` tiny-profile (or `config`) episodes with `seed` into `out`.
 pub fn simulate(out: &Path, config: &Path, episodes: u32, seed: u32) {
-    run_ok(
-        pushbox()
-            .args(["simulate", "--config"])
-            .arg(config)
-            .arg("--out")
-            .arg(out)
-            .args(["--episodes", &episodes.to_string(), "--seed", &seed.to_string()]),
-    );
+    run_ok(&mut simulate_command(out, config, &["--episodes", &episodes.to_string(), "--seed", &seed.to_string()]));
+}
+
+/// `pushbox train` of a one-epoch tiny model on the committed tiny dataset into `out`, with
+/// `extra` flags, not yet run.
+pub fn train_tiny_command(out: &Path, extra: &[&str]) -> Command {
+    let mut command = pushbox();
+    command
+        .args(["train", "--config"])
+        .arg(tiny_config())
+        .arg("--data")
+        .arg(tiny_dataset().join("experiences.parquet"))
+        .arg("--out")
+        .arg(out)
+        .args(["--epochs", "1"])
+        .args(extra);
+    command
 }
 
 /// Simulates tiny episodes into `dir/episodes` and extracts them into `dir`

@@ -285,6 +285,28 @@ fn metric_cell(m: &Metric, percent: bool) -> String {
     }
 }
 
+/// How a model of an iterated collection was made: its warm start and the share of its episodes
+/// a model drove (none for the paper's one round of exploration).
+fn iterated_collection(card: &crate::model::saved::ModelCard) -> Option<String> {
+    let inputs = card
+        .data
+        .provenance
+        .as_ref()
+        .and_then(|p| serde_json::from_value::<crate::formats::experience::DatasetProvenance>(p.clone()).ok())
+        .map(|p| p.inputs)
+        .unwrap_or_default();
+    let driven = inputs.iter().filter(|i| i.driving_model_sha256.is_some()).count();
+    match (&card.init, driven) {
+        (None, 0) => None,
+        (init, _) => Some(format!(
+            "iterated collection: {driven} of the {} episodes of its data were collected with an earlier model \
+             choosing pushes{}",
+            inputs.len(),
+            init.as_ref().map_or(String::new(), |i| format!(", and training started from the weights of {}", i.dir.display()))
+        )),
+    }
+}
+
 fn paired_difference(a: &Evaluation, b: &Evaluation, metric: usize, rng: &mut ChaCha8Rng) -> Option<(f64, [f64; 2])> {
     let seeds_a: Vec<u64> = a.scenarios.iter().map(|s| s.seed).collect();
     let seeds_b: Vec<u64> = b.scenarios.iter().map(|s| s.seed).collect();
@@ -631,6 +653,7 @@ fn policies_section(page: &mut Page, evaluations: &[Evaluation]) -> Result<()> {
         }
         if let Some(m) = &e.model {
             what.extend(m.loaded.card.train.additions_to_the_paper());
+            what.extend(iterated_collection(&m.loaded.card));
         }
         if !what.is_empty() {
             deviations.push(format!("{}: {}", e.name, what.join("; ")));

@@ -26,14 +26,16 @@ use self::checkpoint::{CheckpointModels, CheckpointState};
 use self::losses::LossAssembly;
 use crate::config::{LoadedConfig, TrainConfig};
 use crate::error::{Error, Result};
-use crate::model::data::{split_by_episode, ExperienceTable, Experiences, ProbeLabels};
+use crate::model::data::{split_by_episode, split_extending, ExperienceTable, Experiences, ProbeLabels};
 use crate::model::device::ComputeDevice;
 use crate::model::fast::Kernels;
+use crate::formats::experience::DatasetProvenance;
 use crate::model::free_space::FreeSpace;
 use crate::model::input::InputEncoder;
+use crate::model::network::NetworkConfig;
 use crate::model::symmetry::Symmetry;
 use crate::model::saved::{
-    network_configs, tensor_naming, DataInfo, ModelCard, ProbesInfo, PushModel, TrainResult, CARD_FILE, CARD_FORMAT,
+    data_identity, load_model, network_configs, tensor_naming, DataInfo, InitInfo, ModelCard, ProbesInfo, PushModel, TrainResult, CARD_FILE, CARD_FORMAT,
     CARD_FORMAT_VERSION, METRICS_FILE, WEIGHTS_FILE,
 };
 use crate::provenance;
@@ -54,6 +56,9 @@ pub struct TrainOptions {
     pub resume: bool,
     /// Stop (with a checkpoint to resume from) after this many epochs of this invocation.
     pub stop_after: Option<u32>,
+    /// Start from this trained model's weights instead of a fresh initialization (a later round
+    /// of an iterated collection); its networks must be the ones `train` describes.
+    pub init: Option<PathBuf>,
     pub jobs: Option<usize>,
     /// Where the network trains; the CPU is the reference that reproduces bit for bit.
     pub device: ComputeDevice,
@@ -154,6 +159,7 @@ struct Trainer<'o> {
     fingerprint: String,
     device: Device,
     inference_device: Device,
+    init: Option<InitInfo>,
     model: PushModel,
     best: PushModel,
     /// With train.ema_decay > 0: the moving average of the weights, which is validated and kept.
@@ -161,6 +167,57 @@ struct Trainer<'o> {
     target: Option<PushModel>,
     optimizer: ModuleOptimizer,
     state: CheckpointState,
+}
+
+/// The model a warm start begins from, checked against the networks to train.
+struct InitWeights {
+    info: InitInfo,
+    weights: PathBuf,
+    card: ModelCard,
+}
+
+impl InitWeights {
+    fn check(dir: &std::path::Path, net: &NetworkConfig, mask: Option<&NetworkConfig>, device: &Device) -> Result<Self> {
+        let loaded = load_model(dir, device)?;
+        if loaded.card.network != *net || loaded.card.mask_network.as_ref() != mask {
+            return Err(Error::Input {
+                path: dir.join(CARD_FILE),
+                problem: format!(
+                    "describes other networks than this training's (--init needs the same variant, encoding, widths, \
+                     head kernel and resolution): it has {:?} and mask {:?}, this training builds {net:?} and mask {mask:?}",
+                    loaded.card.network, loaded.card.mask_network
+                ),
+            });
+        }
+        let weights = dir.join(WEIGHTS_FILE);
+        let weights_sha256 = provenance::file_sha256(&weights)?;
+        Ok(Self {
+            info: InitInfo {
+                dir: dir.to_path_buf(),
+                weights_sha256,
+                train_seed: loaded.card.train.seed,
+                data_sha256: loaded.card.data.sha256.clone(),
+            },
+            weights,
+            card: loaded.card,
+        })
+    }
+
+    /// The earlier model's (validation, training) episodes that are in this table as the same
+    /// logs (index and log sha256 alike in both datasets' provenance): the sides a warm start
+    /// keeps. Episodes of other logs, or of data without provenance, count as new.
+    fn shared_sides(&self, table_provenance: Option<&serde_json::Value>) -> (BTreeSet<u32>, BTreeSet<u32>) {
+        let logs = |value: Option<&serde_json::Value>| -> std::collections::BTreeMap<u32, String> {
+            value
+                .and_then(|v| serde_json::from_value::<DatasetProvenance>(v.clone()).ok())
+                .map(|p| p.inputs.into_iter().map(|i| (i.episode_index, i.sha256)).collect())
+                .unwrap_or_default()
+        };
+        let (earlier, here) = (logs(self.card.data.provenance.as_ref()), logs(table_provenance));
+        let same = |e: &u32| earlier.get(e).is_some_and(|sha| here.get(e) == Some(sha));
+        let keep = |episodes: &[u32]| episodes.iter().copied().filter(same).collect::<BTreeSet<u32>>();
+        (keep(&self.card.data.validation_episodes), keep(&self.card.data.train_episodes))
+    }
 }
 
 impl<'o> Trainer<'o> {
@@ -171,22 +228,33 @@ impl<'o> Trainer<'o> {
         let train_config = config.train.clone();
         let resolution = config.world.heightmap_resolution as usize;
         let table = ExperienceTable::open(&options.data, resolution)?;
-        let (train_rows, validation_rows) =
-            split_by_episode(&table.episodes, train_config.validation_fraction, train_config.seed).map_err(|problem| {
-                Error::Input {
-                    path: options.data.clone(),
-                    problem: format!("cannot be split for training: {problem}"),
-                }
-            })?;
+        let (net_config, mask_config) = network_configs(&train_config, resolution);
+        let init = options
+            .init
+            .as_deref()
+            .map(|dir| InitWeights::check(dir, &net_config, mask_config.as_ref(), &inference_device))
+            .transpose()?;
+        let split = match &init {
+            None => split_by_episode(&table.episodes, train_config.validation_fraction, train_config.seed),
+            Some(init) => {
+                let (earlier_validation, earlier_train) = init.shared_sides(table.provenance.as_ref());
+                split_extending(&table.episodes, train_config.validation_fraction, train_config.seed, &earlier_validation, &earlier_train)
+            }
+        };
+        let (train_rows, validation_rows) = split.map_err(|problem| Error::Input {
+            path: options.data.clone(),
+            problem: format!("cannot be split for training: {problem}"),
+        })?;
         let episodes_of = |rows: &[usize]| rows.iter().map(|&r| table.episodes[r]).collect::<BTreeSet<u32>>();
         let (train_episodes, validation_episodes) = (episodes_of(&train_rows), episodes_of(&validation_rows));
         let probes = load_probes(options, &train_config, resolution)?;
         let data_sha256 = provenance::file_sha256(&options.data)?;
-        // With probes, their file is part of the data a resumed run must find unchanged.
-        let data_identity = match &probes {
-            Some(p) => format!("{data_sha256}+{}", p.sha256),
-            None => data_sha256.clone(),
-        };
+        // A warm start is part of the run: a checkpoint of another start cannot be resumed.
+        let data_identity = data_identity(
+            &data_sha256,
+            probes.as_ref().map(|p| p.sha256.as_str()),
+            init.as_ref().map(|i| i.info.weights_sha256.as_str()),
+        );
         let fingerprint = checkpoint::fingerprint(&train_config, &config.world, &data_identity);
         let resume_from = if options.resume {
             Some(checkpoint::find(&options.out, &fingerprint)?)
@@ -218,8 +286,11 @@ impl<'o> Trainer<'o> {
         if train_config.kernels == Kernels::Fast && !options.device.runs_fast_kernels() {
             tracing::info!("training on {}: burn's own ops (pushbox's kernels are CPU-only)", options.device);
         }
-        let (net_config, mask_config) = network_configs(&train_config, resolution);
         let mut model = PushModel::new(&net_config, mask_config.as_ref(), &device).with_kernels(train_config.kernels);
+        if let Some(init) = &init {
+            model.load_safetensors(&init.weights)?;
+            tracing::info!("starting from the weights of {}", init.info.dir.display());
+        }
         let mut best = model.valid();
         let mut target = (train_config.gamma > 0.0).then(|| model.valid());
         let mut average = (train_config.ema_decay > 0.0).then(|| model.valid());
@@ -271,6 +342,7 @@ impl<'o> Trainer<'o> {
             fingerprint,
             device,
             inference_device,
+            init: init.map(|i| i.info),
             model,
             best,
             average,
@@ -629,6 +701,7 @@ impl<'o> Trainer<'o> {
                     per_state: p.per_state,
                 }),
             },
+            init: self.init.clone(),
             result: TrainResult {
                 epochs_run: self.state.epochs_done,
                 best_epoch: self.state.best_epoch,
