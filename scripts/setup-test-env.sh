@@ -4,8 +4,11 @@
 #    test; installed with apt-get when missing and running as root, otherwise it stops at once
 #    with the exact command to run;
 # 2. the test-time checkers (Python readers of our MCAP/Parquet files) in a cached venv,
-#    reinstalled only when tests/checkers/requirements.txt changes. A failed install is an error:
-#    the tests never skip a missing checker.
+#    reinstalled only when tests/checkers/requirements.txt changes;
+# 3. PyTorch, safetensors and onnxruntime for the PyTorch loader's test in a venv of their own
+#    (tests/checkers/torch-requirements.txt; torch from PyPI is a multi-GB download, made once per
+#    machine and kept until the requirements change).
+# A failed install is an error: the tests never skip a missing checker.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 
@@ -28,16 +31,27 @@ if [ ${#missing[@]} -gt 0 ]; then
   fi
 fi
 
+# setup_venv DIR REQUIREMENTS WHAT: (re)creates DIR from REQUIREMENTS unless its stamp
+# says they are installed.
+setup_venv() {
+  local venv="$1" requirements="$2" what="$3"
+  local stamp="$venv/.pushbox-requirements.sha256"
+  local want
+  want="$(sha256sum "$requirements" | cut -d' ' -f1)"
+  if [ -x "$venv/bin/python" ] && [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
+    return 0
+  fi
+  echo "setting up $what in $venv" >&2
+  local started=$SECONDS
+  python3 -m venv "$venv"
+  "$venv/bin/pip" install --quiet --disable-pip-version-check -r "$requirements"
+  echo "$want" > "$stamp"
+  echo "$what installed in $((SECONDS - started)) s" >&2
+}
+
 venv="${PUSHBOX_VENV:-$HOME/.cache/pushbox/venv}"
-requirements="$root/tests/checkers/requirements.txt"
-stamp="$venv/.pushbox-requirements.sha256"
-want="$(sha256sum "$requirements" | cut -d' ' -f1)"
-if [ -x "$venv/bin/python" ] && [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
-  exit 0
-fi
-echo "setting up the test checkers in $venv" >&2
-python3 -m venv "$venv"
-"$venv/bin/pip" install --quiet --disable-pip-version-check -r "$requirements"
+setup_venv "$venv" "$root/tests/checkers/requirements.txt" "the test checkers"
 # The checkers run offline; keep Rerun from asking about analytics.
 "$venv/bin/rerun" analytics disable >/dev/null 2>&1 || true
-echo "$want" > "$stamp"
+setup_venv "${PUSHBOX_TORCH_VENV:-$HOME/.cache/pushbox/torch-venv}" "$root/tests/checkers/torch-requirements.txt" \
+  "PyTorch for the loader test"

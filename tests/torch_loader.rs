@@ -1,0 +1,90 @@
+//! The PyTorch loader (`python/pushbox_torch`): tiny models of every variant and encoding are
+//! trained and evaluated with recorded rollouts, and the loader, run by PyTorch from PyPI (and its
+//! ONNX export, run by onnxruntime), must reproduce every logged Q and mask value, every logged
+//! score map and every chosen push (tests/checkers/check_torch.py).
+
+mod common;
+
+use std::path::PathBuf;
+
+use common::*;
+
+/// The Python of the cached PyTorch venv (scripts/setup-test-env.sh). Missing is a failure.
+fn torch_python() -> PathBuf {
+    let path = std::env::var_os("PUSHBOX_TORCH_PYTHON").map(PathBuf::from).unwrap_or_else(|| {
+        PathBuf::from(std::env::var_os("HOME").expect("HOME is set")).join(".cache/pushbox/torch-venv/bin/python")
+    });
+    assert!(
+        path.exists(),
+        "PyTorch for the loader test is not installed at {}: run `bash scripts/setup-test-env.sh` (or the README's test command)",
+        path.display()
+    );
+    path
+}
+
+#[test]
+fn the_pytorch_loader_reproduces_every_variant_and_encoding() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut pairs = Vec::new();
+    for variant in ["shead", "tnets", "mhead"] {
+        for encoding in ["botenc", "visenc", "combined"] {
+            let name = format!("{variant}-{encoding}");
+            let model = dir.path().join("models").join(&name);
+            run_ok(&mut train_tiny_command(&model, &["--model", variant, "--encoding", encoding, "--seed", "3"]));
+            let eval = dir.path().join("eval").join(&name);
+            run_ok(
+                pushbox()
+                    .args(["evaluate", "--config"])
+                    .arg(tiny_config())
+                    .arg("--model")
+                    .arg(&model)
+                    .arg("--out")
+                    .arg(&eval)
+                    .args(["--scenarios", "3", "--record", "3"]),
+            );
+            pairs.push((name, model, eval));
+        }
+    }
+    let onnx = dir.path().join("onnx");
+    std::fs::create_dir_all(&onnx).unwrap();
+    let mut command = std::process::Command::new(torch_python());
+    command
+        .env("PYTHONPATH", repo_root().join("python"))
+        .arg(repo_root().join("tests/checkers/check_torch.py"))
+        .arg("--onnx-dir")
+        .arg(&onnx);
+    for (_, model, eval) in &pairs {
+        command.arg(model).arg(eval);
+    }
+    let output = run_ok(&mut command);
+    let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&output.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), pairs.len());
+    for (line, (name, ..)) in lines.iter().zip(&pairs) {
+        assert!(line["states"].as_u64().unwrap() >= 3, "{name}: too few states checked: {line}");
+        let (variant, encoding) = name.split_once('-').unwrap();
+        assert_eq!(line["variant"], variant);
+        assert_eq!(line["encoding"], encoding);
+    }
+}
+
+#[test]
+fn the_pytorch_loader_refuses_a_card_version_it_does_not_know() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("model");
+    std::fs::create_dir_all(&model).unwrap();
+    let fixture = repo_root().join("fixtures/tiny/model");
+    let mut card: serde_json::Value = serde_json::from_slice(&std::fs::read(fixture.join("config.json")).unwrap()).unwrap();
+    card["format_version"] = serde_json::json!(99);
+    std::fs::write(model.join("config.json"), serde_json::to_vec(&card).unwrap()).unwrap();
+    std::fs::copy(fixture.join("weights.safetensors"), model.join("weights.safetensors")).unwrap();
+    let output = std::process::Command::new(torch_python())
+        .env("PYTHONPATH", repo_root().join("python"))
+        .args(["-c", "import sys, pushbox_torch; pushbox_torch.load(sys.argv[1])"])
+        .arg(&model)
+        .output()
+        .unwrap();
+    assert_refused(&output, &["config.json", "version 99", "reads pushbox-model versions [2]"]);
+}
