@@ -185,3 +185,16 @@ fn a_warm_start_begins_from_the_given_weights_reproducibly_and_is_recorded() {
     let output = train(&dir.path().join("shead"), &["--init", init_arg, "--model", "shead"]);
     assert_refused(&output, &["config.json", "--init"]);
 }
+
+#[test]
+fn bad_round_flags_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out");
+    let refused = |flags: &[&str], wanted: &[&str]| {
+        assert_refused(&simulate_command(&out, &tiny_config(), flags).output().unwrap(), wanted);
+        assert!(!out.exists(), "a refused run created --out");
+    };
+    refused(&["--round", "0"], &["--round 0", "count from 1"]);
+    refused(&["--round", "2", "--shard", "0/2"], &["--round", "--shard"]);
+    refused(&["--round", "3", "--episodes", "2000000000"], &["--round 3", "more than a run can hold"]);
+}
