@@ -4,6 +4,7 @@
 #   make -f pipelines/Makefile PROFILE=quick ablation   # the paper's model grid (Tables II and III)
 #   make -j2 -f pipelines/Makefile PROFILE=quick JOBS=--jobs=1 ablation   # the same, two trainings at a time
 #   make -f pipelines/Makefile PROFILE=quick study      # N_ObjB against the budget, with and without probes
+#   make -f pipelines/Makefile PROFILE=quick-rounds     # the quick profile in three rounds of collection
 #   make -f pipelines/Makefile PROFILE=tiny RUN=/tmp/x  # outputs under another directory
 #   make -f pipelines/Makefile PROFILE=paper FEATURES=cuda DEVICE=cuda   # train and evaluate on a GPU
 #
@@ -149,9 +150,10 @@ $(RUN)/baselines/%/summary.json: $(STAMPS)/evaluate.sha
 # so far into $(RUN)/round<r>/, and trains $(RUN)/models/$(MODEL).round<r> from round r-1's
 # weights (`train --init`) with ROUND_TRAIN_FLAGS. The report shows every round's model; the last
 # is the main job's result. The ablation grid and the budget study train on round 1's data.
-ROUNDS_quick :=
+# quick-rounds: the quick profile in three rounds, about 25 minutes on 2 cores (docs/results.md).
+ROUNDS_quick-rounds := 3
 ROUNDS ?= $(or $(ROUNDS_$(PROFILE)),1)
-ROUND_TRAIN_FLAGS_quick := --epochs 15 --learning-rate 0.001
+ROUND_TRAIN_FLAGS_quick-rounds := --epochs 15 --learning-rate 0.001
 ROUND_TRAIN_FLAGS ?= $(ROUND_TRAIN_FLAGS_$(PROFILE))
 # The flags are not in the config, so a stamp holds them, rewritten only when they change.
 ROUND_FLAGS_STAMP := $(STAMPS)/round-train-flags

@@ -1078,6 +1078,21 @@ mod tests {
     }
 
     #[test]
+    fn every_shipped_profile_loads() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines");
+        let mut profiles = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "toml") {
+                let loaded = Config::load(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                assert_eq!(Some(loaded.config.profile.as_str()), path.file_stem().and_then(|s| s.to_str()), "{}", path.display());
+                profiles += 1;
+            }
+        }
+        assert!(profiles >= 6, "only {profiles} profiles in {}", dir.display());
+    }
+
+    #[test]
     fn defaults_are_valid_and_round_trip() {
         let config = parse("").unwrap();
         let again: Config = toml::from_str(&config.to_toml()).unwrap();
