@@ -150,7 +150,7 @@ $(RUN)/baselines/%/summary.json: $(STAMPS)/evaluate.sha
 # so far into $(RUN)/round<r>/, and trains $(RUN)/models/$(MODEL).round<r> from round r-1's
 # weights (`train --init`) with ROUND_TRAIN_FLAGS. The report shows every round's model; the last
 # is the main job's result. The ablation grid and the budget study train on round 1's data.
-# quick-rounds: the quick profile in three rounds, about 25 minutes on 2 cores (docs/results.md).
+# quick-rounds: the quick profile in three rounds, about 27 minutes on 2 cores (docs/results.md).
 ROUNDS_quick-rounds := 3
 ROUNDS ?= $(or $(ROUNDS_$(PROFILE)),1)
 ROUND_TRAIN_FLAGS_quick-rounds := --epochs 15 --learning-rate 0.001

@@ -63,6 +63,8 @@ fn the_pytorch_loader_reproduces_every_variant_and_encoding() {
         .collect();
     assert_eq!(lines.len(), pairs.len());
     for (line, (name, ..)) in lines.iter().zip(&pairs) {
+        // The measured differences, for `cargo test --test torch_loader -- --nocapture`.
+        eprintln!("{line}");
         assert!(line["states"].as_u64().unwrap() >= 3, "{name}: too few states checked: {line}");
         let (variant, encoding) = name.split_once('-').unwrap();
         assert_eq!(line["variant"], variant);
