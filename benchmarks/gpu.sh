@@ -12,13 +12,16 @@
 #
 # usage: benchmarks/gpu.sh [BIN] [DEVICE] [LIMIT_S]
 #   BIN default target/cuda/release/pushbox; DEVICE cuda (or cuda:N, wgpu); LIMIT_S the whole
-#   script's budget in seconds (default 3600). Outputs go to $OUT (default /tmp/pushbox-gpu).
+#   script's budget in seconds (default 3600). Outputs go to $OUT (default /tmp/pushbox-gpu);
+#   STEPS (default 5) and WARMUP (default 2) set the benchmarks' measured and warm-up steps.
 set -uo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 bin="${1:-$root/target/cuda/release/pushbox}"
 device="${2:-cuda}"
 limit="${3:-3600}"
 out="${OUT:-/tmp/pushbox-gpu}"
+steps="${STEPS:-5}"
+warmup="${WARMUP:-2}"
 mkdir -p "$out"
 end=$((SECONDS + limit))
 left() { echo $((end - SECONDS)); }
@@ -43,10 +46,10 @@ echo "   binary: $bin ($("$bin" --version 2>/dev/null))"
 for d in "$device" cpu; do
   for batch in 8 16; do
     step "bench-train-224-b$batch-$d" 600 "$bin" bench net --mode train --resolution 224 --front 32 --channels 64 \
-      --head-kernel 7 --batch $batch --warmup 2 --steps 5 --device "$d" && result "bench-train-224-b$batch-$d"
+      --head-kernel 7 --batch $batch --warmup "$warmup" --steps "$steps" --device "$d" && result "bench-train-224-b$batch-$d"
   done
   step "bench-infer-224-$d" 300 "$bin" bench net --mode infer --resolution 224 --front 32 --channels 64 --head-kernel 7 \
-    --batch 1 --warmup 2 --steps 10 --device "$d" && result "bench-infer-224-$d"
+    --batch 1 --warmup "$warmup" --steps $((2 * steps)) --device "$d" && result "bench-infer-224-$d"
 done
 
 tiny="$out/tiny"
