@@ -5,22 +5,7 @@
 
 mod common;
 
-use std::path::PathBuf;
-
 use common::*;
-
-/// The Python of the cached PyTorch venv (scripts/setup-test-env.sh). Missing is a failure.
-fn torch_python() -> PathBuf {
-    let path = std::env::var_os("PUSHBOX_TORCH_PYTHON").map(PathBuf::from).unwrap_or_else(|| {
-        PathBuf::from(std::env::var_os("HOME").expect("HOME is set")).join(".cache/pushbox/torch-venv/bin/python")
-    });
-    assert!(
-        path.exists(),
-        "PyTorch for the loader test is not installed at {}: run `bash scripts/setup-test-env.sh` (or the README's test command)",
-        path.display()
-    );
-    path
-}
 
 #[test]
 fn the_pytorch_loader_reproduces_every_variant_and_encoding() {

@@ -352,6 +352,30 @@ fn check_weights_metadata(path: &Path, metadata: &serde_json::Value, card: &Mode
     Ok(())
 }
 
+/// Refuses a model trained on another heightmap resolution than `world`'s (its networks cannot
+/// read those maps) and warns when the rest of the world differs. `config_path` names the config
+/// that sets `world`; `use_` says what to do instead ("evaluate with", "collect with").
+pub fn check_model_world(loaded: &LoadedModel, world: &WorldConfig, config_path: &Path, use_: &str) -> Result<()> {
+    let (trained, resolution) = (loaded.card.world.heightmap_resolution, world.heightmap_resolution);
+    if trained != resolution {
+        return Err(Error::Input {
+            path: loaded.dir.join(CARD_FILE),
+            problem: format!(
+                "describes a model trained on {trained} x {trained} heightmaps, but {} sets \
+                 world.heightmap_resolution = {resolution}; {use_} the config the model was trained with",
+                config_path.display()
+            ),
+        });
+    }
+    if loaded.card.world != *world {
+        tracing::warn!(
+            "the [world] of {} differs from the model's training world; the model meets scenes it was not trained on",
+            config_path.display()
+        );
+    }
+    Ok(())
+}
+
 /// Reads `dir/config.json` and `dir/weights.safetensors` onto `device`.
 pub fn load_model(dir: &Path, device: &Device) -> Result<LoadedModel> {
     let card_path = dir.join(CARD_FILE);

@@ -21,7 +21,7 @@ use crate::error::{Error, Result};
 use crate::model::device::ComputeDevice;
 use crate::model::input::InputEncoder;
 use crate::model::policy::LearnedPolicy;
-use crate::model::saved::{load_model, LoadedModel, CARD_FILE, WEIGHTS_FILE};
+use crate::model::saved::{check_model_world, load_model, LoadedModel, CARD_FILE, WEIGHTS_FILE};
 use crate::output::{self, write_atomic};
 use crate::progress::{progress_bar, worker_pool};
 use crate::provenance;
@@ -196,25 +196,8 @@ fn load_evaluated_model(options: &EvaluateOptions, device: &burn::tensor::Device
         return Ok(None);
     };
     let config = &options.config.config;
-    let resolution = config.world.heightmap_resolution;
     let loaded = load_model(dir, device)?;
-    let trained = loaded.card.world.heightmap_resolution;
-    if trained != resolution {
-        return Err(Error::Input {
-            path: dir.join(CARD_FILE),
-            problem: format!(
-                "describes a model trained on {trained} x {trained} heightmaps, but {} sets \
-                 world.heightmap_resolution = {resolution}; evaluate with the config the model was trained with",
-                options.config.path.display()
-            ),
-        });
-    }
-    if loaded.card.world != config.world {
-        tracing::warn!(
-            "the [world] of {} differs from the model's training world; the model meets scenes it was not trained on",
-            options.config.path.display()
-        );
-    }
+    check_model_world(&loaded, &config.world, &options.config.path, "evaluate with")?;
     Ok(Some(loaded))
 }
 

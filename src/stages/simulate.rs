@@ -18,7 +18,7 @@ use crate::sim::episode::{run_episode, EpisodeRules, EpisodeSpec, EpisodeSummary
 use crate::model::device::ComputeDevice;
 use crate::model::input::InputEncoder;
 use crate::model::policy::{LearnedPolicy, ModelExplorationPolicy};
-use crate::model::saved::{load_model, LoadedModel, CARD_FILE};
+use crate::model::saved::{check_model_world, load_model, LoadedModel};
 use crate::sim::policy::{ExplorationPolicy, PushPolicy};
 use crate::stages::evaluate::model_identity;
 
@@ -49,22 +49,10 @@ struct DrivingModel {
 }
 
 impl DrivingModel {
-    fn load(dir: &Path, config: &Config) -> Result<Self> {
+    fn load(dir: &Path, config: &Config, config_path: &Path) -> Result<Self> {
         let device = ComputeDevice::Cpu.burn()?;
         let loaded = load_model(dir, &device)?;
-        let (trained, resolution) = (loaded.card.world.heightmap_resolution, config.world.heightmap_resolution);
-        if trained != resolution {
-            return Err(Error::Input {
-                path: dir.join(CARD_FILE),
-                problem: format!(
-                    "describes a model trained on {trained} x {trained} heightmaps, but the config sets \
-                     world.heightmap_resolution = {resolution}; collect with the world the model was trained in"
-                ),
-            });
-        }
-        if loaded.card.world != config.world {
-            tracing::warn!("the [world] of the config differs from the driving model's training world");
-        }
+        check_model_world(&loaded, &config.world, config_path, "collect with")?;
         let encoder = InputEncoder::new(&loaded.card.world, &loaded.card.train, loaded.card.network.encoding);
         Ok(Self { loaded, encoder, device })
     }
@@ -89,7 +77,7 @@ pub fn run(options: &SimulateOptions) -> Result<RunSummary> {
         return Err(Error::Invalid("--episodes must be at least 1".into()));
     }
     // A model that cannot drive is refused before anything in --out is touched.
-    let driving = options.model.as_deref().map(|dir| DrivingModel::load(dir, &options.config.config)).transpose()?;
+    let driving = options.model.as_deref().map(|dir| DrivingModel::load(dir, &options.config.config, &options.config.path)).transpose()?;
     output::prepare_dir(&options.out, options.force, is_owned_output)?;
     let mut config = options.config.config.clone();
     config.simulation.episodes = options.episodes;

@@ -29,20 +29,28 @@ pub fn run_ok(command: &mut Command) -> Output {
     output
 }
 
-/// The Python interpreter of the test venv (scripts/setup-test-env.sh). A missing checker is a
-/// failure, never a skip.
-pub fn python() -> PathBuf {
-    let path = std::env::var_os("PUSHBOX_TEST_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| {
-            PathBuf::from(std::env::var_os("HOME").expect("HOME is set")).join(".cache/pushbox/venv/bin/python")
-        });
+/// The Python of a venv that scripts/setup-test-env.sh makes: `$variable`, else `~/.cache/pushbox/<venv>`.
+/// A missing venv is a failure, never a skip.
+fn venv_python(variable: &str, venv: &str, what: &str) -> PathBuf {
+    let path = std::env::var_os(variable).map(PathBuf::from).unwrap_or_else(|| {
+        PathBuf::from(std::env::var_os("HOME").expect("HOME is set")).join(".cache/pushbox").join(venv).join("bin/python")
+    });
     assert!(
         path.exists(),
-        "the test checkers are not installed at {}: run `bash scripts/setup-test-env.sh` (or the README's test command)",
+        "{what} not installed at {}: run `bash scripts/setup-test-env.sh` (or the README's test command)",
         path.display()
     );
     path
+}
+
+/// The Python interpreter of the test checkers' venv.
+pub fn python() -> PathBuf {
+    venv_python("PUSHBOX_TEST_PYTHON", "venv", "the test checkers are")
+}
+
+/// The Python of the PyTorch venv (the loader test).
+pub fn torch_python() -> PathBuf {
+    venv_python("PUSHBOX_TORCH_PYTHON", "torch-venv", "PyTorch for the loader test is")
 }
 
 /// Sorted (relative path, bytes) of every file under a directory.
