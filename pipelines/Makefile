@@ -188,7 +188,15 @@ $(foreach r,$(LATER_ROUNDS),$(eval $(call ROUND_RULES,$(r))))
 
 ROUND_EVALS := $(foreach r,$(LATER_ROUNDS),$(RUN)/eval/$(MODEL).round$(r)/summary.json)
 MAIN_EVALS := $(RUN)/eval/$(MODEL)/summary.json $(ROUND_EVALS) $(BASELINES:%=$(RUN)/baselines/%/summary.json)
-$(RUN)/report/index.html: $(MAIN_EVALS) $(BIN)
+# .SECONDARY makes every target intermediate, and make does not build a missing intermediate
+# file for a target that is newer than the rest of its inputs: so a report made with ROUNDS=3
+# would hide round 4 from ROUNDS=4. A stamp holding the list of the report's inputs, rewritten
+# only when the list changes, makes the report out of date whenever an input is added.
+REPORT_INPUTS_STAMP := $(STAMPS)/report-inputs
+$(shell mkdir -p $(STAMPS); \
+  [ -f $(REPORT_INPUTS_STAMP) ] && [ "$$(cat $(REPORT_INPUTS_STAMP))" = '$(MAIN_EVALS)' ] || \
+  echo '$(MAIN_EVALS)' > $(REPORT_INPUTS_STAMP))
+$(RUN)/report/index.html: $(MAIN_EVALS) $(REPORT_INPUTS_STAMP) $(BIN)
 	$(BIN) report --out $(RUN)/report --force $(dir $(MAIN_EVALS))
 
 ABLATION_EVALS := $(ABLATION:%=$(ABLATION_DIR)/eval/%/summary.json) $(BASELINES:%=$(RUN)/baselines/%/summary.json)

@@ -276,4 +276,20 @@ fn the_rounds_of_an_iterated_collection_run_through_make() {
     let before = mtimes(&run);
     run_ok(&mut make(&run, &rounds));
     assert_eq!(mtimes(&run), before, "a second make touched files");
+
+    // One more round on the same run adds round 4 and leaves the earlier rounds as they are.
+    let four = ["ROUNDS=4".to_string(), "ROUND_TRAIN_FLAGS=--epochs 1".to_string()];
+    run_ok(&mut make(&run, &four));
+    let card = json("models/mhead-visenc.round4/config.json");
+    assert_eq!(card["init"]["dir"], run.join("models/mhead-visenc.round3").display().to_string());
+    assert!(run.join("eval/mhead-visenc.round4/summary.json").is_file(), "ROUNDS=4 did not evaluate round 4");
+    let markdown = std::fs::read_to_string(run.join("report/report.md")).unwrap();
+    assert!(markdown.contains("mhead-visenc.round4"), "the report does not show round 4:\n{markdown}");
+    let after: std::collections::BTreeMap<_, _> = mtimes(&run).into_iter().collect();
+    for (path, time) in &before {
+        let relative = path.strip_prefix(&run).unwrap();
+        if !relative.starts_with("report") && !relative.starts_with("stamps") {
+            assert_eq!(after.get(path), Some(time), "ROUNDS=4 touched {}", relative.display());
+        }
+    }
 }
