@@ -209,7 +209,8 @@ impl LearningRateSchedule {
             LearningRateSchedule::Constant => peak,
             LearningRateSchedule::Cosine => {
                 let progress = (step as f64 / planned.max(1) as f64).min(1.0);
-                0.5 * peak * (1.0 + (std::f64::consts::PI * progress).cos())
+                // libm's cos: the same step sizes on every CPU.
+                0.5 * peak * (1.0 + libm::cos(std::f64::consts::PI * progress))
             }
         }
     }

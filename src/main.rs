@@ -105,6 +105,10 @@ fn init_tracing() {
 }
 
 fn run(cli: Cli) -> Result<()> {
+    // Before any kernel runs: a forced path the CPU lacks is refused here, not at the first
+    // convolution.
+    let path = pushbox::model::fast::path::select_from_environment()?;
+    tracing::debug!("kernel path: {path}");
     match cli.command {
         Command::Simulate(args) => cli::simulate::run(args),
         Command::Extract(args) => {

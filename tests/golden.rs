@@ -2,10 +2,13 @@
 //! baseline evaluations and their rollouts) against the sha256 sums in
 //! `fixtures/golden/tiny.sha256`, so that any drift in what pushbox writes shows at once.
 //!
+//! The sums include a model trained on that data (its `weights.safetensors`) and that model's
+//! evaluation: the kernels give the same bits on every CPU (docs/reproducibility.md), so a
+//! machine whose weights differ from the golden sum does not reproduce pushbox's results.
+//!
 //! An intended change of an output updates the sums in the same commit, with the reason in its
 //! message: run this test with `PUSHBOX_UPDATE_GOLDEN=1` to rewrite the file, then review the
-//! diff. Trained weights are not among the sums: their float order depends on the CPU's vector
-//! kernels (see docs/reproducibility.md).
+//! diff.
 
 mod common;
 
@@ -29,13 +32,24 @@ fn run_tiny_profile(dir: &Path) {
         let out = format!("eval/{policy}");
         stage(&["evaluate", "--config", "tiny.toml", "--policy", policy, "--out", &out]);
     }
+    stage(&["train", "--config", "tiny.toml", "--data", "data/experiences.parquet", "--out", "model"]);
+    stage(&["evaluate", "--config", "tiny.toml", "--model", "model", "--out", "eval/model"]);
+}
+
+/// Outputs that hold wall-clock time (the card's and the metrics' training seconds, the
+/// summaries' timing, the model evaluation's table, whose provenance names the card's sha256):
+/// left out of the sums. The model's rollouts hold its every decision.
+fn timed(name: &str) -> bool {
+    name == "tiny.toml"
+        || name.ends_with("summary.json")
+        || ["model/config.json", "model/metrics.parquet", "eval/model/scenarios.parquet"].contains(&name)
 }
 
 /// `sha256  path` lines, sorted by path, of every deterministic output under `dir`.
 fn sums(dir: &Path) -> String {
     let mut lines: Vec<String> = dir_contents(dir)
         .into_iter()
-        .filter(|(name, _)| name != "tiny.toml" && !name.ends_with("summary.json"))
+        .filter(|(name, _)| !timed(name))
         .map(|(name, bytes)| format!("{:x}  {name}", Sha256::digest(&bytes)))
         .collect();
     lines.sort_by(|a, b| a[66..].cmp(&b[66..]));
@@ -73,11 +87,15 @@ fn summaries_differ_from_the_golden_run_only_in_timing() {
     let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
     run_tiny_profile(a.path());
     run_tiny_profile(b.path());
-    for policy in ["toward-box", "random"] {
+    for policy in ["toward-box", "random", "model"] {
         let read = |dir: &Path| -> serde_json::Value {
             let mut value: serde_json::Value =
                 serde_json::from_slice(&std::fs::read(dir.join(format!("eval/{policy}/summary.json"))).unwrap()).unwrap();
             value.as_object_mut().unwrap().remove("timing");
+            // The model's card records its training seconds, so its sha256 differs too.
+            if let Some(model) = value.get_mut("model").and_then(|m| m.as_object_mut()) {
+                model.remove("config_json_sha256");
+            }
             value
         };
         assert_eq!(read(a.path()), read(b.path()), "{policy}: summary.json differs beyond its timing");

@@ -62,7 +62,7 @@ impl FreeSpace {
                     .map(|j| {
                         let t = (j as f64 * STEP_PX).min(length_px);
                         // Columns run along x and rows along y (see `frame`).
-                        ((t * theta.sin()).round() as i32, (t * theta.cos()).round() as i32)
+                        ((t * libm::sin(theta)).round() as i32, (t * libm::cos(theta)).round() as i32)
                     })
                     .collect();
                 offsets.sort_unstable();

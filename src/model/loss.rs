@@ -43,7 +43,8 @@ pub fn action_cells(
                     continue;
                 }
             }
-            let w = (-d2 / (2.0 * sigma * sigma)).exp();
+            // libm's exp: the same bits on every CPU (see `fast::elementwise`).
+            let w = libm::exp(-d2 / (2.0 * sigma * sigma));
             total += w;
             cells.push((base + r as usize * resolution + c as usize, w));
         }
@@ -144,7 +145,8 @@ impl LabelMaps {
     pub fn bce_with_logits(&self, logits: Tensor<4>) -> Tensor<1> {
         let device = logits.device();
         let (weight, label) = self.tensors(&device);
-        let loss = logits.clone().clamp_min(0.0) - logits.clone() * label + (logits.abs().neg().exp() + 1.0).log();
+        let softplus = crate::model::fast::softplus_neg_abs(logits.clone(), crate::model::fast::Kernels::Fast);
+        let loss = logits.clone().clamp_min(0.0) - logits * label + softplus;
         (loss * weight).sum().div_scalar(self.size as f32)
     }
 }

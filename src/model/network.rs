@@ -12,11 +12,11 @@ use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::interpolate::{Interpolate2d, Interpolate2dConfig, InterpolateMode};
 use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, Linear, LinearConfig, PaddingConfig2d};
-use burn::tensor::activation::{relu, sigmoid};
+use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
-use crate::model::fast::{batch_norm, conv2d, max_pool2x2, upsample2x, Kernels};
+use crate::model::fast::{batch_norm, conv2d, max_pool2x2, sigmoid, upsample2x, Kernels};
 use crate::sim::ROTATIONS;
 
 /// Hourglass levels: the bottleneck is res / 2^LEVELS.
@@ -170,8 +170,26 @@ impl TargetBranch {
     /// `p_box`: [batch, 2], normalized by the resolution.
     pub fn forward(&self, p_box: Tensor<2>, kernels: Kernels) -> Tensor<4> {
         let [batch, _] = p_box.dims();
-        let x = relu(self.fc.forward(p_box)).reshape([batch, 2, self.side, self.side]);
+        let x = relu(linear_in_fixed_order(&self.fc, p_box)).reshape([batch, 2, self.side, self.side]);
         relu(conv2d(&self.conv, x, kernels))
+    }
+}
+
+/// `fc.forward(x)` as element-wise products and sums, input by input then the bias: each output
+/// rounds the same way on every CPU, where the GEMM behind `Linear::forward` blocks and fuses its
+/// multiply-adds per instruction set. The layer has two inputs, so this costs nothing.
+fn linear_in_fixed_order(fc: &Linear, x: Tensor<2>) -> Tensor<2> {
+    let [batch, inputs] = x.dims();
+    let weight = fc.weight.val();
+    let [_, outputs] = weight.dims();
+    let term = |i: usize| x.clone().slice([0..batch, i..i + 1]) * weight.clone().slice([i..i + 1, 0..outputs]);
+    let mut y = term(0);
+    for i in 1..inputs {
+        y = y + term(i);
+    }
+    match &fc.bias {
+        Some(bias) => y + bias.val().unsqueeze::<2>(),
+        None => y,
     }
 }
 
@@ -292,7 +310,7 @@ impl PushNetwork {
         let q = self.q_head.as_ref().map(|h| h.forward(x.clone(), kernels));
         let mask_logits = self.mask_head.as_ref().map(|h| h.forward(x, kernels));
         Outputs {
-            mask: mask_logits.clone().map(sigmoid),
+            mask: mask_logits.clone().map(|logits| sigmoid(logits, kernels)),
             mask_logits,
             q,
         }

@@ -207,6 +207,13 @@ pub struct TrainResult {
     /// Where the last invocation trained (`cpu`, `cuda:N`); cards older than the field say "".
     #[serde(default)]
     pub device: String,
+    /// The compiled copy of the CPU kernels the last invocation ran (`avx512`, `avx2`,
+    /// `portable`; all give the same bits); "" on another device and in older cards.
+    #[serde(default)]
+    pub kernel_path: String,
+    /// The sha256 of `weights.safetensors` as train wrote it; "" in older cards.
+    #[serde(default)]
+    pub weights_sha256: String,
 }
 
 /// `config.json`: the model card.

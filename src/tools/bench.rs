@@ -309,7 +309,7 @@ const PEAK_SECONDS: f64 = 0.3;
 pub fn fma_peak_gflops() -> Option<f64> {
     #[cfg(target_arch = "x86_64")]
     {
-        if !crate::model::fast::direct::available() {
+        if !crate::model::fast::path::KernelPath::Avx512.runs_here() {
             return None;
         }
         let started = Instant::now();

@@ -224,7 +224,7 @@ impl SameConv {
         if let Some(bias) = bias {
             assert_eq!(bias.len(), self.c_out, "bias length for {self:?}");
         }
-        if direct::handles_forward(self) {
+        if direct::fits_forward(self) {
             return direct::forward(self, x, weight, bias);
         }
         self.forward_gemm(x, weight, bias)
@@ -350,7 +350,7 @@ impl SameConv {
     }
 
     fn weight_gradient(&self, x: &[f32], grad_y: &[f32]) -> Vec<f32> {
-        if direct::handles_weight_gradient(self) {
+        if direct::fits_weight_gradient(self) {
             return direct::weight_gradient(self, x, grad_y);
         }
         self.weight_gradient_gemm(x, grad_y)
@@ -580,44 +580,36 @@ mod tests {
         }
     }
 
-    use super::super::direct::{self, DirectCopy};
+    use super::super::direct;
+    use super::super::path::KernelPath;
 
-    /// The copies of the direct kernels this CPU runs: the portable one always, the AVX-512 one
-    /// where the CPU has AVX-512F. Printed, so a test log says what ran.
-    fn direct_copies_here() -> Vec<DirectCopy> {
-        #[cfg(target_arch = "x86_64")]
-        let features: Vec<&str> = [
-            ("avx512f", std::arch::is_x86_feature_detected!("avx512f")),
-            ("avx2", std::arch::is_x86_feature_detected!("avx2")),
-            ("fma", std::arch::is_x86_feature_detected!("fma")),
-        ]
-        .into_iter()
-        .filter_map(|(name, has)| has.then_some(name))
-        .collect();
-        #[cfg(not(target_arch = "x86_64"))]
-        let features: Vec<&str> = Vec::new();
-        let copies: Vec<DirectCopy> = [DirectCopy::Portable, DirectCopy::Avx512]
-            .into_iter()
-            .filter(|&copy| copy == DirectCopy::Portable || direct::available())
-            .collect();
-        println!("CPU vector features: {features:?}; direct kernel copies tested: {copies:?}");
+    /// The copies of the direct kernels this CPU runs (the portable one always). Printed, so a
+    /// test log says what ran.
+    fn direct_copies_here() -> Vec<KernelPath> {
+        let copies = KernelPath::runnable_here();
+        println!("direct kernel copies tested: {copies:?}");
         copies
     }
 
-    /// Shapes the direct kernels take (c_out a multiple of 8, k > 1): partial 16-pixel
-    /// vectors, a kernel wider than the image, several row tiles and channel blocks.
-    const DIRECT_SHAPES: [SameConv; 6] = [
+    /// Shapes of every kind the network has and more: partial 16-pixel vectors, a kernel wider
+    /// than the image, several row tiles and channel blocks, 1x1 kernels, and channel counts
+    /// that are not a multiple of the register blocks (8 forward, 16 / 8 / 4 for the weight
+    /// gradient of 1 / 3 / 5-7 kernels).
+    const DIRECT_SHAPES: [SameConv; 10] = [
         SameConv { batch: 2, c_in: 3, c_out: 8, height: 6, width: 7, kernel: 3 },
         SameConv { batch: 1, c_in: 5, c_out: 16, height: 9, width: 21, kernel: 5 },
         SameConv { batch: 3, c_in: 2, c_out: 8, height: 5, width: 5, kernel: 7 },
         SameConv { batch: 1, c_in: 4, c_out: 16, height: 3, width: 33, kernel: 7 },
         SameConv { batch: 2, c_in: 2, c_out: 24, height: 18, width: 16, kernel: 3 },
         SameConv { batch: 1, c_in: 8, c_out: 8, height: 5, width: 17, kernel: 3 },
+        SameConv { batch: 2, c_in: 6, c_out: 20, height: 4, width: 19, kernel: 1 },
+        SameConv { batch: 1, c_in: 3, c_out: 5, height: 7, width: 6, kernel: 1 },
+        SameConv { batch: 2, c_in: 4, c_out: 11, height: 5, width: 9, kernel: 3 },
+        SameConv { batch: 1, c_in: 2, c_out: 6, height: 6, width: 18, kernel: 7 },
     ];
 
-    /// Each copy of the direct kernels, called directly (not through the dispatch, which takes
-    /// GEMM where AVX-512 is missing): the forward pass against the definition, the weight
-    /// gradient against finite differences.
+    /// Each copy of the direct kernels, called directly (not through the dispatch): the forward
+    /// pass against the definition, the weight gradient against finite differences.
     #[test]
     fn direct_kernels_match_the_definition_and_finite_differences_on_every_copy_here() {
         for copy in direct_copies_here() {
@@ -648,14 +640,14 @@ mod tests {
         }
     }
 
-    /// The AVX-512 registers compute what the portable copy computes, bit for bit (same
-    /// operations, same order), on the direct shapes and a head shape. On a CPU without
-    /// AVX-512F only the portable copy exists, and the test says so.
+    /// The AVX-512 and AVX2 registers compute what the portable copy computes, bit for bit (same
+    /// operations, same order), on the direct shapes and a head shape. On a CPU with neither,
+    /// only the portable copy exists, and the test says so.
     #[test]
-    fn the_avx512_copy_equals_the_portable_copy_bit_for_bit() {
-        if !direct_copies_here().contains(&DirectCopy::Avx512) {
-            println!("no AVX-512F on this CPU: the AVX-512 copy cannot run; the portable copy is tested alone");
-            return;
+    fn every_copy_equals_the_portable_copy_bit_for_bit() {
+        let copies: Vec<KernelPath> = direct_copies_here().into_iter().filter(|&c| c != KernelPath::Portable).collect();
+        if copies.is_empty() {
+            println!("neither AVX-512F nor AVX2 + FMA on this CPU: the portable copy is tested alone");
         }
         let head = SameConv { batch: 2, c_in: 64, c_out: 16, height: 20, width: 20, kernel: 7 };
         for (i, shape) in DIRECT_SHAPES.iter().chain([&head]).enumerate() {
@@ -665,13 +657,15 @@ mod tests {
             let g = values(shape.output_len(), 340 + i as u32);
             let bits = |v: Vec<f32>| v.into_iter().map(f32::to_bits).collect::<Vec<_>>();
             let run = |copy| (bits(direct::forward_on(copy, shape, &x, &weight, Some(&bias))), bits(direct::weight_gradient_on(copy, shape, &x, &g)));
-            assert!(run(DirectCopy::Avx512) == run(DirectCopy::Portable), "{shape:?}: the copies differ");
+            let portable = run(KernelPath::Portable);
+            for &copy in &copies {
+                assert!(run(copy) == portable, "{shape:?}: the {copy:?} copy differs from the portable one");
+            }
         }
     }
 
-    /// Shapes the GEMM path takes (1x1 kernels, other channel counts) and the dispatch: forward
-    /// and backward of `SameConv` against the definition and finite differences on whatever path
-    /// this CPU dispatches to, for the direct shapes too.
+    /// The dispatch: forward and backward of `SameConv` (input, weight and bias gradients)
+    /// against the definition and finite differences on the path this process runs.
     #[test]
     fn the_dispatched_paths_match_the_definition_on_the_direct_shapes() {
         for (i, shape) in DIRECT_SHAPES.iter().enumerate() {

@@ -1,24 +1,24 @@
-//! Direct stride-1 "same" convolution on AVX-512, for k x k kernels (k > 1) with a multiple of
-//! 8 output channels: the forward pass (also the input gradient, through the flipped kernel) and
-//! the weight gradient, with no patch matrix.
+//! Direct stride-1 "same" convolution for every kernel size and channel count of the push
+//! network: the forward pass (also the input gradient, through the flipped kernel) and the
+//! weight gradient, with no patch matrix.
 //!
 //! The im2col + GEMM path moves k^2 copies of the input through memory and then has the GEMM
 //! pack them again; for the push network's 7x7 heads (16 output channels, ~70% of its
 //! arithmetic) that traffic, not the arithmetic, set the speed. Here each work item copies its
 //! input rows once into a zero-padded tile, and the kernels vectorize along output pixels: the
 //! forward pass keeps 8 output channels x `NB` 16-pixel vectors in registers and reads each
-//! weight as a broadcast; the weight gradient keeps k x `CB` (kx, output channel) sums of
-//! 16-pixel products in registers and reduces them once per row tile.
+//! weight as a broadcast (output channels past a multiple of 8 run as zero weights and are not
+//! stored); the weight gradient keeps k x `CB` (kx, output channel) sums of 16-pixel products in
+//! registers and reduces them once per row tile.
 //!
 //! Every sum runs in an order fixed by the shapes alone (items, vectors, channels), so results
-//! are bit for bit the same for any thread count.
+//! are bit for bit the same for any thread count; the register blocking (8, `NB`, `CB`) changes
+//! which sums are in flight, never the order of one sum.
 //!
-//! The kernels are written once over a 16-lane vector type ([`Lanes`]) and compiled twice: on
-//! AVX-512 registers ([`DirectCopy::Avx512`], what training runs where the CPU has AVX-512F) and
-//! on plain arrays with a fused multiply-add per lane and the same reduction tree
-//! ([`DirectCopy::Portable`]). Both do the same operations in the same order, so they agree bit
-//! for bit; the portable copy lets any CPU test the kernels' tiling, masks and indexing, and an
-//! AVX-512 CPU test its registers against it.
+//! The kernels are written once over a 16-lane vector type ([`Lanes`]) and compiled three times,
+//! one per [`KernelPath`]: AVX-512 registers, two AVX2 registers per 16 lanes with FMA, and plain
+//! arrays with a fused multiply-add per lane. All do the same operations in the same order with
+//! the same reduction tree, so they agree bit for bit, and a result does not depend on the CPU.
 
 use rayon::prelude::*;
 
@@ -42,14 +42,7 @@ thread_local! {
     static TILE: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
-/// Which compiled copy of the direct kernels runs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum DirectCopy {
-    /// AVX-512 registers: needs a CPU with AVX-512F ([`available`]).
-    Avx512,
-    /// Plain arrays, on any CPU (slow: for tests and reference).
-    Portable,
-}
+pub use super::path::KernelPath;
 
 /// 16 f32 lanes and the operations the kernels use on them. The methods are unsafe because the
 /// AVX-512 copy may only run on a CPU that has it and every pointer must hold 16 values (or the
@@ -101,6 +94,71 @@ impl Lanes for Avx512Lanes {
     #[inline(always)]
     unsafe fn sum(self) -> f32 {
         std::arch::x86_64::_mm512_reduce_add_ps(self.0)
+    }
+}
+
+/// 16 lanes as two AVX2 registers: lanes 0-7 and 8-15.
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+struct Avx2Lanes(std::arch::x86_64::__m256, std::arch::x86_64::__m256);
+
+/// The AVX2 lane masks (all bits set where `mask` has its bit) of lanes 0-7 and 8-15.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn avx2_masks(mask: u16) -> (std::arch::x86_64::__m256i, std::arch::x86_64::__m256i) {
+    use std::arch::x86_64::*;
+    let bits = _mm256_set1_epi32(mask as i32);
+    let low = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
+    let high = _mm256_setr_epi32(256, 512, 1024, 2048, 4096, 8192, 16384, 32768);
+    (
+        _mm256_cmpeq_epi32(_mm256_and_si256(bits, low), low),
+        _mm256_cmpeq_epi32(_mm256_and_si256(bits, high), high),
+    )
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Lanes for Avx2Lanes {
+    #[inline(always)]
+    unsafe fn zero() -> Self {
+        use std::arch::x86_64::*;
+        Self(_mm256_setzero_ps(), _mm256_setzero_ps())
+    }
+    #[inline(always)]
+    unsafe fn splat(value: f32) -> Self {
+        use std::arch::x86_64::*;
+        Self(_mm256_set1_ps(value), _mm256_set1_ps(value))
+    }
+    #[inline(always)]
+    unsafe fn load(at: *const f32) -> Self {
+        use std::arch::x86_64::*;
+        Self(_mm256_loadu_ps(at), _mm256_loadu_ps(at.add(8)))
+    }
+    #[inline(always)]
+    unsafe fn load_masked(mask: u16, at: *const f32) -> Self {
+        use std::arch::x86_64::*;
+        let (low, high) = avx2_masks(mask);
+        Self(_mm256_maskload_ps(at, low), _mm256_maskload_ps(at.add(8), high))
+    }
+    #[inline(always)]
+    unsafe fn mul_add(a: Self, b: Self, c: Self) -> Self {
+        use std::arch::x86_64::*;
+        Self(_mm256_fmadd_ps(a.0, b.0, c.0), _mm256_fmadd_ps(a.1, b.1, c.1))
+    }
+    #[inline(always)]
+    unsafe fn store_masked(self, mask: u16, at: *mut f32) {
+        use std::arch::x86_64::*;
+        let (low, high) = avx2_masks(mask);
+        _mm256_maskstore_ps(at, low, self.0);
+        _mm256_maskstore_ps(at.add(8), high, self.1);
+    }
+    #[inline(always)]
+    unsafe fn sum(self) -> f32 {
+        use std::arch::x86_64::*;
+        // Lanes i + 8, then i + 4, then i + 2, then the two left: the tree of the other copies.
+        let eight = _mm256_add_ps(self.0, self.1);
+        let four = _mm_add_ps(_mm256_castps256_ps128(eight), _mm256_extractf128_ps(eight, 1));
+        let two = _mm_add_ps(four, _mm_movehl_ps(four, four));
+        _mm_cvtss_f32(_mm_add_ss(two, _mm_shuffle_ps(two, two, 1)))
     }
 }
 
@@ -156,50 +214,22 @@ impl Lanes for PortableLanes {
     }
 }
 
-/// Whether this CPU runs the direct kernels (checked once).
-pub fn available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        static AVAILABLE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-        *AVAILABLE.get_or_init(|| std::arch::is_x86_feature_detected!("avx512f"))
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
-/// Whether the direct forward kernel handles `shape` on this CPU.
-pub fn handles_forward(shape: &SameConv) -> bool {
-    available() && fits_forward(shape)
-}
-
-/// Whether the direct forward kernel's tiling takes `shape` (on any copy).
+/// Whether the direct forward kernel's tiling takes `shape`: any odd kernel, any channels.
 pub fn fits_forward(shape: &SameConv) -> bool {
-    shape.kernel > 1 && shape.c_out % BLOCK == 0 && shape.c_in > 0
+    shape.kernel % 2 == 1 && shape.c_out > 0 && shape.c_in > 0
 }
 
-/// Whether the direct weight-gradient kernel handles `shape` on this CPU.
-pub fn handles_weight_gradient(shape: &SameConv) -> bool {
-    available() && fits_weight_gradient(shape)
-}
-
-/// Whether the direct weight-gradient kernel's tiling takes `shape` (on any copy).
+/// Whether the direct weight-gradient kernel takes `shape`: the kernel sizes it is compiled for.
 pub fn fits_weight_gradient(shape: &SameConv) -> bool {
-    matches!(shape.kernel, 3 | 5 | 7) && shape.c_out % gradient_block(shape.kernel) == 0 && shape.c_in > 0
+    matches!(shape.kernel, 1 | 3 | 5 | 7) && shape.c_out > 0 && shape.c_in > 0
 }
 
-/// Whether `copy` can run on this CPU.
-fn runs_here(copy: DirectCopy) -> bool {
-    copy == DirectCopy::Portable || available()
-}
-
-/// Output channels per weight-gradient block: CB x k sums stay in 32 registers.
+/// Output channels per weight-gradient block: CB x k sums stay in the registers.
 fn gradient_block(kernel: usize) -> usize {
-    if kernel == 3 {
-        8
-    } else {
-        4
+    match kernel {
+        1 => 16,
+        3 => 8,
+        _ => 4,
     }
 }
 
@@ -281,11 +311,12 @@ fn items(shape: &SameConv, max_rows: usize, target_items: usize) -> Vec<(usize, 
     list
 }
 
-/// weight [c_out, c_in, k, k] as [c_out / 8][c_in][k][k][8], so that one block's broadcasts are
-/// read in order.
+/// weight [c_out, c_in, k, k] as [ceil(c_out / 8)][c_in][k][k][8], zero past c_out, so that
+/// one block's broadcasts are read in order.
 fn pack_weight(shape: &SameConv, weight: &[f32]) -> Vec<f32> {
     let kk = shape.kernel * shape.kernel;
-    let mut packed = vec![0.0f32; weight.len()];
+    let blocks = shape.c_out.div_ceil(BLOCK);
+    let mut packed = vec![0.0f32; blocks * BLOCK * shape.c_in * kk];
     for co in 0..shape.c_out {
         let (block, lane) = (co / BLOCK, co % BLOCK);
         for ci in 0..shape.c_in {
@@ -301,12 +332,12 @@ fn pack_weight(shape: &SameConv, weight: &[f32]) -> Vec<f32> {
 /// y = conv(x, weight) + bias, as `SameConv::forward` (the caller checked the lengths and
 /// `handles_forward`).
 pub fn forward(shape: &SameConv, x: &[f32], weight: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
-    forward_on(DirectCopy::Avx512, shape, x, weight, bias)
+    forward_on(super::path::kernel_path(), shape, x, weight, bias)
 }
 
 /// [`forward`] on the given copy of the kernels.
-pub fn forward_on(copy: DirectCopy, shape: &SameConv, x: &[f32], weight: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
-    assert!(fits_forward(shape) && runs_here(copy), "direct forward ({copy:?}) cannot run {shape:?} here");
+pub fn forward_on(copy: KernelPath, shape: &SameConv, x: &[f32], weight: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
+    assert!(fits_forward(shape) && copy.runs_here(), "direct forward ({copy:?}) cannot run {shape:?} here");
     let packed = pack_weight(shape, weight);
     let plane = shape.height * shape.width;
     let image_len = shape.c_in * plane;
@@ -335,7 +366,7 @@ pub fn forward_on(copy: DirectCopy, shape: &SameConv, x: &[f32], weight: &[f32],
 /// and room for all its vectors; `buffer` holds the item's filled tile; `copy` runs here.
 #[allow(clippy::too_many_arguments)]
 unsafe fn forward_item(
-    copy: DirectCopy,
+    copy: KernelPath,
     shape: &SameConv,
     tile: &Tile,
     buffer: &[f32],
@@ -346,10 +377,12 @@ unsafe fn forward_item(
 ) {
     match copy {
         #[cfg(target_arch = "x86_64")]
-        DirectCopy::Avx512 => super::with_avx512(|| forward_blocks::<Avx512Lanes>(shape, tile, buffer, packed, bias, list, out)),
+        KernelPath::Avx512 => super::with_avx512(|| forward_blocks::<Avx512Lanes>(shape, tile, buffer, packed, bias, list, out)),
+        #[cfg(target_arch = "x86_64")]
+        KernelPath::Avx2 => super::with_avx2(|| forward_blocks::<Avx2Lanes>(shape, tile, buffer, packed, bias, list, out)),
         #[cfg(not(target_arch = "x86_64"))]
-        DirectCopy::Avx512 => unreachable!("the AVX-512 copy only runs where `available()`"),
-        DirectCopy::Portable => forward_blocks::<PortableLanes>(shape, tile, buffer, packed, bias, list, out),
+        KernelPath::Avx512 | KernelPath::Avx2 => unreachable!("only the portable copy runs off x86-64"),
+        KernelPath::Portable => forward_blocks::<PortableLanes>(shape, tile, buffer, packed, bias, list, out),
     }
 }
 
@@ -366,34 +399,38 @@ unsafe fn forward_blocks<V: Lanes>(
 ) {
     let plane = shape.height * shape.width;
     let block_len = shape.c_in * shape.kernel * shape.kernel * BLOCK;
-    for block in 0..shape.c_out / BLOCK {
+    for block in 0..shape.c_out.div_ceil(BLOCK) {
         let weights = packed[block * block_len..][..block_len].as_ptr();
+        let channels = (shape.c_out - block * BLOCK).min(BLOCK);
         let mut b = [0.0f32; BLOCK];
         if let Some(bias) = bias {
-            b.copy_from_slice(&bias[block * BLOCK..][..BLOCK]);
+            b[..channels].copy_from_slice(&bias[block * BLOCK..][..channels]);
         }
         let out = out.add(block * BLOCK * plane);
         let mut groups = list.chunks_exact(3);
         for group in &mut groups {
-            forward_group::<V, 3>(shape, tile, buffer, weights, b, group, out);
+            forward_group::<V, 3>(shape, tile, buffer, weights, b, channels, group, out);
         }
         match groups.remainder() {
             [] => {}
-            [one] => forward_group::<V, 1>(shape, tile, buffer, weights, b, &[*one], out),
-            rest => forward_group::<V, 2>(shape, tile, buffer, weights, b, rest, out),
+            [one] => forward_group::<V, 1>(shape, tile, buffer, weights, b, channels, &[*one], out),
+            rest => forward_group::<V, 2>(shape, tile, buffer, weights, b, channels, rest, out),
         }
     }
 }
 
 /// 8 output channels x NB vectors: for every input channel and tap, NB shifted loads of the
-/// tile and 8 weight broadcasts feed 8 x NB fused multiply-adds.
+/// tile and 8 weight broadcasts feed 8 x NB fused multiply-adds; the first `channels` of the 8
+/// are stored.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 unsafe fn forward_group<V: Lanes, const NB: usize>(
     shape: &SameConv,
     tile: &Tile,
     buffer: &[f32],
     weights: *const f32,
     bias: [f32; BLOCK],
+    channels: usize,
     group: &[Vector],
     out: *mut f32,
 ) {
@@ -429,7 +466,7 @@ unsafe fn forward_group<V: Lanes, const NB: usize>(
             }
         }
     }
-    for c in 0..BLOCK {
+    for c in 0..channels {
         for n in 0..NB {
             let at = out.add(c * plane + group[n].row * shape.width + group[n].col);
             acc[c][n].store_masked(group[n].mask, at);
@@ -440,13 +477,13 @@ unsafe fn forward_group<V: Lanes, const NB: usize>(
 /// dW = sum over pixels of dy * (the shifted input), as `SameConv`'s weight gradient (the
 /// caller checked the lengths and `handles_weight_gradient`).
 pub fn weight_gradient(shape: &SameConv, x: &[f32], grad_y: &[f32]) -> Vec<f32> {
-    weight_gradient_on(DirectCopy::Avx512, shape, x, grad_y)
+    weight_gradient_on(super::path::kernel_path(), shape, x, grad_y)
 }
 
 /// [`weight_gradient`] on the given copy of the kernels.
-pub fn weight_gradient_on(copy: DirectCopy, shape: &SameConv, x: &[f32], grad_y: &[f32]) -> Vec<f32> {
+pub fn weight_gradient_on(copy: KernelPath, shape: &SameConv, x: &[f32], grad_y: &[f32]) -> Vec<f32> {
     assert!(
-        fits_weight_gradient(shape) && runs_here(copy),
+        fits_weight_gradient(shape) && copy.runs_here(),
         "direct weight gradient ({copy:?}) cannot run {shape:?} here"
     );
     let plane = shape.height * shape.width;
@@ -470,7 +507,7 @@ pub fn weight_gradient_on(copy: DirectCopy, shape: &SameConv, x: &[f32], grad_y:
 /// `dy` starts at (channel 0, first row) of the item in an NCHW gradient with `c_out` channels;
 /// `copy` runs here.
 unsafe fn weight_item(
-    copy: DirectCopy,
+    copy: KernelPath,
     shape: &SameConv,
     tile: &Tile,
     buffer: &[f32],
@@ -480,24 +517,43 @@ unsafe fn weight_item(
 ) {
     match copy {
         #[cfg(target_arch = "x86_64")]
-        DirectCopy::Avx512 => super::with_avx512(|| weight_kernel::<Avx512Lanes>(shape, tile, buffer, dy, list, partial)),
+        KernelPath::Avx512 => super::with_avx512(|| weight_kernel::<Avx512Lanes>(shape, tile, buffer, dy, list, partial)),
+        #[cfg(target_arch = "x86_64")]
+        KernelPath::Avx2 => super::with_avx2(|| weight_kernel::<Avx2Lanes>(shape, tile, buffer, dy, list, partial)),
         #[cfg(not(target_arch = "x86_64"))]
-        DirectCopy::Avx512 => unreachable!("the AVX-512 copy only runs where `available()`"),
-        DirectCopy::Portable => weight_kernel::<PortableLanes>(shape, tile, buffer, dy, list, partial),
+        KernelPath::Avx512 | KernelPath::Avx2 => unreachable!("only the portable copy runs off x86-64"),
+        KernelPath::Portable => weight_kernel::<PortableLanes>(shape, tile, buffer, dy, list, partial),
     }
 }
 
 #[inline(always)]
 unsafe fn weight_kernel<V: Lanes>(shape: &SameConv, tile: &Tile, buffer: &[f32], dy: &[f32], list: &[Vector], partial: &mut [f32]) {
+    // Whole blocks of CB channels, then the channels left one at a time: each (co, ci, ky, kx)
+    // sum is the same chain of multiply-adds either way.
+    let blocked = shape.c_out / gradient_block(shape.kernel) * gradient_block(shape.kernel);
     match shape.kernel {
-        3 => weight_blocks::<V, 3, 8>(shape, tile, buffer, dy, list, partial),
-        5 => weight_blocks::<V, 5, 4>(shape, tile, buffer, dy, list, partial),
-        _ => weight_blocks::<V, 7, 4>(shape, tile, buffer, dy, list, partial),
+        1 => {
+            weight_blocks::<V, 1, 16>(shape, tile, buffer, dy, list, partial, 0..blocked);
+            weight_blocks::<V, 1, 1>(shape, tile, buffer, dy, list, partial, blocked..shape.c_out);
+        }
+        3 => {
+            weight_blocks::<V, 3, 8>(shape, tile, buffer, dy, list, partial, 0..blocked);
+            weight_blocks::<V, 3, 1>(shape, tile, buffer, dy, list, partial, blocked..shape.c_out);
+        }
+        5 => {
+            weight_blocks::<V, 5, 4>(shape, tile, buffer, dy, list, partial, 0..blocked);
+            weight_blocks::<V, 5, 1>(shape, tile, buffer, dy, list, partial, blocked..shape.c_out);
+        }
+        _ => {
+            weight_blocks::<V, 7, 4>(shape, tile, buffer, dy, list, partial, 0..blocked);
+            weight_blocks::<V, 7, 1>(shape, tile, buffer, dy, list, partial, blocked..shape.c_out);
+        }
     }
 }
 
-/// For each block of CB output channels, input channel and kernel row: K x CB vector sums over
-/// the item's pixels of dy[c] * tile[ci, row + ky, col + kx .. + 16], reduced into `partial`.
+/// For each block of CB output channels in `channels` (a multiple of CB long), input channel and
+/// kernel row: K x CB vector sums over the item's pixels of dy[c] * tile[ci, row + ky,
+/// col + kx .. + 16], reduced into `partial`.
 #[inline(always)]
 unsafe fn weight_blocks<V: Lanes, const K: usize, const CB: usize>(
     shape: &SameConv,
@@ -506,13 +562,14 @@ unsafe fn weight_blocks<V: Lanes, const K: usize, const CB: usize>(
     dy: &[f32],
     list: &[Vector],
     partial: &mut [f32],
+    channels: std::ops::Range<usize>,
 ) {
     let (stride, tile_plane) = (tile.stride, tile.plane());
     let plane = shape.height * shape.width;
     let base = buffer.as_ptr();
     let dy = dy.as_ptr();
-    for block in 0..shape.c_out / CB {
-        let dy_block = dy.add(block * CB * plane);
+    for first in channels.step_by(CB) {
+        let dy_block = dy.add(first * plane);
         for ci in 0..shape.c_in {
             for ky in 0..K {
                 let rows = base.add(ci * tile_plane + ky * stride);
@@ -532,7 +589,7 @@ unsafe fn weight_blocks<V: Lanes, const K: usize, const CB: usize>(
                     }
                 }
                 for c in 0..CB {
-                    let co = block * CB + c;
+                    let co = first + c;
                     let at = ((co * shape.c_in + ci) * K + ky) * K;
                     for kx in 0..K {
                         partial[at + kx] += acc[c][kx].sum();

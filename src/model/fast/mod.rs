@@ -2,15 +2,17 @@
 //! own backward pass (burn's `extension` feature), beside burn's plain ops as the reference.
 //!
 //! [`Kernels::Fast`] (the default) routes every convolution of the network through
-//! [`conv::SameConv`] (direct AVX-512 kernels from [`direct`] for k x k layers, im2col + GEMM
-//! otherwise) and every training-mode batch norm (with the ReLU after it) through
+//! [`conv::SameConv`] (the direct kernels of [`direct`], on the [`path::KernelPath`] this CPU
+//! runs) and every training-mode batch norm (with the ReLU after it) through
 //! [`norm::ChannelLayout`], and the pooling and upsampling through [`resample::Planes`];
 //! [`Kernels::Burn`] keeps burn's own `Conv2d`, `BatchNorm`, `MaxPool2d`, `Interpolate2d`. Both
 //! compute the same function; tests check values and gradients agree within float tolerance.
 
 pub mod conv;
 pub mod direct;
+pub mod elementwise;
 pub mod norm;
+pub mod path;
 pub mod resample;
 
 /// Runs `body` (inlined) in a function compiled with AVX-512F enabled, so that the code it holds,
@@ -22,6 +24,18 @@ pub mod resample;
 #[target_feature(enable = "avx512f")]
 #[inline]
 pub(crate) unsafe fn with_avx512<R>(body: impl FnOnce() -> R) -> R {
+    body()
+}
+
+/// Runs `body` (inlined) in a function compiled with AVX2 and FMA enabled. Rust never fuses a
+/// separate multiply and add on its own, so plain code compiled here rounds as it does anywhere.
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+pub(crate) unsafe fn with_avx2<R>(body: impl FnOnce() -> R) -> R {
     body()
 }
 
@@ -81,6 +95,12 @@ pub trait FastOps: Backend {
 
     /// x2 bilinear upsampling with aligned corners over [b, c, h, w].
     fn upsample2x(x: FloatTensor<Self>) -> FloatTensor<Self>;
+
+    /// The logistic function of every value (see [`elementwise`]).
+    fn sigmoid(x: FloatTensor<Self>) -> FloatTensor<Self>;
+
+    /// log(1 + e^-|x|) of every value (see [`elementwise`]).
+    fn softplus_neg_abs(x: FloatTensor<Self>) -> FloatTensor<Self>;
 }
 
 /// The values of a Flex tensor in row-major order (a view when it is already contiguous).
@@ -162,6 +182,19 @@ fn flex_max_pool2x2(x: &FlexTensor) -> (FlexTensor, Vec<u8>) {
     (flex_tensor(y, vec![batch, channels, height / 2, width / 2]), winner)
 }
 
+fn shape_of(x: &FlexTensor) -> Vec<usize> {
+    let shape = x.layout().shape();
+    (0..shape.len()).map(|i| shape[i]).collect()
+}
+
+fn flex_map(x: &FlexTensor, f: impl Fn(f32) -> f32 + Sync) -> FlexTensor {
+    flex_tensor(elementwise::map(&contiguous_values(x), f), shape_of(x))
+}
+
+fn flex_map2(a: &FlexTensor, b: &FlexTensor, f: impl Fn(f32, f32) -> f32 + Sync) -> FlexTensor {
+    flex_tensor(elementwise::map2(&contiguous_values(a), &contiguous_values(b), f), shape_of(a))
+}
+
 fn flex_upsample2x(x: &FlexTensor) -> FlexTensor {
     let [batch, channels, height, width] = dims4(x);
     flex_tensor(planes(x).upsample2x(&contiguous_values(x)), vec![batch, channels, 2 * height, 2 * width])
@@ -190,6 +223,14 @@ impl FastOps for Flex {
 
     fn same_conv2d(x: FlexTensor, weight: FlexTensor, bias: FlexTensor) -> FlexTensor {
         flex_same_conv2d(&x, &weight, &bias)
+    }
+
+    fn sigmoid(x: FlexTensor) -> FlexTensor {
+        flex_map(&x, elementwise::sigmoid)
+    }
+
+    fn softplus_neg_abs(x: FlexTensor) -> FlexTensor {
+        flex_map(&x, elementwise::softplus_neg_abs)
     }
 
     fn batch_norm_train(
@@ -320,7 +361,61 @@ impl Backward<Flex, 1> for Upsample2xBackward {
     }
 }
 
+#[derive(Debug)]
+struct SigmoidBackward;
+
+impl Backward<Flex, 1> for SigmoidBackward {
+    /// The output s: the derivative is s (1 - s).
+    type State = FlexTensor;
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let [node_x] = ops.parents;
+        let grad_y: FlexTensor = grads.consume::<Flex>(&ops.node);
+        if let Some(node) = node_x {
+            grads.register::<Flex>(node.id, flex_map2(&ops.state, &grad_y, |s, g| g * s * (1.0 - s)));
+        }
+    }
+}
+
+#[derive(Debug)]
+struct SoftplusNegAbsBackward;
+
+impl Backward<Flex, 1> for SoftplusNegAbsBackward {
+    /// The checkpointed input.
+    type State = NodeId;
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, checkpointer: &mut Checkpointer) {
+        let [node_x] = ops.parents;
+        let grad_y: FlexTensor = grads.consume::<Flex>(&ops.node);
+        let x: FlexTensor = checkpointer.retrieve_node_output(ops.state);
+        if let Some(node) = node_x {
+            grads.register::<Flex>(node.id, flex_map2(&x, &grad_y, |x, g| g * elementwise::softplus_neg_abs_derivative(x)));
+        }
+    }
+}
+
 impl<C: CheckpointStrategy> FastOps for Autodiff<Flex, C> {
+    fn sigmoid(x: FloatTensor<Self>) -> FloatTensor<Self> {
+        match SigmoidBackward.prepare::<C>([x.node()]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let y = flex_map(x.primitive(), elementwise::sigmoid);
+                prep.finish(y.clone(), y)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(flex_map(x.primitive(), elementwise::sigmoid)),
+        }
+    }
+
+    fn softplus_neg_abs(x: FloatTensor<Self>) -> FloatTensor<Self> {
+        match SoftplusNegAbsBackward.prepare::<C>([x.node()]).compute_bound().stateful() {
+            OpsKind::Tracked(mut prep) => {
+                let x_state = prep.checkpoint(&x);
+                let y = flex_map(x.primitive(), elementwise::softplus_neg_abs);
+                prep.finish(x_state, y)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(flex_map(x.primitive(), elementwise::softplus_neg_abs)),
+        }
+    }
+
     /// [`batch_norm`] takes this path only off autodiff; on it the statistics are constants
     /// and only untracked inputs arrive here, so a tracked input is refused rather than given
     /// no gradient.
@@ -510,6 +605,22 @@ pub fn batch_norm(bn: &BatchNorm, x: Tensor<4>, relu: bool, kernels: Kernels) ->
     bn.running_mean.update(running_mean.detach());
     bn.running_var.update(running_var.detach());
     Tensor::from_dispatch(y)
+}
+
+/// The logistic function through the chosen kernels (`libm`'s exp on the fast path).
+pub fn sigmoid(x: Tensor<4>, kernels: Kernels) -> Tensor<4> {
+    if !fast_on(kernels, &x) {
+        return burn::tensor::activation::sigmoid(x);
+    }
+    Tensor::from_dispatch(<Dispatch as FastOps>::sigmoid(x.into_dispatch()))
+}
+
+/// log(1 + e^-|x|) through the chosen kernels (`libm`'s exp and log on the fast path).
+pub fn softplus_neg_abs(x: Tensor<4>, kernels: Kernels) -> Tensor<4> {
+    if !fast_on(kernels, &x) {
+        return (x.abs().neg().exp() + 1.0).log();
+    }
+    Tensor::from_dispatch(<Dispatch as FastOps>::softplus_neg_abs(x.into_dispatch()))
 }
 
 /// `pool.forward(x)` through the chosen kernels; `pool` must be the network's 2x2, stride-2 pool.

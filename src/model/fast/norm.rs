@@ -127,22 +127,18 @@ struct ChannelStats {
     variance: f32,
 }
 
-/// Calls `self.$method(args)` through a copy compiled for AVX-512 when the CPU has it (the
-/// 16-lane sums and element loops then run as one vector each), else the portable one. Both
-/// perform the same operations in the same order, so the results are bit for bit equal.
+/// Calls `self.$method(args)` through the copy compiled for the kernel path (AVX-512, AVX2 +
+/// FMA, or the portable build): the 16-lane sums and element loops then run as one or two
+/// vectors each. All perform the same operations in the same order, so the results are bit for
+/// bit equal.
 macro_rules! vectorized {
     ($self:ident . $method:ident ( $($arg:expr),* $(,)? )) => {{
-        #[cfg(target_arch = "x86_64")]
-        {
-            if super::direct::available() {
-                $self.avx512(|layout| layout.$method($($arg),*))
-            } else {
-                $self.$method($($arg),*)
-            }
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            $self.$method($($arg),*)
+        match super::path::kernel_path() {
+            #[cfg(target_arch = "x86_64")]
+            super::path::KernelPath::Avx512 => $self.avx512(|layout| layout.$method($($arg),*)),
+            #[cfg(target_arch = "x86_64")]
+            super::path::KernelPath::Avx2 => $self.avx2(|layout| layout.$method($($arg),*)),
+            _ => $self.$method($($arg),*),
         }
     }};
 }
@@ -156,6 +152,16 @@ impl ChannelLayout {
     #[inline(always)]
     unsafe fn avx512<R>(&self, body: impl FnOnce(&Self) -> R) -> R {
         super::with_avx512(|| body(self))
+    }
+
+    /// Runs `body` (inlined) in a function compiled with AVX2 and FMA enabled.
+    ///
+    /// # Safety
+    /// The CPU must support AVX2 and FMA.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn avx2<R>(&self, body: impl FnOnce(&Self) -> R) -> R {
+        super::with_avx2(|| body(self))
     }
 
     /// Statistics of channel `c`, then its normalized (and rectified) output written at `out`.
@@ -477,41 +483,48 @@ mod tests {
         }
     }
 
-    /// The AVX-512 copy of a channel's work gives the portable copy's bits.
+    /// The AVX-512 and AVX2 copies of a channel's work give the portable copy's bits, on every
+    /// copy this CPU runs.
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn vectorized_and_portable_channels_agree_bit_for_bit() {
-        // The portable copy is what the other tests here run on a CPU without AVX-512F.
-        if !crate::model::fast::direct::available() {
-            println!("no AVX-512F on this CPU: the AVX-512 copy of batch norm cannot run; the portable copy is tested alone");
-            return;
+        use crate::model::fast::path::KernelPath;
+        let copies: Vec<KernelPath> = KernelPath::runnable_here().into_iter().filter(|&p| p != KernelPath::Portable).collect();
+        println!("batch norm: {copies:?} against the portable copy");
+        if copies.is_empty() {
+            println!("neither AVX-512F nor AVX2 + FMA on this CPU: the portable copy is tested alone");
         }
-        println!("batch norm: the AVX-512 copy against the portable copy");
         // A plane that is not a multiple of 16 exercises the scalar tails too.
         let layout = ChannelLayout { batch: 2, channels: 3, plane: 77 };
         let (x, y, g) = (values(layout.len(), 9), values(layout.len(), 10), values(layout.len(), 11));
-        for relu in [false, true] {
-            for c in 0..layout.channels {
-                let (mut out_a, mut out_b) = (vec![0.0f32; layout.len()], vec![0.0f32; layout.len()]);
-                // SAFETY: AVX-512F checked above; each output is this test's own.
-                let (a, b) = unsafe {
-                    (
-                        layout.avx512(|l| l.forward_channel(c, &x, 1.3, -0.2, 1e-5, relu, out_a.as_mut_ptr())),
-                        layout.forward_channel(c, &x, 1.3, -0.2, 1e-5, relu, out_b.as_mut_ptr()),
-                    )
+        for copy in copies {
+            // The body is inlined into the copy's compiled function (a `dyn` call would not be).
+            // SAFETY: `copy` runs on this CPU (checked above).
+            macro_rules! on {
+                (|$l:ident| $body:expr) => {
+                    unsafe {
+                        match copy {
+                            KernelPath::Avx512 => layout.avx512(|$l| $body),
+                            _ => layout.avx2(|$l| $body),
+                        }
+                    }
                 };
-                assert_eq!((a.0.to_bits(), a.1.to_bits()), (b.0.to_bits(), b.1.to_bits()));
-                assert_eq!(bits(&out_a), bits(&out_b));
-                let stats = ChannelStats { gamma: 0.7, mean: a.0, variance: a.1 };
-                // SAFETY: as above.
-                let (a, b) = unsafe {
-                    (
-                        layout.avx512(|l| l.backward_channel(c, &x, &y, &g, stats, 1e-5, relu, out_a.as_mut_ptr())),
-                        layout.backward_channel(c, &x, &y, &g, stats, 1e-5, relu, out_b.as_mut_ptr()),
-                    )
-                };
-                assert_eq!((a.0.to_bits(), a.1.to_bits()), (b.0.to_bits(), b.1.to_bits()));
-                assert_eq!(bits(&out_a), bits(&out_b));
+            }
+            for relu in [false, true] {
+                for c in 0..layout.channels {
+                    let (out_a, mut out_b) = (std::cell::RefCell::new(vec![0.0f32; layout.len()]), vec![0.0f32; layout.len()]);
+                    // SAFETY: each output is this test's own.
+                    let a = on!(|l| l.forward_channel(c, &x, 1.3, -0.2, 1e-5, relu, out_a.borrow_mut().as_mut_ptr()));
+                    let b = unsafe { layout.forward_channel(c, &x, 1.3, -0.2, 1e-5, relu, out_b.as_mut_ptr()) };
+                    assert_eq!((a.0.to_bits(), a.1.to_bits()), (b.0.to_bits(), b.1.to_bits()), "{copy:?}");
+                    assert_eq!(bits(&out_a.borrow()), bits(&out_b), "{copy:?}");
+                    let stats = ChannelStats { gamma: 0.7, mean: a.0, variance: a.1 };
+                    // SAFETY: as above.
+                    let a = on!(|l| l.backward_channel(c, &x, &y, &g, stats, 1e-5, relu, out_a.borrow_mut().as_mut_ptr()));
+                    let b = unsafe { layout.backward_channel(c, &x, &y, &g, stats, 1e-5, relu, out_b.as_mut_ptr()) };
+                    assert_eq!((a.0.to_bits(), a.1.to_bits()), (b.0.to_bits(), b.1.to_bits()), "{copy:?}");
+                    assert_eq!(bits(&out_a.borrow()), bits(&out_b), "{copy:?}");
+                }
             }
         }
     }

@@ -710,6 +710,12 @@ impl<'o> Trainer<'o> {
                 optimizer_steps: self.state.optimizer_steps,
                 train_seconds: self.state.train_seconds,
                 device: self.options.device.to_string(),
+                kernel_path: if self.options.device.runs_fast_kernels() && self.train_config.kernels == Kernels::Fast {
+                    crate::model::fast::path::kernel_path().to_string()
+                } else {
+                    String::new()
+                },
+                weights_sha256: String::new(),
             },
             tensors: tensor_naming(self.train_config.model),
         };
