@@ -274,15 +274,19 @@ fn fast_kernels_and_burn_ops_train_to_the_same_losses() {
         }
     }
     assert!(compared.len() >= 8, "only {} numbers compared", compared.len());
-    // Measured worst relative differences: 2.2e-4 on an AVX-512 machine (direct kernels), 1.7e-4
-    // on an AVX2-only AMD EPYC (im2col + GEMM, whose microkernels block differently); batch
-    // statistics of 16-row batches amplify the float-order noise. A direct kernel that drops its
-    // bias gives 1.9e-2. (These losses barely see a uniformly scaled convolution: batch norm
-    // follows it and the targets dominate an untrained Q head; the unit tests in `model::fast`
-    // compare kernels directly.)
-    let worst = compared.iter().map(|c| c.3).fold(0.0, f64::max);
-    let tolerance = if pushbox::model::fast::direct::available() { 5e-4 } else { 1e-3 };
-    assert!(worst <= tolerance, "fast vs burn (name, fast, burn, relative difference), worst {worst:e}: {compared:#?}");
+    // The fast kernels give the same bits on every CPU, so these tolerances hold everywhere.
+    // Validation runs batch norm on the running statistics and agrees to about 1e-6; training
+    // normalizes with the statistics of 8-row batches, whose deepest maps are 2 x 2 pixels, and
+    // near-constant channels there amplify the float-order noise to about 1e-3 (measured). A
+    // direct kernel that drops its bias gives 1.9e-2. (These losses barely see a uniformly scaled
+    // convolution: batch norm follows it and the targets dominate an untrained Q head; the unit
+    // tests in `model::fast` compare kernels directly.)
+    let worst = |prefix: &str| compared.iter().filter(|c| c.0.starts_with(prefix)).map(|c| c.3).fold(0.0, f64::max);
+    let (worst_train, worst_validation) = (worst("train_loss"), worst("val_loss"));
+    assert!(
+        worst_train <= 2e-3 && worst_validation <= 1e-5,
+        "fast vs burn (name, fast, burn, relative difference), worst {worst_train:e} (train) / {worst_validation:e} (validation): {compared:#?}"
+    );
 }
 
 /// With and without the weight average, whose state is part of the checkpoint, and with the

@@ -260,7 +260,8 @@ pub fn bench_net(options: &NetBenchOptions) -> Result<NetBenchResult> {
             let q = out.q.clone().expect("Q head");
             let logits = out.mask_logits.clone().expect("mask head");
             let mse = (q - tq.clone()).powi_scalar(2).mean();
-            let bce = (logits.clone().clamp_min(0.0) - logits.clone() * tm.clone() + (logits.abs().neg().exp() + 1.0).log()).mean();
+            let softplus = crate::model::fast::softplus_neg_abs(logits.clone(), options.kernels);
+            let bce = (logits.clone().clamp_min(0.0) - logits * tm.clone() + softplus).mean();
             let loss = mse + bce;
             let grads = GradientsParams::from_grads(loss.backward(), &net);
             net = optim.step(1e-4, net, grads);
