@@ -22,9 +22,16 @@ const GOLDEN: &str = "fixtures/golden/tiny.sha256";
 /// Runs the tiny profile's deterministic stages in `dir`, with paths relative to it, so the
 /// outputs do not depend on where the test runs or which revision built the binary.
 fn run_tiny_profile(dir: &Path) {
+    run_tiny_profile_with(dir, &[]);
+}
+
+/// [`run_tiny_profile`] with `env` set for every stage.
+fn run_tiny_profile_with(dir: &Path, env: &[(&str, &str)]) {
     std::fs::copy(tiny_config(), dir.join("tiny.toml")).unwrap();
     let stage = |args: &[&str]| {
-        run_ok(pushbox().current_dir(dir).env("PUSHBOX_RECORDED_REVISION", "golden").args(args));
+        let mut command = pushbox();
+        command.current_dir(dir).env("PUSHBOX_RECORDED_REVISION", "golden").envs(env.iter().copied());
+        run_ok(command.args(args));
     };
     stage(&["simulate", "--config", "tiny.toml", "--out", "episodes"]);
     stage(&["extract", "--episodes", "episodes", "--out", "data"]);
@@ -66,9 +73,27 @@ fn the_tiny_profile_writes_the_golden_bytes() {
         std::fs::write(&golden_path, &got).unwrap();
         return;
     }
+    assert_golden(&got);
+}
+
+/// As a CPU without AVX2 or FMA would run it, as far as one machine can: pushbox's portable
+/// kernels, and glibc told to pick its code for such CPUs (its double-precision sin and cos, which
+/// the simulator uses, otherwise run FMA code where the CPU has it). The bytes must not change.
+#[test]
+fn the_golden_bytes_on_the_portable_path_without_fma_in_the_c_library() {
+    let dir = tempfile::tempdir().unwrap();
+    run_tiny_profile_with(
+        dir.path(),
+        &[("PUSHBOX_KERNEL_PATH", "portable"), ("GLIBC_TUNABLES", "glibc.cpu.hwcaps=-AVX512F,-AVX2,-FMA")],
+    );
+    assert_golden(&sums(dir.path()));
+}
+
+fn assert_golden(got: &str) {
+    let golden_path = repo_root().join(GOLDEN);
     let want = std::fs::read_to_string(&golden_path).unwrap_or_else(|e| panic!("{}: {e}", golden_path.display()));
     let listed = |text: &str| text.lines().filter(|l| !l.starts_with('#')).map(str::to_string).collect::<Vec<_>>();
-    let (want_lines, got_lines) = (listed(&want), listed(&got));
+    let (want_lines, got_lines) = (listed(&want), listed(got));
     let differing: Vec<&String> = got_lines.iter().filter(|line| !want_lines.contains(line)).collect();
     let missing: Vec<&String> = want_lines.iter().filter(|line| !got_lines.contains(line)).collect();
     assert!(

@@ -6,6 +6,14 @@
 
 use std::sync::OnceLock;
 
+/// What the kernel paths guarantee, as the report prints it (docs/reproducibility.md has the
+/// details and the evidence).
+pub const REPRODUCIBILITY_SCOPE: &str = "Training and model inference on the CPU give byte-identical weights and \
+decisions for the same data, config and seed on every kernel path (avx512, avx2, portable) and thread count: every sum \
+and product runs in an order fixed by the shapes alone, and exp, log and cos come from the libm crate. Not covered: GPU \
+runs (their own float order), and the simulator's geometry, which calls the C library's double-precision sin, cos and \
+atan2 (glibc picks FMA code for them on CPUs that have it; the tiny profile's outputs are the same either way).";
+
 /// The environment variable that forces a kernel path: `avx512`, `avx2` or `portable`.
 pub const KERNEL_PATH_VARIABLE: &str = "PUSHBOX_KERNEL_PATH";
 

@@ -881,8 +881,9 @@ fn provenance_section(page: &mut Page, evaluations: &[Evaluation], gaps: &[Strin
             match &e.model {
                 Some(m) => {
                     let c = &m.loaded.card;
+                    let path = if c.result.kernel_path.is_empty() { String::new() } else { format!(", kernel path {}", c.result.kernel_path) };
                     format!(
-                        "{} (train seed {}, best epoch {}), data {} (sha256 {})",
+                        "{} (train seed {}, best epoch {}{path}), data {} (sha256 {})",
                         m.loaded.dir.display(),
                         c.train.seed,
                         c.result.best_epoch,
@@ -902,6 +903,7 @@ fn provenance_section(page: &mut Page, evaluations: &[Evaluation], gaps: &[Strin
         rows,
     });
     page.paragraph(&format!("Report built by pushbox {} ({}).", provenance::VERSION, provenance::git_revision()));
+    page.paragraph(&format!("Reproducibility: {}", crate::model::fast::path::REPRODUCIBILITY_SCOPE));
     if !gaps.is_empty() {
         page.section("gaps", "Gaps");
         for gap in gaps {
