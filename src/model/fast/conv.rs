@@ -1,11 +1,12 @@
 //! Stride-1 "same" 2D convolution (odd square kernel, padding kernel/2, one group, bias) on
-//! contiguous NCHW f32 slices, forward and backward, as im2col over row tiles plus `gemm`.
+//! contiguous NCHW f32 slices, forward and backward.
 //!
-//! Every convolution of the push network has this form. Burn Flex runs 2D convolutions as 3D
-//! ones through an NHWC copy of the input, and its weight gradient is a convolution whose kernel
-//! is the whole feature map, which moves k^2 copies of the input through memory; here each
-//! image's patch matrix is built row tile by row tile straight from NCHW planes (whole-row
-//! copies) and multiplied in place, and the weight gradient is one GEMM per tile.
+//! Every convolution of the push network has this form. Every shape runs on the direct kernels
+//! of [`super::direct`], which give the same bits on every CPU; im2col over row tiles plus `gemm`
+//! stays here as the independent reference the kernel tests compare against (and for a degenerate
+//! shape the direct tiling does not take). Burn Flex runs 2D convolutions as 3D ones through an
+//! NHWC copy of the input, and its weight gradient is a convolution whose kernel is the whole
+//! feature map, which moves k^2 copies of the input through memory.
 //!
 //! Work is split into (image, row tile) items that rayon runs in parallel. Tiles depend only on
 //! the shapes, never on the thread count, and the weight and bias gradients are reduced over a
@@ -594,8 +595,8 @@ mod tests {
     /// Shapes of every kind the network has and more: partial 16-pixel vectors, a kernel wider
     /// than the image, several row tiles and channel blocks, 1x1 kernels, and channel counts
     /// that are not a multiple of the register blocks (8 forward, 16 / 8 / 4 for the weight
-    /// gradient of 1 / 3 / 5-7 kernels).
-    const DIRECT_SHAPES: [SameConv; 10] = [
+    /// gradient of 1 / 3 / 5-7 kernels), and a 9x9 kernel (the weight gradient's unblocked copy).
+    const DIRECT_SHAPES: [SameConv; 11] = [
         SameConv { batch: 2, c_in: 3, c_out: 8, height: 6, width: 7, kernel: 3 },
         SameConv { batch: 1, c_in: 5, c_out: 16, height: 9, width: 21, kernel: 5 },
         SameConv { batch: 3, c_in: 2, c_out: 8, height: 5, width: 5, kernel: 7 },
@@ -606,6 +607,7 @@ mod tests {
         SameConv { batch: 1, c_in: 3, c_out: 5, height: 7, width: 6, kernel: 1 },
         SameConv { batch: 2, c_in: 4, c_out: 11, height: 5, width: 9, kernel: 3 },
         SameConv { batch: 1, c_in: 2, c_out: 6, height: 6, width: 18, kernel: 7 },
+        SameConv { batch: 2, c_in: 3, c_out: 9, height: 7, width: 20, kernel: 9 },
     ];
 
     /// Each copy of the direct kernels, called directly (not through the dispatch): the forward

@@ -219,9 +219,9 @@ pub fn fits_forward(shape: &SameConv) -> bool {
     shape.kernel % 2 == 1 && shape.c_out > 0 && shape.c_in > 0
 }
 
-/// Whether the direct weight-gradient kernel takes `shape`: the kernel sizes it is compiled for.
+/// Whether the direct weight-gradient kernel takes `shape`: any odd kernel, any channels.
 pub fn fits_weight_gradient(shape: &SameConv) -> bool {
-    matches!(shape.kernel, 1 | 3 | 5 | 7) && shape.c_out > 0 && shape.c_in > 0
+    fits_forward(shape)
 }
 
 /// Output channels per weight-gradient block: CB x k sums stay in the registers.
@@ -588,9 +588,35 @@ unsafe fn weight_kernel<V: Lanes>(shape: &SameConv, tile: &Tile, buffer: &[f32],
             weight_blocks::<V, 5, 4>(shape, tile, buffer, dy, list, partial, 0..blocked);
             weight_blocks::<V, 5, 1>(shape, tile, buffer, dy, list, partial, blocked..shape.c_out);
         }
-        _ => {
+        7 => {
             weight_blocks::<V, 7, 4>(shape, tile, buffer, dy, list, partial, 0..blocked);
             weight_blocks::<V, 7, 1>(shape, tile, buffer, dy, list, partial, blocked..shape.c_out);
+        }
+        _ => weight_any_kernel::<V>(shape, tile, buffer, dy, list, partial),
+    }
+}
+
+/// The weight gradient for a kernel size without a register-blocked copy (9 and up), one sum at
+/// a time: each (co, ci, ky, kx) sum is the same chain of multiply-adds over the item's vectors
+/// as in [`weight_blocks`], so the result does not depend on which of the two ran.
+#[inline(always)]
+unsafe fn weight_any_kernel<V: Lanes>(shape: &SameConv, tile: &Tile, buffer: &[f32], dy: &[f32], list: &[Vector], partial: &mut [f32]) {
+    let (k, stride, tile_plane) = (shape.kernel, tile.stride, tile.plane());
+    let plane = shape.height * shape.width;
+    let (base, dy) = (buffer.as_ptr(), dy.as_ptr());
+    for co in 0..shape.c_out {
+        for ci in 0..shape.c_in {
+            for ky in 0..k {
+                let rows = base.add(ci * tile_plane + ky * stride);
+                for kx in 0..k {
+                    let mut acc = V::zero();
+                    for v in list {
+                        let g = V::load_masked(v.mask, dy.add(co * plane + v.row * shape.width + v.col));
+                        acc = V::mul_add(g, V::load(rows.add(v.row * stride + v.col + kx)), acc);
+                    }
+                    partial[((co * shape.c_in + ci) * k + ky) * k + kx] += acc.sum();
+                }
+            }
         }
     }
 }
