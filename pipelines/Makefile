@@ -54,11 +54,12 @@ FEATURES_STAMP := $(BIN).features
 $(shell mkdir -p $(dir $(BIN)); \
   if [ ! -f $(FEATURES_STAMP) ]; then echo '$(FEATURES)' > $(FEATURES_STAMP); [ -n '$(FEATURES)' ] || touch -d @0 $(FEATURES_STAMP); \
   elif [ "$$(cat $(FEATURES_STAMP))" != '$(FEATURES)' ]; then echo '$(FEATURES)' > $(FEATURES_STAMP); fi)
-# The grid's budget is not in the config, so a stamp holds it, rewritten only when it changes.
+# $(call stamp_value,FILE,VALUE): FILE holds VALUE, rewritten (and so newer) only when VALUE
+# changes; for settings that are not in the config but decide a target.
+stamp_value = $(shell mkdir -p $(dir $(1)); [ -f $(1) ] && [ "$$(cat $(1))" = '$(2)' ] || echo '$(2)' > $(1))
+# The grid's budget is not in the config, so a stamp holds it.
 ABLATION_BUDGET_STAMP := $(STAMPS)/ablation-epochs
-$(shell mkdir -p $(STAMPS); \
-  [ -f $(ABLATION_BUDGET_STAMP) ] && [ "$$(cat $(ABLATION_BUDGET_STAMP))" = '$(ABLATION_EPOCHS)' ] || \
-  echo '$(ABLATION_EPOCHS)' > $(ABLATION_BUDGET_STAMP))
+$(call stamp_value,$(ABLATION_BUDGET_STAMP),$(ABLATION_EPOCHS))
 $(BIN): $(SOURCES) $(FEATURES_STAMP)
 	cargo build --release --locked $(if $(FEATURES),--features $(FEATURES))
 	@touch $@
@@ -155,11 +156,9 @@ ROUNDS_quick-rounds := 3
 ROUNDS ?= $(or $(ROUNDS_$(PROFILE)),1)
 ROUND_TRAIN_FLAGS_quick-rounds := --epochs 15 --learning-rate 0.001
 ROUND_TRAIN_FLAGS ?= $(ROUND_TRAIN_FLAGS_$(PROFILE))
-# The flags are not in the config, so a stamp holds them, rewritten only when they change.
+# The flags are not in the config, so a stamp holds them.
 ROUND_FLAGS_STAMP := $(STAMPS)/round-train-flags
-$(shell mkdir -p $(STAMPS); \
-  [ -f $(ROUND_FLAGS_STAMP) ] && [ "$$(cat $(ROUND_FLAGS_STAMP))" = '$(ROUND_TRAIN_FLAGS)' ] || \
-  echo '$(ROUND_TRAIN_FLAGS)' > $(ROUND_FLAGS_STAMP))
+$(call stamp_value,$(ROUND_FLAGS_STAMP),$(ROUND_TRAIN_FLAGS))
 ROUND_NUMBERS := 1 2 3 4 5 6 7 8 9
 LATER_ROUNDS := $(wordlist 2,$(ROUNDS),$(ROUND_NUMBERS))
 previous_round = $(word $(1),0 $(ROUND_NUMBERS))
@@ -193,9 +192,7 @@ MAIN_EVALS := $(RUN)/eval/$(MODEL)/summary.json $(ROUND_EVALS) $(BASELINES:%=$(R
 # would hide round 4 from ROUNDS=4. A stamp holding the list of the report's inputs, rewritten
 # only when the list changes, makes the report out of date whenever an input is added.
 REPORT_INPUTS_STAMP := $(STAMPS)/report-inputs
-$(shell mkdir -p $(STAMPS); \
-  [ -f $(REPORT_INPUTS_STAMP) ] && [ "$$(cat $(REPORT_INPUTS_STAMP))" = '$(MAIN_EVALS)' ] || \
-  echo '$(MAIN_EVALS)' > $(REPORT_INPUTS_STAMP))
+$(call stamp_value,$(REPORT_INPUTS_STAMP),$(MAIN_EVALS))
 $(RUN)/report/index.html: $(MAIN_EVALS) $(REPORT_INPUTS_STAMP) $(BIN)
 	$(BIN) report --out $(RUN)/report --force $(dir $(MAIN_EVALS))
 

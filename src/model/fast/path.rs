@@ -18,8 +18,7 @@ atan2 (glibc picks FMA code for them on CPUs that have it; the tiny profile's ou
 pub const KERNEL_PATH_VARIABLE: &str = "PUSHBOX_KERNEL_PATH";
 
 /// One compiled copy of the kernels.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum KernelPath {
     /// 16-lane AVX-512F registers.
     Avx512,
