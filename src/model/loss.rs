@@ -112,8 +112,10 @@ impl LabelMaps {
         }
     }
 
-    fn tensors(&self, device: &Device) -> (Tensor<4>, Tensor<4>) {
-        let shape = [self.size, ROTATIONS as usize, self.resolution, self.resolution];
+    /// The maps as the network's loss reads them: W and T in f32, and the constant the MSE adds
+    /// back. Pure arithmetic on the labels, so it can be built while the network still works on
+    /// an earlier batch.
+    pub fn prepare(&self) -> PreparedLabels {
         let weight: Vec<f32> = self.weight.iter().map(|&w| w as f32).collect();
         let target: Vec<f32> = self
             .weight
@@ -121,13 +123,6 @@ impl LabelMaps {
             .zip(&self.weighted_target)
             .map(|(&w, &t)| if w > 0.0 { (t / w) as f32 } else { 0.0 })
             .collect();
-        (Tensor::from_data(TensorData::new(weight, shape), device), Tensor::from_data(TensorData::new(target, shape), device))
-    }
-
-    /// The sum of every label's weighted squared error, mean over the batch.
-    pub fn mse(&self, prediction: Tensor<4>) -> Tensor<1> {
-        let device = prediction.device();
-        let (weight, target) = self.tensors(&device);
         // What folding the targets into T drops: sum_i s_i w_i y_i^2 - sum_a W T^2.
         let folded: f64 = self
             .weight
@@ -136,8 +131,49 @@ impl LabelMaps {
             .filter(|(&w, _)| w > 0.0)
             .map(|(&w, &t)| t * t / w)
             .sum();
-        let constant = ((self.weighted_square - folded) / self.size as f64) as f32;
-        ((prediction - target).powi_scalar(2) * weight).sum().div_scalar(self.size as f32).add_scalar(constant)
+        PreparedLabels {
+            shape: [self.size, ROTATIONS as usize, self.resolution, self.resolution],
+            weight,
+            target,
+            mse_constant: ((self.weighted_square - folded) / self.size as f64) as f32,
+        }
+    }
+
+    /// The sum of every label's weighted squared error, mean over the batch.
+    pub fn mse(&self, prediction: Tensor<4>) -> Tensor<1> {
+        self.prepare().mse(prediction)
+    }
+
+    /// The sum of every label's weighted binary cross-entropy on logits, mean over the batch.
+    pub fn bce_with_logits(&self, logits: Tensor<4>) -> Tensor<1> {
+        self.prepare().bce_with_logits(logits)
+    }
+}
+
+/// [`LabelMaps`] ready for the loss: the f32 weight and target maps [size, 16, res, res] and the
+/// squared error's folded constant.
+#[derive(Debug, Clone)]
+pub struct PreparedLabels {
+    shape: [usize; 4],
+    weight: Vec<f32>,
+    target: Vec<f32>,
+    mse_constant: f32,
+}
+
+impl PreparedLabels {
+    fn tensors(&self, device: &Device) -> (Tensor<4>, Tensor<4>) {
+        (
+            Tensor::from_data(TensorData::new(self.weight.clone(), self.shape), device),
+            Tensor::from_data(TensorData::new(self.target.clone(), self.shape), device),
+        )
+    }
+
+    /// The sum of every label's weighted squared error, mean over the batch.
+    pub fn mse(&self, prediction: Tensor<4>) -> Tensor<1> {
+        let device = prediction.device();
+        let (weight, target) = self.tensors(&device);
+        let size = self.shape[0] as f32;
+        ((prediction - target).powi_scalar(2) * weight).sum().div_scalar(size).add_scalar(self.mse_constant)
     }
 
     /// The sum of every label's weighted binary cross-entropy on logits (stable form
@@ -147,7 +183,7 @@ impl LabelMaps {
         let (weight, label) = self.tensors(&device);
         let softplus = crate::model::fast::softplus_neg_abs(logits.clone(), crate::model::fast::Kernels::Fast);
         let loss = logits.clone().clamp_min(0.0) - logits * label + softplus;
-        (loss * weight).sum().div_scalar(self.size as f32)
+        (loss * weight).sum().div_scalar(self.shape[0] as f32)
     }
 }
 

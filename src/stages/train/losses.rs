@@ -7,7 +7,7 @@ use burn::tensor::{Device, Int, Tensor};
 
 use super::batches::Batch;
 use crate::config::{LossTerm, TrainConfig};
-use crate::model::loss::LabelMaps;
+use crate::model::loss::{LabelMaps, PreparedLabels};
 use crate::model::network::Outputs;
 use crate::model::saved::PushModel;
 
@@ -73,13 +73,19 @@ impl LossAssembly {
     /// Each term's labels (the performed push, the probes, the free-space pushes) are folded into
     /// one weight and one target map ([`LabelMaps`]), so probes add no pass over the outputs.
     pub(super) fn terms(&self, outputs: &Outputs, batch: &Batch, y: Vec<f32>, kernel: bool) -> Vec<(LossTerm, Tensor<1>)> {
+        self.terms_with(outputs, &self.labels(batch, &y, kernel))
+    }
+
+    /// Each trained term's labels for one batch, built from the batch and its targets alone (no
+    /// network output), so training builds the next batch's while the network runs.
+    pub(super) fn labels(&self, batch: &Batch, y: &[f32], kernel: bool) -> BatchLabels {
         let plane = self.resolution * self.resolution;
         let same_start = match (&batch.start_heights, self.start_height_tolerance) {
             (Some(maps), Some(tolerance)) => Some((maps.as_slice(), tolerance)),
             _ => None,
         };
         // The maps of a weighting (kernel or plain) and a label (R^p / y, or R^c).
-        let maps = |with_kernel: bool, change: bool| -> LabelMaps {
+        let maps = |with_kernel: bool, change: bool| -> PreparedLabels {
             let sigma = if with_kernel { self.sigma_px } else { None };
             let mut maps = LabelMaps::new(batch.size, self.resolution);
             for row in 0..batch.size {
@@ -97,16 +103,30 @@ impl LossAssembly {
             if let Some(free) = &batch.free_weights {
                 maps.add_dense(free, 0.0, self.free_space_weight);
             }
-            maps
+            maps.prepare()
         };
         let with_kernel = |term: LossTerm| kernel && self.sigma_px.is_some() && self.kernel_terms.contains(&term);
         // Built once per (kernel, label) pair that a term uses: Q and Q_m share theirs.
-        let mut built: [[Option<LabelMaps>; 2]; 2] = Default::default();
-        self.losses
+        let mut built: [[Option<PreparedLabels>; 2]; 2] = Default::default();
+        let slots = self
+            .losses
             .iter()
             .map(|&term| {
-                let (with_kernel, change) = (with_kernel(term), term == LossTerm::M);
-                let labels = built[with_kernel as usize][change as usize].get_or_insert_with(|| maps(with_kernel, change));
+                let slot = (with_kernel(term) as usize, (term == LossTerm::M) as usize);
+                built[slot.0][slot.1].get_or_insert_with(|| maps(slot.0 == 1, slot.1 == 1));
+                (term, slot)
+            })
+            .collect();
+        BatchLabels { built, slots }
+    }
+
+    /// The loss terms on one batch's outputs, from labels [`LossAssembly::labels`] built.
+    pub(super) fn terms_with(&self, outputs: &Outputs, labels: &BatchLabels) -> Vec<(LossTerm, Tensor<1>)> {
+        labels
+            .slots
+            .iter()
+            .map(|&(term, (kernel, change))| {
+                let labels = labels.built[kernel][change].as_ref().expect("built for this term");
                 let value = match term {
                     LossTerm::Q => labels.mse(outputs.q.clone().expect("Q head")),
                     LossTerm::Qm => labels.mse(outputs.q_masked().expect("both heads")),
@@ -116,6 +136,13 @@ impl LossAssembly {
             })
             .collect()
     }
+}
+
+/// One batch's label maps per trained term (see [`LossAssembly::labels`]).
+pub(super) struct BatchLabels {
+    built: [[Option<PreparedLabels>; 2]; 2],
+    /// Each trained term, in order, with the (kernel, change) slot of its maps.
+    slots: Vec<(LossTerm, (usize, usize))>,
 }
 
 #[cfg(test)]

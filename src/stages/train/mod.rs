@@ -137,6 +137,13 @@ pub fn run(options: &TrainOptions) -> Result<TrainSummary> {
     crate::progress::worker_pool(options.jobs)?.install(|| Trainer::start(options)?.train())
 }
 
+/// A training batch with its label maps, built ahead of the network (see `train_epoch`).
+struct Prepared {
+    batch: Batch,
+    /// None when the labels need the live weights (a double-DQN target).
+    labels: Option<losses::BatchLabels>,
+}
+
 struct Trainer<'o> {
     options: &'o TrainOptions,
     train_config: TrainConfig,
@@ -469,38 +476,66 @@ impl<'o> Trainer<'o> {
         let (mut batches_done, mut samples) = (0u64, 0u64);
         let source = std::mem::replace(&mut self.source, Source::Memory(Experiences::default()));
         let train_episodes = self.train_episodes.clone();
-        let result = (|| -> Result<()> {
-            let mut batches = Batches::new(
-                &source,
-                &train_episodes,
-                &self.train_rows,
-                self.train_config.batch_size,
-                self.train_config.shuffle_buffer_rows,
-                true,
-                rng,
-            );
-            while batches_done < total_batches {
-                let Some(rows) = batches.next_batch()? else { break };
-                let symmetries: Option<Vec<Symmetry>> = self
-                    .train_config
-                    .symmetry_augmentation
-                    .then(|| (0..rows.len()).map(|_| Symmetry::from_index(augment_rng.random_range(0..8))).collect());
-                let batch = Batch::new(
-                    &rows,
-                    &self.encoder,
-                    with_next,
-                    self.free_space.as_ref(),
-                    self.start_heights.as_ref(),
-                    symmetries.as_deref(),
-                    self.probes.as_ref(),
+        let planned_steps = self.train_config.epochs as u64 * total_batches;
+        // Batches and their label maps are built on a thread of their own, one batch ahead of the
+        // network: they depend on the rows alone (and on the live weights only through a
+        // double-DQN target, whose labels are then built here, after the batch arrives). The
+        // batches come in the same order with the same contents, so the weights are the same.
+        let labels_ahead = self.target.is_none();
+        let (encoder, free_space, start_heights, probes) =
+            (&self.encoder, self.free_space.as_ref(), self.start_heights.as_ref(), self.probes.as_ref());
+        let (train_config, loss_assembly, train_rows) = (&self.train_config, &self.loss, &self.train_rows);
+        let result = std::thread::scope(|scope| -> Result<()> {
+            let (sender, receiver) = std::sync::mpsc::sync_channel::<Result<Option<Prepared>>>(1);
+            let source = &source;
+            let train_episodes = &train_episodes;
+            scope.spawn(move || {
+                let mut batches = Batches::new(
+                    source,
+                    train_episodes,
+                    train_rows,
+                    train_config.batch_size,
+                    train_config.shuffle_buffer_rows,
+                    true,
+                    rng,
                 );
-                let y = self.loss.targets(&self.model, self.target.as_ref(), &batch, &self.inference_device);
+                for _ in 0..total_batches {
+                    let prepared = batches.next_batch().map(|rows| {
+                        rows.map(|rows| {
+                            let symmetries: Option<Vec<Symmetry>> = train_config
+                                .symmetry_augmentation
+                                .then(|| (0..rows.len()).map(|_| Symmetry::from_index(augment_rng.random_range(0..8))).collect());
+                            let batch =
+                                Batch::new(&rows, encoder, with_next, free_space, start_heights, symmetries.as_deref(), probes);
+                            let labels = labels_ahead.then(|| loss_assembly.labels(&batch, &batch.reward_push, true));
+                            Prepared { batch, labels }
+                        })
+                    });
+                    let last = !matches!(prepared, Ok(Some(_)));
+                    // A closed channel: the training stopped; so does this thread.
+                    if sender.send(prepared).is_err() || last {
+                        break;
+                    }
+                }
+            });
+            while batches_done < total_batches {
+                let next = receiver
+                    .recv()
+                    .map_err(|_| Error::Invalid("the thread that builds training batches stopped".into()))?;
+                let Some(Prepared { batch, labels }) = next? else { break };
                 let device = self.device.clone();
+                let labels = match labels {
+                    Some(labels) => labels,
+                    None => {
+                        let y = self.loss.targets(&self.model, self.target.as_ref(), &batch, &self.inference_device);
+                        self.loss.labels(&batch, &y, true)
+                    }
+                };
                 let outputs = self.model.forward(
                     batch.heightmaps(&batch.input, self.resolution, &device),
                     batch.p_box(&device),
                 );
-                let terms = self.loss.terms(&outputs, &batch, y, true);
+                let terms = self.loss.terms_with(&outputs, &labels);
                 let mut loss: Option<Tensor<1>> = None;
                 for (term, value) in &terms {
                     let scalar: f32 = value.clone().into_scalar();
@@ -532,7 +567,11 @@ impl<'o> Trainer<'o> {
                 sums.total += value as f64;
                 let grads = GradientsParams::from_grads(loss.backward(), &self.model);
                 let model = std::mem::replace(&mut self.model, self.best.clone());
-                let rate = self.learning_rate_at(self.state.optimizer_steps);
+                let rate = self.train_config.learning_rate_schedule.rate(
+                    self.train_config.learning_rate,
+                    self.state.optimizer_steps,
+                    planned_steps,
+                );
                 self.model = self.optimizer.step(rate, model, grads);
                 if let Some(average) = self.average.take() {
                     self.average = Some(crate::model::averaging::blend(average, &self.model.valid(), self.train_config.ema_decay));
@@ -551,7 +590,7 @@ impl<'o> Trainer<'o> {
                 ));
             }
             Ok(())
-        })();
+        });
         self.source = source;
         bar.finish_and_clear();
         result?;
