@@ -653,12 +653,6 @@ pub struct SimulationConfig {
     /// pushes the model picks, the rest drawn from the exploration mix.
     #[serde(skip_serializing_if = "is_one_f64")]
     pub model_push_fraction: f64,
-    /// pushbox's addition (0 = the paper's protocol): the share of collection pushes picked by the
-    /// scripted toward-box policy (of those a driving model does not pick), so that the data
-    /// holds states near a solved table and pushes that reach the box; the rest come from the
-    /// exploration mix.
-    #[serde(skip_serializing_if = "is_zero_f64")]
-    pub scripted_push_fraction: f64,
 }
 
 /// The most probes per state: each costs a push's physics, and a log holds every probe's map.
@@ -720,7 +714,6 @@ impl Default for SimulationConfig {
             probes_per_state: 0,
             probe_rule: ProbeRule::default(),
             model_push_fraction: 1.0,
-            scripted_push_fraction: 0.0,
         }
     }
 }
@@ -960,12 +953,6 @@ impl SimulationConfig {
                 format!("is {}; expected a share in [0, 1]", s.model_push_fraction),
             );
         }
-        if !(0.0..=1.0).contains(&s.scripted_push_fraction) {
-            return field(
-                "simulation.scripted_push_fraction",
-                format!("is {}; expected a share in [0, 1]", s.scripted_push_fraction),
-            );
-        }
         if !(s.canny_low > 0.0 && s.canny_low <= s.canny_high) {
             return field(
                 "simulation.canny_low",
@@ -1132,7 +1119,6 @@ mod tests {
             ("[world]\nbox_inner_width_m = 0.4\n", "world.box_inner_width_m"),
             ("[world]\nbox_inner_width_range_m = [0.1, 0.5]\n", "world.box_inner_width_range_m"),
             ("[simulation]\nrandom_push_fraction = 1.5\n", "simulation.random_push_fraction"),
-            ("[simulation]\nscripted_push_fraction = -0.1\n", "simulation.scripted_push_fraction"),
             ("[simulation]\nmodel_push_fraction = -0.1\n", "simulation.model_push_fraction"),
         ];
         for (text, name) in cases {

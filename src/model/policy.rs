@@ -108,11 +108,11 @@ impl PushPolicy for LearnedPolicy {
 }
 
 /// A round of collection driven by a trained model: with probability `model_push_fraction` the
-/// model's push, else one from the collection mix (scripted pushes and exploration), so that the next round's data holds the
+/// model's push, else one from the exploration mix, so that the next round's data holds the
 /// states the model itself reaches (with their probes) besides the exploration's.
 pub struct ModelExplorationPolicy {
     model: LearnedPolicy,
-    exploration: crate::sim::policy::CollectionPolicy,
+    exploration: crate::sim::policy::ExplorationPolicy,
     model_push_fraction: f64,
 }
 
@@ -120,7 +120,7 @@ impl ModelExplorationPolicy {
     pub fn new(model: LearnedPolicy, model_push_fraction: f64) -> Self {
         Self {
             model,
-            exploration: crate::sim::policy::CollectionPolicy::new(),
+            exploration: crate::sim::policy::ExplorationPolicy::new(None),
             model_push_fraction,
         }
     }

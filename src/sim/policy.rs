@@ -94,41 +94,6 @@ impl PushPolicy for ExplorationPolicy {
     }
 }
 
-/// The policy of a collection run: with probability `simulation.scripted_push_fraction` the
-/// scripted toward-box push (source `policy`), else the exploration mix. At fraction 0 (the
-/// default) it draws nothing of its own, so its episodes are the exploration mix's bit for bit.
-pub struct CollectionPolicy {
-    exploration: ExplorationPolicy,
-    scripted: TowardBoxPolicy,
-}
-
-impl CollectionPolicy {
-    pub fn new() -> Self {
-        Self {
-            exploration: ExplorationPolicy::new(None),
-            scripted: TowardBoxPolicy::new(),
-        }
-    }
-}
-
-impl Default for CollectionPolicy {
-    fn default() -> Self {
-        Self::new()
-    }
-}
-
-impl PushPolicy for CollectionPolicy {
-    fn choose(&mut self, context: &PolicyContext, rng: &mut ChaCha8Rng) -> Result<Choice> {
-        let fraction = context.sim_config.scripted_push_fraction;
-        // One draw per push whatever its outcome, so that the episode's random stream does not
-        // depend on which side won.
-        if fraction > 0.0 && rand::Rng::random::<f64>(rng) < fraction {
-            return self.scripted.choose(context, rng);
-        }
-        self.exploration.choose(context, rng)
-    }
-}
-
 /// The scripted baseline: take the blocks (connected object regions of HM1) nearest the box
 /// first; push each straight at the box's inner centre from just behind its far side, using the
 /// orientation closest to that bearing whose start lies on the table with the fingertip's
@@ -322,44 +287,5 @@ mod tests {
         let context = PolicyContext { banned: &banned, ..context };
         let again = TowardBoxPolicy::new().choose(&context, &mut rng).unwrap();
         assert_ne!(again.action, choice.action);
-    }
-
-    #[test]
-    fn the_collection_mix_draws_nothing_at_share_0_and_is_the_scripted_push_at_share_1() {
-        let world_config = WorldConfig {
-            heightmap_resolution: 64,
-            ..WorldConfig::default()
-        };
-        let placement = BoxPlacement::new(&world_config, TableSide::PlusX, 0.0, 0.15);
-        let base = SimulationConfig::default();
-        let mut world = World::new(&world_config, &base, placement);
-        world.place_block(4, [-0.06, 0.02, world_config.table_height_m + 0.03], 0.0);
-        let mut hm = Vec::new();
-        world.render_hm1(&mut hm);
-        let choose = |share: f64, policy: &mut dyn PushPolicy| {
-            let sim_config = SimulationConfig {
-                scripted_push_fraction: share,
-                ..base.clone()
-            };
-            let context = PolicyContext {
-                hm1: &hm,
-                world: &world,
-                world_config: &world_config,
-                sim_config: &sim_config,
-                banned: &[],
-            };
-            let mut rng = ChaCha8Rng::seed_from_u64(7);
-            let actions: Vec<Action> = (0..20).map(|_| policy.choose(&context, &mut rng).unwrap().action).collect();
-            (actions, rand::Rng::random::<u64>(&mut rng))
-        };
-        // Share 0: the exploration mix's pushes and the same random stream after them.
-        assert_eq!(choose(0.0, &mut CollectionPolicy::new()), choose(0.0, &mut ExplorationPolicy::new(None)));
-        // Share 1: every push is the scripted one.
-        let scripted = choose(1.0, &mut TowardBoxPolicy::new()).0;
-        assert_eq!(choose(1.0, &mut CollectionPolicy::new()).0, scripted);
-        // In between, both kinds occur.
-        let mixed = choose(0.5, &mut CollectionPolicy::new()).0;
-        let from_script = mixed.iter().filter(|a| **a == scripted[0]).count();
-        assert!(from_script > 0 && from_script < mixed.len(), "{from_script} of {} scripted", mixed.len());
     }
 }

@@ -19,7 +19,7 @@ use crate::model::device::ComputeDevice;
 use crate::model::input::InputEncoder;
 use crate::model::policy::{LearnedPolicy, ModelExplorationPolicy};
 use crate::model::saved::{check_model_world, load_model, LoadedModel};
-use crate::sim::policy::{CollectionPolicy, PushPolicy};
+use crate::sim::policy::{ExplorationPolicy, PushPolicy};
 use crate::stages::evaluate::model_identity;
 
 pub use crate::formats::collection::{episode_file_name, RunSummary, MANIFEST};
@@ -123,7 +123,7 @@ pub fn run(options: &SimulateOptions) -> Result<RunSummary> {
                 };
                 let summary = match &driving {
                     Some(d) => episode.run(index, &path, d.policy(&config).as_mut(), true),
-                    None => episode.run(index, &path, &mut CollectionPolicy::new(), false),
+                    None => episode.run(index, &path, &mut ExplorationPolicy::new(None), false),
                 };
                 if let Ok(s) = &summary {
                     let total = pushes_done.fetch_add(s.pushes as u64, std::sync::atomic::Ordering::Relaxed)
@@ -211,5 +211,5 @@ pub fn simulate_episode(
     path: &Path,
 ) -> Result<EpisodeSummary> {
     let run = EpisodeRun { config, config_sha, config_toml, extra_metadata: &[] };
-    run.run(index, path, &mut CollectionPolicy::new(), false)
+    run.run(index, path, &mut ExplorationPolicy::new(None), false)
 }
