@@ -295,3 +295,35 @@ fn a_summary_with_impossible_metrics_is_left_out_naming_the_field() {
         assert_refused(&output, &["summary.json", &format!("metrics.{field}")]);
     }
 }
+
+/// Evaluations in directories of the same name are told apart by their parents, in the tables,
+/// the pairs and the figure files; the same directory given twice is numbered, not merged.
+#[test]
+fn evaluations_of_the_same_name_keep_apart() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut evals = Vec::new();
+    for (parent, policy) in [("a", "random"), ("b", "toward-box")] {
+        let out = dir.path().join(parent).join("eval").join("baseline");
+        run_ok(pushbox().args(["evaluate", "--config"]).arg(tiny_config()).arg("--out").arg(&out).args(["--policy", policy]));
+        evals.push(out);
+    }
+    evals.push(evals[0].clone());
+    let out = dir.path().join("report");
+    run_ok(pushbox().args(["report", "--out"]).arg(&out).args(&evals));
+    let markdown = std::fs::read_to_string(out.join("report.md")).unwrap();
+    for text in ["| a/eval/baseline |", "| b/eval/baseline |", "| a/eval/baseline (2) |", "a/eval/baseline - b/eval/baseline"] {
+        assert!(markdown.contains(text), "the report lacks {text:?}:\n{markdown}");
+    }
+    let figures: Vec<String> = std::fs::read_dir(out.join("figures"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("rollout-"))
+        .collect();
+    for stem in ["rollout-a-eval-baseline-", "rollout-b-eval-baseline-", "rollout-a-eval-baseline--2-"] {
+        assert!(figures.iter().any(|f| f.starts_with(stem)), "no figure {stem}*: {figures:?}");
+    }
+    // Every figure the Markdown names exists: none was overwritten by another's.
+    for name in markdown.split("(figures/").skip(1).map(|rest| rest.split(')').next().unwrap()) {
+        assert!(out.join("figures").join(name).exists(), "{name} is named but missing");
+    }
+}

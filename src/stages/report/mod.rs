@@ -256,7 +256,19 @@ impl Page {
         self.markdown.push('\n');
     }
 
+    /// `name`, or with a number before its extension when a figure of that name exists: two
+    /// figures never share a file.
+    fn unique_figure_name(&self, name: &str) -> String {
+        let taken = |n: &str| self.figures.iter().any(|(f, _)| f == n);
+        if !taken(name) {
+            return name.to_string();
+        }
+        let (stem, extension) = name.rsplit_once('.').unwrap_or((name, ""));
+        (2..).map(|i| format!("{stem}-{i}.{extension}")).find(|n| !taken(n)).expect("some number is free")
+    }
+
     fn svg(&mut self, name: &str, caption: &str, svg: String) {
+        let name = &self.unique_figure_name(name);
         // Inline SVG: drop the XML declaration, keep the element.
         let element = svg.find("<svg").map_or(svg.as_str(), |i| &svg[i..]);
         let _ = writeln!(self.html, "<figure>{element}<figcaption>{}</figcaption></figure>", html_escape(caption));
@@ -265,6 +277,7 @@ impl Page {
     }
 
     fn png(&mut self, name: &str, caption: &str, png: Vec<u8>) {
+        let name = &self.unique_figure_name(name);
         let data = base64::engine::general_purpose::STANDARD.encode(&png);
         let _ = writeln!(
             self.html,
@@ -496,6 +509,7 @@ pub fn run(options: &ReportOptions) -> Result<ReportSummary> {
             problem: format!("no readable evaluation among the {} given: {}", options.evaluations.len(), gaps.join("; ")),
         });
     }
+    disambiguate_names(&mut evaluations);
     crate::output::prepare_dir(&options.out, options.force, is_owned_output)?;
 
     let mut page = Page {
@@ -519,6 +533,51 @@ pub fn run(options: &ReportOptions) -> Result<ReportSummary> {
         figures: page.figures.iter().map(|(n, _)| n.clone()).collect(),
         gaps,
     })
+}
+
+/// Evaluations are named by their directories. Where two share a name (`s1/eval/mhead-visenc`
+/// and `s2/eval/mhead-visenc`), each of them is named by as many of its parent directories as
+/// tell them apart, so that no table row, pair or figure file stands for two of them; the same
+/// directory given twice gets a number.
+fn disambiguate_names(evaluations: &mut [Evaluation]) {
+    let parts: Vec<Vec<String>> = evaluations
+        .iter()
+        .map(|e| {
+            let dir = std::fs::canonicalize(&e.dir).unwrap_or_else(|_| e.dir.clone());
+            dir.components()
+                .filter_map(|c| match c {
+                    std::path::Component::Normal(part) => Some(part.to_string_lossy().into_owned()),
+                    _ => None,
+                })
+                .collect()
+        })
+        .collect();
+    let suffix = |i: usize, depth: usize| parts[i][parts[i].len().saturating_sub(depth)..].join("/");
+    let names: Vec<String> = evaluations.iter().map(|e| e.name.clone()).collect();
+    for (i, name) in names.iter().enumerate() {
+        let group: Vec<usize> = (0..names.len()).filter(|&j| &names[j] == name).collect();
+        if group.len() < 2 {
+            continue;
+        }
+        let longest = group.iter().map(|&j| parts[j].len()).max().unwrap_or(1);
+        let depth = (2..=longest)
+            .find(|&d| group.iter().all(|&j| parts[j] == parts[i] || suffix(j, d) != suffix(i, d)))
+            .unwrap_or(longest);
+        let mut named = suffix(i, depth);
+        if named.is_empty() {
+            named = name.clone();
+        }
+        let twin = group.iter().filter(|&&j| j < i && parts[j] == parts[i]).count();
+        if twin > 0 {
+            named = format!("{named} ({})", twin + 1);
+        }
+        evaluations[i].name = named;
+    }
+}
+
+/// A figure's file name part for an evaluation's name (which may hold `/`).
+fn figure_stem(name: &str) -> String {
+    name.chars().map(|c| if c.is_ascii_alphanumeric() || "._-".contains(c) { c } else { '-' }).collect()
 }
 
 /// Writes the figures, then `report.md`, then `index.html` last (a directory with it is a
@@ -824,7 +883,7 @@ fn score_maps_section(page: &mut Page, evaluations: &[Evaluation], gaps: &mut Ve
         let (Some(model), Some(rollout)) = (&e.model, e.rollouts.first()) else { continue };
         match score_map_figure(model, rollout) {
             Ok((caption, png)) => {
-                page.png(&format!("score-maps-{}.png", e.name), &caption, png);
+                page.png(&format!("score-maps-{}.png", figure_stem(&e.name)), &caption, png);
                 any_maps = true;
             }
             Err(err) => {
@@ -849,7 +908,7 @@ fn rollouts_section(page: &mut Page, evaluations: &[Evaluation], gaps: &mut Vec<
             match rollout_figure(rollout, &e.name) {
                 Ok((caption, png)) => {
                     let stem = rollout.file_stem().unwrap_or_default().to_string_lossy().into_owned();
-                    page.png(&format!("rollout-{}-{stem}.png", e.name), &caption, png);
+                    page.png(&format!("rollout-{}-{stem}.png", figure_stem(&e.name)), &caption, png);
                     any_rollout = true;
                 }
                 Err(err) => {
