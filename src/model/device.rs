@@ -49,7 +49,10 @@ impl ComputeDevice {
         match self {
             ComputeDevice::Cpu => Ok(Device::flex()),
             #[cfg(feature = "cuda")]
-            ComputeDevice::Cuda(index) => Ok(Device::cuda(index)),
+            ComputeDevice::Cuda(index) => {
+                check_cuda_device(index)?;
+                Ok(Device::cuda(index))
+            }
             #[cfg(feature = "wgpu")]
             ComputeDevice::Wgpu => Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
             #[allow(unreachable_patterns)]
@@ -95,6 +98,57 @@ impl FromStr for ComputeDevice {
                 .ok_or_else(invalid),
         }
     }
+}
+
+/// Asks the NVIDIA driver, before burn's CUDA runtime does, whether GPU `index` exists. The
+/// runtime loads the driver on a device thread and panics there when the library is missing, so
+/// a machine without a GPU would otherwise end in a panic instead of an error: the driver is
+/// loaded here as the runtime would load it, and `cuInit` and `cuDeviceGetCount` answer.
+#[cfg(all(feature = "cuda", target_os = "linux"))]
+fn check_cuda_device(index: usize) -> Result<()> {
+    use std::ffi::{c_int, c_uint, CStr};
+    let refuse = |why: String| Err(Error::Invalid(format!("device cuda:{index}: {why}")));
+    let names: [&CStr; 2] = [c"libcuda.so.1", c"libcuda.so"];
+    // SAFETY: dlopen with a valid C string; the handle is never closed (the runtime loads the same
+    // library again and shares it).
+    let Some(driver) = names
+        .iter()
+        .map(|name| unsafe { libc::dlopen(name.as_ptr(), libc::RTLD_NOW | libc::RTLD_LOCAL) })
+        .find(|handle| !handle.is_null())
+    else {
+        return refuse(
+            "the NVIDIA driver library (libcuda.so.1) is not installed here or not on the loader's path \
+             (LD_LIBRARY_PATH): this machine has no usable GPU; use --device cpu"
+                .into(),
+        );
+    };
+    // SAFETY: dlsym on a live handle with valid C strings.
+    let (init, count) = unsafe { (libc::dlsym(driver, c"cuInit".as_ptr()), libc::dlsym(driver, c"cuDeviceGetCount".as_ptr())) };
+    if init.is_null() || count.is_null() {
+        return refuse("the NVIDIA driver library found lacks cuInit or cuDeviceGetCount".into());
+    }
+    // SAFETY: the driver API's signatures: CUresult cuInit(unsigned int) and
+    // CUresult cuDeviceGetCount(int *).
+    let init: unsafe extern "C" fn(c_uint) -> c_int = unsafe { std::mem::transmute(init) };
+    let count: unsafe extern "C" fn(*mut c_int) -> c_int = unsafe { std::mem::transmute(count) };
+    let status = unsafe { init(0) };
+    if status != 0 {
+        return refuse(format!("the NVIDIA driver did not start (cuInit returned CUDA error {status}; 100 means no GPU)"));
+    }
+    let mut devices: c_int = 0;
+    let status = unsafe { count(&mut devices) };
+    if status != 0 {
+        return refuse(format!("the NVIDIA driver could not count its GPUs (CUDA error {status})"));
+    }
+    if index >= devices.max(0) as usize {
+        return refuse(format!("the driver sees {devices} GPU(s); expected an index below that"));
+    }
+    Ok(())
+}
+
+#[cfg(all(feature = "cuda", not(target_os = "linux")))]
+fn check_cuda_device(_index: usize) -> Result<()> {
+    Ok(())
 }
 
 #[cfg(test)]
