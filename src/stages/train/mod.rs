@@ -490,6 +490,16 @@ impl<'o> Trainer<'o> {
             let source = &source;
             let train_episodes = &train_episodes;
             scope.spawn(move || {
+                // The row-parallel fills of `Batch::new` run on a pool of this thread's own, one
+                // thread wide: outside the trainer's pool they would start rayon's global pool, as
+                // wide as the machine, and `--jobs` would no longer bound the threads.
+                let own_pool = match crate::progress::worker_pool(Some(1)) {
+                    Ok(pool) => pool,
+                    Err(e) => {
+                        let _ = sender.send(Err(e));
+                        return;
+                    }
+                };
                 let mut batches = Batches::new(
                     source,
                     train_episodes,
@@ -499,7 +509,7 @@ impl<'o> Trainer<'o> {
                     true,
                     rng,
                 );
-                for _ in 0..total_batches {
+                own_pool.install(|| for _ in 0..total_batches {
                     let prepared = batches.next_batch().map(|rows| {
                         rows.map(|rows| {
                             let symmetries: Option<Vec<Symmetry>> = train_config
@@ -516,7 +526,7 @@ impl<'o> Trainer<'o> {
                     if sender.send(prepared).is_err() || last {
                         break;
                     }
-                }
+                });
             });
             while batches_done < total_batches {
                 let next = receiver
