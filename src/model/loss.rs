@@ -161,29 +161,50 @@ pub struct PreparedLabels {
 }
 
 impl PreparedLabels {
-    fn tensors(&self, device: &Device) -> (Tensor<4>, Tensor<4>) {
-        (
-            Tensor::from_data(TensorData::new(self.weight.clone(), self.shape), device),
-            Tensor::from_data(TensorData::new(self.target.clone(), self.shape), device),
-        )
+    /// The maps as tensors on `device`, for every term that reads them.
+    pub fn on(&self, device: &Device) -> LabelTensors {
+        LabelTensors {
+            weight: Tensor::from_data(TensorData::new(self.weight.clone(), self.shape), device),
+            target: Tensor::from_data(TensorData::new(self.target.clone(), self.shape), device),
+            size: self.shape[0] as f32,
+            mse_constant: self.mse_constant,
+        }
     }
 
     /// The sum of every label's weighted squared error, mean over the batch.
     pub fn mse(&self, prediction: Tensor<4>) -> Tensor<1> {
-        let device = prediction.device();
-        let (weight, target) = self.tensors(&device);
-        let size = self.shape[0] as f32;
-        ((prediction - target).powi_scalar(2) * weight).sum().div_scalar(size).add_scalar(self.mse_constant)
+        self.on(&prediction.device()).mse(prediction)
+    }
+
+    /// The sum of every label's weighted binary cross-entropy on logits, mean over the batch.
+    pub fn bce_with_logits(&self, logits: Tensor<4>) -> Tensor<1> {
+        self.on(&logits.device()).bce_with_logits(logits)
+    }
+}
+
+/// [`PreparedLabels`] on a device: Q and Q_m read the same maps, which are uploaded once.
+pub struct LabelTensors {
+    weight: Tensor<4>,
+    target: Tensor<4>,
+    size: f32,
+    mse_constant: f32,
+}
+
+impl LabelTensors {
+    /// The sum of every label's weighted squared error, mean over the batch.
+    pub fn mse(&self, prediction: Tensor<4>) -> Tensor<1> {
+        ((prediction - self.target.clone()).powi_scalar(2) * self.weight.clone())
+            .sum()
+            .div_scalar(self.size)
+            .add_scalar(self.mse_constant)
     }
 
     /// The sum of every label's weighted binary cross-entropy on logits (stable form
     /// max(x, 0) - x z + log(1 + exp(-|x|))), mean over the batch.
     pub fn bce_with_logits(&self, logits: Tensor<4>) -> Tensor<1> {
-        let device = logits.device();
-        let (weight, label) = self.tensors(&device);
         let softplus = crate::model::fast::softplus_neg_abs(logits.clone(), crate::model::fast::Kernels::Fast);
-        let loss = logits.clone().clamp_min(0.0) - logits * label + softplus;
-        (loss * weight).sum().div_scalar(self.shape[0] as f32)
+        let loss = logits.clone().clamp_min(0.0) - logits * self.target.clone() + softplus;
+        (loss * self.weight.clone()).sum().div_scalar(self.size)
     }
 }
 

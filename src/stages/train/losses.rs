@@ -7,7 +7,7 @@ use burn::tensor::{Device, Int, Tensor};
 
 use super::batches::Batch;
 use crate::config::{LossTerm, TrainConfig};
-use crate::model::loss::{LabelMaps, PreparedLabels};
+use crate::model::loss::{LabelMaps, LabelTensors, PreparedLabels};
 use crate::model::network::Outputs;
 use crate::model::saved::PushModel;
 
@@ -107,30 +107,41 @@ impl LossAssembly {
         };
         let with_kernel = |term: LossTerm| kernel && self.sigma_px.is_some() && self.kernel_terms.contains(&term);
         // Built once per (kernel, label) pair that a term uses: Q and Q_m share theirs.
-        let mut built: [[Option<PreparedLabels>; 2]; 2] = Default::default();
-        let slots = self
+        let mut keys: Vec<(bool, bool)> = Vec::new();
+        let mut maps_built = Vec::new();
+        let terms = self
             .losses
             .iter()
             .map(|&term| {
-                let slot = (with_kernel(term) as usize, (term == LossTerm::M) as usize);
-                built[slot.0][slot.1].get_or_insert_with(|| maps(slot.0 == 1, slot.1 == 1));
-                (term, slot)
+                let key = (with_kernel(term), term == LossTerm::M);
+                let index = keys.iter().position(|&k| k == key).unwrap_or_else(|| {
+                    keys.push(key);
+                    maps_built.push(maps(key.0, key.1));
+                    keys.len() - 1
+                });
+                (term, index)
             })
             .collect();
-        BatchLabels { built, slots }
+        BatchLabels { maps: maps_built, terms }
     }
 
-    /// The loss terms on one batch's outputs, from labels [`LossAssembly::labels`] built.
+    /// The loss terms on one batch's outputs, from labels [`LossAssembly::labels`] built; each
+    /// set of maps goes to the device once, for every term that reads it.
     pub(super) fn terms_with(&self, outputs: &Outputs, labels: &BatchLabels) -> Vec<(LossTerm, Tensor<1>)> {
+        let mut on_device: Vec<Option<LabelTensors>> = labels.maps.iter().map(|_| None).collect();
         labels
-            .slots
+            .terms
             .iter()
-            .map(|&(term, (kernel, change))| {
-                let labels = labels.built[kernel][change].as_ref().expect("built for this term");
+            .map(|&(term, index)| {
+                let prediction = match term {
+                    LossTerm::Q => outputs.q.clone().expect("Q head"),
+                    LossTerm::Qm => outputs.q_masked().expect("both heads"),
+                    LossTerm::M => outputs.mask_logits.clone().expect("mask head"),
+                };
+                let maps = on_device[index].get_or_insert_with(|| labels.maps[index].on(&prediction.device()));
                 let value = match term {
-                    LossTerm::Q => labels.mse(outputs.q.clone().expect("Q head")),
-                    LossTerm::Qm => labels.mse(outputs.q_masked().expect("both heads")),
-                    LossTerm::M => labels.bce_with_logits(outputs.mask_logits.clone().expect("mask head")),
+                    LossTerm::M => maps.bce_with_logits(prediction),
+                    LossTerm::Q | LossTerm::Qm => maps.mse(prediction),
                 };
                 (term, value)
             })
@@ -138,11 +149,11 @@ impl LossAssembly {
     }
 }
 
-/// One batch's label maps per trained term (see [`LossAssembly::labels`]).
+/// One batch's label maps (see [`LossAssembly::labels`]).
 pub(super) struct BatchLabels {
-    built: [[Option<PreparedLabels>; 2]; 2],
-    /// Each trained term, in order, with the (kernel, change) slot of its maps.
-    slots: Vec<(LossTerm, (usize, usize))>,
+    maps: Vec<PreparedLabels>,
+    /// Each trained term, in order, with the index of its maps.
+    terms: Vec<(LossTerm, usize)>,
 }
 
 #[cfg(test)]

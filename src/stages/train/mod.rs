@@ -137,6 +137,11 @@ pub fn run(options: &TrainOptions) -> Result<TrainSummary> {
     crate::progress::worker_pool(options.jobs)?.install(|| Trainer::start(options)?.train())
 }
 
+/// The scheduled step size of optimizer step `step` (0-based) over the run's planned steps.
+fn scheduled_rate(train: &TrainConfig, batches_per_epoch: u64, step: u64) -> f64 {
+    train.learning_rate_schedule.rate(train.learning_rate, step, train.epochs as u64 * batches_per_epoch)
+}
+
 /// A training batch with its label maps, built ahead of the network (see `train_epoch`).
 struct Prepared {
     batch: Batch,
@@ -365,8 +370,7 @@ impl<'o> Trainer<'o> {
 
     /// The scheduled step size of optimizer step `step` (0-based).
     fn learning_rate_at(&self, step: u64) -> f64 {
-        let planned = self.train_config.epochs as u64 * self.batches_per_epoch();
-        self.train_config.learning_rate_schedule.rate(self.train_config.learning_rate, step, planned)
+        scheduled_rate(&self.train_config, self.batches_per_epoch(), step)
     }
 
     fn batches_per_epoch(&self) -> u64 {
@@ -476,7 +480,6 @@ impl<'o> Trainer<'o> {
         let (mut batches_done, mut samples) = (0u64, 0u64);
         let source = std::mem::replace(&mut self.source, Source::Memory(Experiences::default()));
         let train_episodes = self.train_episodes.clone();
-        let planned_steps = self.train_config.epochs as u64 * total_batches;
         // Batches and their label maps are built on a thread of their own, one batch ahead of the
         // network: they depend on the rows alone (and on the live weights only through a
         // double-DQN target, whose labels are then built here, after the batch arrives). The
@@ -577,11 +580,8 @@ impl<'o> Trainer<'o> {
                 sums.total += value as f64;
                 let grads = GradientsParams::from_grads(loss.backward(), &self.model);
                 let model = std::mem::replace(&mut self.model, self.best.clone());
-                let rate = self.train_config.learning_rate_schedule.rate(
-                    self.train_config.learning_rate,
-                    self.state.optimizer_steps,
-                    planned_steps,
-                );
+                // Not `learning_rate_at`: the batch thread holds fields of `self`.
+                let rate = scheduled_rate(&self.train_config, total_batches, self.state.optimizer_steps);
                 self.model = self.optimizer.step(rate, model, grads);
                 if let Some(average) = self.average.take() {
                     self.average = Some(crate::model::averaging::blend(average, &self.model.valid(), self.train_config.ema_decay));
