@@ -685,6 +685,12 @@ pub enum ProbeRule {
     /// Uniform over the pushes that aim at objects: the edge proposals and pushes in all 16
     /// directions from behind object pixels on a 2 cm grid (the greedy oracle's candidates).
     Objects,
+    /// Pushes aimed at the box: a random block pushed from behind toward a random point of the
+    /// box's opening, at a random orientation within 45 degrees of that bearing.
+    TowardBox,
+    /// The exploration mix and `toward_box` by turns: probes 0, 2, 4, ... from the first,
+    /// 1, 3, 5, ... from the second.
+    ExplorationAndBox,
 }
 
 impl ProbeRule {

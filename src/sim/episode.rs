@@ -13,7 +13,7 @@ use crate::error::Result;
 use crate::rewards::RewardModel;
 use crate::sim::oracle::ObjectPushSampler;
 use crate::seed::splitmix64;
-use crate::sim::policy::{Choice, ExplorationPolicy, PolicyContext, PushPolicy};
+use crate::sim::policy::{BoxAimedSampler, Choice, ExplorationPolicy, PolicyContext, PushPolicy};
 use crate::sim::shapes::SHAPE_COUNT;
 use crate::sim::world::{BoxPlacement, PoseSample, PushPlan, PushReport, World};
 use crate::sim::{Action, PushSource};
@@ -201,11 +201,14 @@ pub fn run_episode(spec: &EpisodeSpec, policy: &mut dyn PushPolicy, observer: &m
         edge_pushes: 0,
         probes: 0,
     };
-    let mut prober: Box<dyn PushPolicy> = match rules.probe_rule {
-        ProbeRule::Exploration => Box::new(ExplorationPolicy::new(None)),
-        ProbeRule::Edge => Box::new(ExplorationPolicy::new(Some(0.0))),
-        ProbeRule::Random => Box::new(ExplorationPolicy::new(Some(1.0))),
-        ProbeRule::Objects => Box::new(ObjectPushSampler::new(&config.rewards)),
+    // One prober, or two that take turns (even probe indices the first).
+    let mut probers: Vec<Box<dyn PushPolicy>> = match rules.probe_rule {
+        ProbeRule::Exploration => vec![Box::new(ExplorationPolicy::new(None))],
+        ProbeRule::Edge => vec![Box::new(ExplorationPolicy::new(Some(0.0)))],
+        ProbeRule::Random => vec![Box::new(ExplorationPolicy::new(Some(1.0)))],
+        ProbeRule::Objects => vec![Box::new(ObjectPushSampler::new(&config.rewards))],
+        ProbeRule::TowardBox => vec![Box::new(BoxAimedSampler::new())],
+        ProbeRule::ExplorationAndBox => vec![Box::new(ExplorationPolicy::new(None)), Box::new(BoxAimedSampler::new())],
     };
     let mut probe_hm = Vec::with_capacity(hm.len());
     let mut failed: Vec<Action> = Vec::new();
@@ -246,7 +249,8 @@ pub fn run_episode(spec: &EpisodeSpec, policy: &mut dyn PushPolicy, observer: &m
                     sim_config: sim_cfg,
                     banned: &tried,
                 };
-                let probe_choice = prober.choose(&context, &mut probe_rng)?;
+                let turns = probers.len();
+                let probe_choice = probers[index as usize % turns].choose(&context, &mut probe_rng)?;
                 let mut copy = world.snapshot();
                 let probe_plan = copy.plan_push(probe_choice.action, &hm);
                 let report = copy.push(&probe_plan, |_| {});
@@ -385,7 +389,7 @@ mod tests {
 
     #[test]
     fn probes_leave_the_episode_as_it_was_and_each_equals_that_push_after_a_replay() {
-        for rule in [ProbeRule::Exploration, ProbeRule::Objects] {
+        for rule in [ProbeRule::Exploration, ProbeRule::Objects, ProbeRule::TowardBox, ProbeRule::ExplorationAndBox] {
             probes_of_one_rule_leave_the_episode_and_replay(rule);
         }
     }

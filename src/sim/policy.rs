@@ -4,6 +4,7 @@
 
 use image::{GrayImage, Luma};
 use imageproc::region_labelling::{connected_components, Connectivity};
+use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::config::{SimulationConfig, WorldConfig};
@@ -166,62 +167,129 @@ fn object_regions(context: &PolicyContext) -> Vec<Region> {
         .collect()
 }
 
+/// The orientations within 45 degrees of the bearing from a block to a target, closest first.
+fn orientations_toward(region: &Region, target: (f64, f64)) -> Vec<u32> {
+    let bearing = libm::atan2(target.1 - region.centroid.1, target.0 - region.centroid.0);
+    let mut orientations: Vec<(f64, u32)> = (0..ROTATIONS)
+        .map(|k| {
+            let delta = (push_theta(k) - bearing + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+                - std::f64::consts::PI;
+            (delta.abs(), k)
+        })
+        .filter(|(delta, _)| *delta <= std::f64::consts::FRAC_PI_4 + 1e-9)
+        .collect();
+    orientations.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    orientations.into_iter().map(|(_, k)| k).collect()
+}
+
 impl TowardBoxPolicy {
     /// The push for one block, if one of the admissible orientations works.
     fn push_for(&self, region: &Region, target: (f64, f64), context: &PolicyContext) -> Option<Action> {
-        let frame = &context.world.frame;
-        let w = context.world_config;
-        let n = frame.resolution;
-        let bearing = libm::atan2(target.1 - region.centroid.1, target.0 - region.centroid.0);
-        let mut orientations: Vec<(f64, u32)> = (0..ROTATIONS)
-            .map(|k| {
-                let delta = (push_theta(k) - bearing + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
-                    - std::f64::consts::PI;
-                (delta.abs(), k)
-            })
-            .filter(|(delta, _)| *delta <= std::f64::consts::FRAC_PI_4 + 1e-9)
-            .collect();
-        orientations.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        let half_table = w.table_side_m / 2.0;
-        let window = w.push_height_window_m;
-        let top = (w.table_height_m + 0.001) as f32;
-        for (_, k) in orientations {
-            let theta = push_theta(k);
-            let (dx, dy) = (libm::cos(theta), libm::sin(theta));
-            let (cx, cy) = region.centroid;
-            let back = region
-                .points
-                .iter()
-                .map(|&(x, y)| (x - cx) * dx + (y - cy) * dy)
-                .fold(f64::INFINITY, f64::min);
-            // Stand off from the far side by the fingertip's half-diagonal, then step back a
-            // pixel at a time until the height window sees no object.
-            let mut standoff = libm::hypot(w.pusher_size_m[0], w.pusher_size_m[1]) / 2.0 + 0.002;
-            while standoff <= 0.05 {
-                let (sx, sy) = (cx + (back - standoff) * dx, cy + (back - standoff) * dy);
-                if sx.abs() > half_table - 0.005 || sy.abs() > half_table - 0.005 {
-                    break;
+        push_from_behind(region, &orientations_toward(region, target), context)
+    }
+}
+
+/// The first of `orientations` that can push `region` from behind its far side: the start on
+/// the table, the fingertip's height window clear of objects, and the push not banned.
+fn push_from_behind(region: &Region, orientations: &[u32], context: &PolicyContext) -> Option<Action> {
+    let frame = &context.world.frame;
+    let w = context.world_config;
+    let n = frame.resolution;
+    let half_table = w.table_side_m / 2.0;
+    let window = w.push_height_window_m;
+    let top = (w.table_height_m + 0.001) as f32;
+    for &k in orientations {
+        let theta = push_theta(k);
+        let (dx, dy) = (libm::cos(theta), libm::sin(theta));
+        let (cx, cy) = region.centroid;
+        let back = region
+            .points
+            .iter()
+            .map(|&(x, y)| (x - cx) * dx + (y - cy) * dy)
+            .fold(f64::INFINITY, f64::min);
+        // Stand off from the far side by the fingertip's half-diagonal, then step back a
+        // pixel at a time until the height window sees no object.
+        let mut standoff = libm::hypot(w.pusher_size_m[0], w.pusher_size_m[1]) / 2.0 + 0.002;
+        while standoff <= 0.05 {
+            let (sx, sy) = (cx + (back - standoff) * dx, cy + (back - standoff) * dy);
+            if sx.abs() > half_table - 0.005 || sy.abs() > half_table - 0.005 {
+                break;
+            }
+            let Some((row, col)) = frame.world_to_pixel(sx, sy) else { break };
+            let (px, py) = frame.pixel_center(row, col);
+            let clear = match (frame.centers_within(px - window, px + window), frame.centers_within(py - window, py + window)) {
+                (Some((c0, c1)), Some((r0, r1))) => {
+                    (r0..=r1).all(|r| (c0..=c1).all(|c| context.hm1[r * n + c] <= top))
                 }
-                let Some((row, col)) = frame.world_to_pixel(sx, sy) else { break };
-                let (px, py) = frame.pixel_center(row, col);
-                let clear = match (frame.centers_within(px - window, px + window), frame.centers_within(py - window, py + window)) {
-                    (Some((c0, c1)), Some((r0, r1))) => {
-                        (r0..=r1).all(|r| (c0..=c1).all(|c| context.hm1[r * n + c] <= top))
-                    }
-                    _ => true,
-                };
-                let action = Action {
-                    rotation: k,
-                    row: row as u32,
-                    col: col as u32,
-                };
-                if clear && !context.banned.contains(&action) {
-                    return Some(action);
-                }
-                standoff += frame.pixel_m();
+                _ => true,
+            };
+            let action = Action {
+                rotation: k,
+                row: row as u32,
+                col: col as u32,
+            };
+            if clear && !context.banned.contains(&action) {
+                return Some(action);
+            }
+            standoff += frame.pixel_m();
+        }
+    }
+    None
+}
+
+/// Probe pushes aimed at the box (`simulation.probe_rule = "toward_box"`): a block drawn
+/// uniformly, a target drawn uniformly inside the box's opening (2 cm clear of its walls), and an
+/// orientation drawn uniformly from those within 45 degrees of the bearing, the push starting
+/// behind the block as the scripted baseline's does. Counterfactuals of the pushes that empty the
+/// table, and of their near misses (a block beside the box, on the floor, or part-way there),
+/// which the exploration mix almost never tries. Falls back to the exploration mix when no block
+/// allows such a push.
+pub struct BoxAimedSampler {
+    fallback: ExplorationPolicy,
+}
+
+impl BoxAimedSampler {
+    pub fn new() -> Self {
+        Self { fallback: ExplorationPolicy::new(None) }
+    }
+}
+
+impl Default for BoxAimedSampler {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+/// How far inside the box's inner walls a probe's target lies, at least.
+const BOX_TARGET_MARGIN_M: f64 = 0.02;
+
+impl PushPolicy for BoxAimedSampler {
+    fn choose(&mut self, context: &PolicyContext, rng: &mut ChaCha8Rng) -> Result<Choice> {
+        let mut regions = object_regions(context);
+        let [x0, x1, y0, y1] = context.world.box_placement.inner_rect();
+        let within = |lo: f64, hi: f64, u: f64| {
+            let (lo, hi) = (lo + BOX_TARGET_MARGIN_M, hi - BOX_TARGET_MARGIN_M);
+            if hi > lo {
+                lo + (hi - lo) * u
+            } else {
+                (lo + hi) / 2.0
+            }
+        };
+        while !regions.is_empty() {
+            let region = regions.swap_remove(rng.random_range(0..regions.len()));
+            let target = (within(x0, x1, rng.random::<f64>()), within(y0, y1, rng.random::<f64>()));
+            let mut orientations = orientations_toward(&region, target);
+            if orientations.is_empty() {
+                continue;
+            }
+            // The drawn orientation first, then the rest closest first.
+            let first = orientations.remove(rng.random_range(0..orientations.len()));
+            orientations.insert(0, first);
+            if let Some(action) = push_from_behind(&region, &orientations, context) {
+                return Ok(Choice::plain(action, PushSource::Policy));
             }
         }
-        None
+        self.fallback.choose(context, rng)
     }
 }
 
@@ -287,5 +355,43 @@ mod tests {
         let context = PolicyContext { banned: &banned, ..context };
         let again = TowardBoxPolicy::new().choose(&context, &mut rng).unwrap();
         assert_ne!(again.action, choice.action);
+    }
+
+    #[test]
+    fn box_aimed_probes_push_from_behind_toward_the_box_and_vary() {
+        let world_config = WorldConfig {
+            heightmap_resolution: 64,
+            ..WorldConfig::default()
+        };
+        let sim_config = SimulationConfig::default();
+        let placement = BoxPlacement::new(&world_config, TableSide::PlusX, 0.0, 0.15);
+        let mut world = World::new(&world_config, &sim_config, placement);
+        world.place_block(4, [-0.06, 0.02, world_config.table_height_m + 0.03], 0.0);
+        let mut hm = Vec::new();
+        world.render_hm1(&mut hm);
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut sampler = BoxAimedSampler::new();
+        let mut tried: Vec<Action> = Vec::new();
+        let mut rotations = std::collections::BTreeSet::new();
+        for _ in 0..12 {
+            let context = PolicyContext {
+                hm1: &hm,
+                world: &world,
+                world_config: &world_config,
+                sim_config: &sim_config,
+                banned: &tried,
+            };
+            let choice = sampler.choose(&context, &mut rng).unwrap();
+            assert_eq!(choice.source, PushSource::Policy, "a reachable block is pushed, not the fallback");
+            assert!(!tried.contains(&choice.action), "a banned push was repeated");
+            // Toward the box at +x: within 45 degrees of the bearing to some point of its
+            // opening, so rotations 14, 15, 0, 1 or 2; starting behind the block.
+            assert!([14, 15, 0, 1, 2].contains(&choice.action.rotation), "{:?}", choice.action);
+            let (x, _) = world.frame.pixel_center(choice.action.row as usize, choice.action.col as usize);
+            assert!(x < -0.06 - 0.015, "the push starts at x = {x}, not behind the block");
+            rotations.insert(choice.action.rotation);
+            tried.push(choice.action);
+        }
+        assert!(rotations.len() >= 3, "the orientations do not vary: {rotations:?}");
     }
 }
