@@ -101,7 +101,7 @@ fn net(args: BenchNetArgs) -> Result<()> {
         device: args.device,
     };
     let pool = pushbox::progress::worker_pool(args.jobs)?;
-    let result = pool.install(|| pushbox::tools::bench::bench_net(&options))?;
+    let result = pushbox::progress::install_with_awake_workers(&pool, || pushbox::tools::bench::bench_net(&options))?;
     let peak = if args.peak { pool.install(pushbox::tools::bench::fma_peak_gflops) } else { None };
     let tag = format!(
         "pushbox-{} device={} kernels={} threads={} mode={} res={} F={} C={} head_k={} batch={} params={}",

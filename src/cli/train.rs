@@ -66,7 +66,9 @@ pub struct TrainArgs {
     pub learning_rate_schedule: Option<ScheduleArg>,
     #[command(flatten)]
     pub network: NetworkArgs,
-    /// Worker threads (default: all cores).
+    /// Worker threads (default: all cores). With 2 or more, the workers poll for work for the
+    /// whole training instead of sleeping between operations: give each of several trainings
+    /// run side by side --jobs 1.
     #[arg(long)]
     pub jobs: Option<usize>,
     /// Replace an earlier model in --out.

@@ -134,7 +134,7 @@ fn load_probes(options: &TrainOptions, train: &TrainConfig, resolution: usize) -
 
 /// Runs `train` on a pool of `options.jobs` threads.
 pub fn run(options: &TrainOptions) -> Result<TrainSummary> {
-    crate::progress::worker_pool(options.jobs)?.install(|| Trainer::start(options)?.train())
+    crate::progress::install_with_awake_workers(&crate::progress::worker_pool(options.jobs)?, || Trainer::start(options)?.train())
 }
 
 /// The scheduled step size of optimizer step `step` (0-based) over the run's planned steps.
