@@ -1,6 +1,9 @@
 //! Plumbing shared by the long-running stages: the rayon pool sized by `--jobs` and the
 //! indicatif progress bar on stderr.
 
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Arc;
+
 use crate::error::{Error, Result};
 
 /// A worker pool of `jobs` threads (all cores when None).
@@ -36,15 +39,13 @@ pub fn progress_bar(stage: &str, unit: &str, len: u64, enabled: bool) -> indicat
 /// Which thread runs which part changes nothing in the results: the kernels' bits do not depend
 /// on it.
 pub fn install_with_awake_workers<R: Send>(pool: &rayon::ThreadPool, work: impl FnOnce() -> R + Send) -> R {
-    use std::sync::atomic::Ordering;
-    use std::sync::Arc;
     if pool.current_num_threads() < 2 {
         return pool.install(work);
     }
     pool.install(|| {
         let pollers = Arc::new(Pollers {
-            stop: std::sync::atomic::AtomicBool::new(false),
-            pending: std::sync::atomic::AtomicUsize::new(pool.current_num_threads() - 1),
+            stop: AtomicBool::new(false),
+            pending: AtomicUsize::new(pool.current_num_threads() - 1),
             main: rayon::current_thread_index(),
         });
         for _ in 1..pool.current_num_threads() {
@@ -72,15 +73,14 @@ pub fn install_with_awake_workers<R: Send>(pool: &rayon::ThreadPool, work: impl 
 
 /// The pollers of one [`install_with_awake_workers`] call.
 struct Pollers {
-    stop: std::sync::atomic::AtomicBool,
+    stop: AtomicBool,
     /// Pollers not yet ended.
-    pending: std::sync::atomic::AtomicUsize,
+    pending: AtomicUsize,
     /// The worker that runs the work.
     main: Option<usize>,
 }
 
-fn poll_for_jobs(pollers: std::sync::Arc<Pollers>) {
-    use std::sync::atomic::Ordering;
+fn poll_for_jobs(pollers: Arc<Pollers>) {
     if rayon::current_thread_index() == pollers.main {
         // Never hold the thread that runs the work (it picks spawned jobs up while it waits):
         // hand the poller on to another worker.

@@ -315,19 +315,25 @@ mod tests {
     use crate::sim::world::{BoxPlacement, TableSide};
     use rand::SeedableRng;
 
-    #[test]
-    fn toward_box_pushes_a_lone_block_at_the_box_from_behind() {
+    /// The box on the +x side and one cube left of the table centre, at 64 px: the world and its
+    /// HM1.
+    fn lone_block_left_of_centre() -> (WorldConfig, SimulationConfig, World, Vec<f32>) {
         let world_config = WorldConfig {
             heightmap_resolution: 64,
             ..WorldConfig::default()
         };
         let sim_config = SimulationConfig::default();
-        // Box on the +x side; a cube left of the table centre.
         let placement = BoxPlacement::new(&world_config, TableSide::PlusX, 0.0, 0.15);
         let mut world = World::new(&world_config, &sim_config, placement);
         world.place_block(4, [-0.06, 0.02, world_config.table_height_m + 0.03], 0.0);
         let mut hm = Vec::new();
         world.render_hm1(&mut hm);
+        (world_config, sim_config, world, hm)
+    }
+
+    #[test]
+    fn toward_box_pushes_a_lone_block_at_the_box_from_behind() {
+        let (world_config, sim_config, world, hm) = lone_block_left_of_centre();
         let context = PolicyContext {
             hm1: &hm,
             world: &world,
@@ -359,16 +365,7 @@ mod tests {
 
     #[test]
     fn box_aimed_probes_push_from_behind_toward_the_box_and_vary() {
-        let world_config = WorldConfig {
-            heightmap_resolution: 64,
-            ..WorldConfig::default()
-        };
-        let sim_config = SimulationConfig::default();
-        let placement = BoxPlacement::new(&world_config, TableSide::PlusX, 0.0, 0.15);
-        let mut world = World::new(&world_config, &sim_config, placement);
-        world.place_block(4, [-0.06, 0.02, world_config.table_height_m + 0.03], 0.0);
-        let mut hm = Vec::new();
-        world.render_hm1(&mut hm);
+        let (world_config, sim_config, world, hm) = lone_block_left_of_centre();
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let mut sampler = BoxAimedSampler::new();
         let mut tried: Vec<Action> = Vec::new();
