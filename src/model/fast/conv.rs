@@ -595,7 +595,9 @@ mod tests {
     /// Shapes of every kind the network has and more: partial 16-pixel vectors, a kernel wider
     /// than the image, several row tiles and channel blocks, 1x1 kernels, and channel counts
     /// that are not a multiple of the register blocks (8 forward, 16 / 8 / 4 for the weight
-    /// gradient of 1 / 3 / 5-7 kernels), and a 9x9 kernel (the weight gradient's unblocked copy).
+    /// gradient of 1 / 3 / 5-7 kernels; in the AVX2 copy 4 forward, 8 / 2 / 1), widths whose
+    /// last vector's upper 8 lanes are empty (5, 7, 21) or partial (9), and a 9x9 kernel (the
+    /// weight gradient's unblocked copy).
     const DIRECT_SHAPES: [SameConv; 11] = [
         SameConv { batch: 2, c_in: 3, c_out: 8, height: 6, width: 7, kernel: 3 },
         SameConv { batch: 1, c_in: 5, c_out: 16, height: 9, width: 21, kernel: 5 },

@@ -15,14 +15,19 @@
 //! are bit for bit the same for any thread count; the register blocking (8, `NB`, `CB`) changes
 //! which sums are in flight, never the order of one sum.
 //!
-//! The kernels are written once over a 16-lane vector type ([`Lanes`]) and compiled three times,
-//! one per [`KernelPath`]: AVX-512 registers, two AVX2 registers per 16 lanes with FMA, and plain
-//! arrays with a fused multiply-add per lane. All do the same operations in the same order with
-//! the same reduction tree, so they agree bit for bit, and a result does not depend on the CPU.
+//! The kernels are written once over a 16-lane vector type ([`Lanes`]) and compiled for
+//! AVX-512 registers and for plain arrays with a fused multiply-add per lane; the AVX2 copy
+//! ([`avx2`]) runs the same sums on 8-lane halves with register blocks sized for AVX2's sixteen
+//! registers (the 16-lane blocking would keep most of its accumulators on the stack). All do the
+//! same operations in the same order with the same reduction tree, so they agree bit for bit,
+//! and a result does not depend on the CPU.
 
 use rayon::prelude::*;
 
 use super::conv::{sum_in_fixed_groups, written_by, SameConv, SharedOut};
+
+#[cfg(target_arch = "x86_64")]
+mod avx2;
 
 /// Output channels per forward block (the `c_out % BLOCK == 0` requirement).
 const BLOCK: usize = 8;
@@ -415,7 +420,7 @@ unsafe fn forward_blocks_avx2(
     list: &[Vector],
     out: *mut f32,
 ) {
-    forward_blocks::<Avx2Lanes>(shape, tile, buffer, packed, bias, list, out)
+    avx2::forward_blocks(shape, tile, buffer, packed, bias, list, out)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -427,7 +432,9 @@ unsafe fn weight_kernel_avx512(shape: &SameConv, tile: &Tile, buffer: &[f32], dy
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn weight_kernel_avx2(shape: &SameConv, tile: &Tile, buffer: &[f32], dy: &[f32], list: &[Vector], partial: &mut [f32]) {
-    weight_kernel::<Avx2Lanes>(shape, tile, buffer, dy, list, partial)
+    if !avx2::weight_kernel(shape, tile, buffer, dy, list, partial) {
+        weight_any_kernel::<Avx2Lanes>(shape, tile, buffer, dy, list, partial)
+    }
 }
 
 /// Every block of 8 output channels of an item, its vectors three at a time.
