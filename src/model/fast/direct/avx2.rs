@@ -17,7 +17,7 @@
 
 use std::arch::x86_64::*;
 
-use super::{SameConv, Tile, Vector, BLOCK};
+use super::{avx2_masks, Avx2Lanes, Lanes, SameConv, Tile, Vector, BLOCK};
 
 /// One 8-lane half of a 16-pixel vector: its output row (relative to the item), first column
 /// and valid lanes.
@@ -45,20 +45,12 @@ fn halves(list: &[Vector]) -> (Vec<Half>, Vec<Half>) {
     (low, high)
 }
 
-/// The AVX2 lane mask (all bits set where `mask` has its bit) of 8 lanes.
-#[inline(always)]
-unsafe fn lane_mask(mask: u8) -> __m256i {
-    let bits = _mm256_set1_epi32(mask as i32);
-    let each = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
-    _mm256_cmpeq_epi32(_mm256_and_si256(bits, each), each)
-}
-
 #[inline(always)]
 unsafe fn load_masked(mask: u8, at: *const f32) -> __m256 {
     if mask == u8::MAX {
         _mm256_loadu_ps(at)
     } else {
-        _mm256_maskload_ps(at, lane_mask(mask))
+        _mm256_maskload_ps(at, avx2_masks(mask as u16).0)
     }
 }
 
@@ -67,7 +59,7 @@ unsafe fn store_masked(value: __m256, mask: u8, at: *mut f32) {
     if mask == u8::MAX {
         _mm256_storeu_ps(at, value)
     } else {
-        _mm256_maskstore_ps(at, lane_mask(mask), value)
+        _mm256_maskstore_ps(at, avx2_masks(mask as u16).0, value)
     }
 }
 
@@ -232,16 +224,6 @@ unsafe fn half_sums<const K: usize, const CB: usize>(
     acc
 }
 
-/// The lanes i + 8, i + 4, i + 2 tree of the other copies' 16-lane sum, over lanes 0-7 in `low`
-/// and 8-15 in `high`.
-#[inline(always)]
-unsafe fn sum16(low: __m256, high: __m256) -> f32 {
-    let eight = _mm256_add_ps(low, high);
-    let four = _mm_add_ps(_mm256_castps256_ps128(eight), _mm256_extractf128_ps(eight, 1));
-    let two = _mm_add_ps(four, _mm_movehl_ps(four, four));
-    _mm_cvtss_f32(_mm_add_ss(two, _mm_shuffle_ps(two, two, 1)))
-}
-
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 unsafe fn weight_blocks<const K: usize, const CB: usize>(
@@ -268,7 +250,8 @@ unsafe fn weight_blocks<const K: usize, const CB: usize>(
                 for c in 0..CB {
                     let at = (((first + c) * shape.c_in + ci) * K + ky) * K;
                     for kx in 0..K {
-                        partial[at + kx] += sum16(lows[c][kx], highs[c][kx]);
+                        // Lanes 0-7 and 8-15 as one vector, reduced by the other copies' tree.
+                        partial[at + kx] += Avx2Lanes(lows[c][kx], highs[c][kx]).sum();
                     }
                 }
             }
