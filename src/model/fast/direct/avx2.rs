@@ -13,7 +13,9 @@
 //! multiply-adds over (input channel, ky, kx) from the same start, and each weight-gradient sum
 //! keeps lane i's chain over the item's vectors in order (lanes 0-7 only ever meet low halves,
 //! lanes 8-15 high halves) and is reduced by the same tree. A skipped half would only have
-//! added exact zeros (masked dy lanes times finite tile values) to sums that never hold -0.
+//! added masked (zero) dy lanes times tile values: with finite activations exact zeros, added to
+//! sums that never hold -0, so nothing changes. (With a non-finite activation the copies could
+//! differ in which weight-gradient entries are NaN; training stops on a non-finite loss.)
 
 use std::arch::x86_64::*;
 
