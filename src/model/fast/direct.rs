@@ -384,7 +384,7 @@ unsafe fn forward_item(
         #[cfg(target_arch = "x86_64")]
         KernelPath::Avx512 => forward_blocks_avx512(shape, tile, buffer, packed, bias, list, out),
         #[cfg(target_arch = "x86_64")]
-        KernelPath::Avx2 => forward_blocks_avx2(shape, tile, buffer, packed, bias, list, out),
+        KernelPath::Avx2 => avx2::forward_blocks(shape, tile, buffer, packed, bias, list, out),
         #[cfg(not(target_arch = "x86_64"))]
         KernelPath::Avx512 | KernelPath::Avx2 => unreachable!("only the portable copy runs off x86-64"),
         KernelPath::Portable => forward_blocks::<PortableLanes>(shape, tile, buffer, packed, bias, list, out),
@@ -393,7 +393,8 @@ unsafe fn forward_item(
 
 // One function per instruction set, compiled with its features, into which the generic kernel
 // (`#[inline(always)]`) and its intrinsics inline. (A closure handed to a target-feature function
-// is inlined into it only while it is small; out of line, every intrinsic becomes a call.)
+// is inlined into it only while it is small; out of line, every intrinsic becomes a call.) The
+// AVX2 copy's own kernels ([`avx2`]) are compiled with its features where they are defined.
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
@@ -410,31 +411,9 @@ unsafe fn forward_blocks_avx512(
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn forward_blocks_avx2(
-    shape: &SameConv,
-    tile: &Tile,
-    buffer: &[f32],
-    packed: &[f32],
-    bias: Option<&[f32]>,
-    list: &[Vector],
-    out: *mut f32,
-) {
-    avx2::forward_blocks(shape, tile, buffer, packed, bias, list, out)
-}
-
-#[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn weight_kernel_avx512(shape: &SameConv, tile: &Tile, buffer: &[f32], dy: &[f32], list: &[Vector], partial: &mut [f32]) {
     weight_kernel::<Avx512Lanes>(shape, tile, buffer, dy, list, partial)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn weight_kernel_avx2(shape: &SameConv, tile: &Tile, buffer: &[f32], dy: &[f32], list: &[Vector], partial: &mut [f32]) {
-    if !avx2::weight_kernel(shape, tile, buffer, dy, list, partial) {
-        weight_any_kernel::<Avx2Lanes>(shape, tile, buffer, dy, list, partial)
-    }
 }
 
 /// Every block of 8 output channels of an item, its vectors three at a time.
@@ -570,7 +549,7 @@ unsafe fn weight_item(
         #[cfg(target_arch = "x86_64")]
         KernelPath::Avx512 => weight_kernel_avx512(shape, tile, buffer, dy, list, partial),
         #[cfg(target_arch = "x86_64")]
-        KernelPath::Avx2 => weight_kernel_avx2(shape, tile, buffer, dy, list, partial),
+        KernelPath::Avx2 => avx2::weight_kernel(shape, tile, buffer, dy, list, partial),
         #[cfg(not(target_arch = "x86_64"))]
         KernelPath::Avx512 | KernelPath::Avx2 => unreachable!("only the portable copy runs off x86-64"),
         KernelPath::Portable => weight_kernel::<PortableLanes>(shape, tile, buffer, dy, list, partial),

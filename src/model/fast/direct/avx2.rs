@@ -19,7 +19,7 @@
 
 use std::arch::x86_64::*;
 
-use super::{avx2_masks, Avx2Lanes, Lanes, SameConv, Tile, Vector, BLOCK};
+use super::{avx2_masks, weight_any_kernel, Avx2Lanes, Lanes, SameConv, Tile, Vector, BLOCK};
 
 /// One 8-lane half of a 16-pixel vector: its output row (relative to the item), first column
 /// and valid lanes.
@@ -30,21 +30,16 @@ struct Half {
     mask: u8,
 }
 
-/// The halves of `list` that have a valid lane: low halves (lanes 0-7) in `low`, high halves
-/// (lanes 8-15) in `high`, each in the order of `list`.
-fn halves(list: &[Vector]) -> (Vec<Half>, Vec<Half>) {
-    let mut low = Vec::with_capacity(list.len());
-    let mut high = Vec::with_capacity(list.len());
-    for v in list {
-        let (lo, hi) = ((v.mask & 0xff) as u8, (v.mask >> 8) as u8);
-        if lo != 0 {
-            low.push(Half { row: v.row, col: v.col, mask: lo });
-        }
-        if hi != 0 {
-            high.push(Half { row: v.row, col: v.col + 8, mask: hi });
-        }
-    }
-    (low, high)
+/// The halves of `list` that have a valid lane: the low halves (lanes 0-7) in the order of
+/// `list`, then the high halves (lanes 8-15) in the same order, and where the high ones start.
+fn halves(list: &[Vector]) -> (Vec<Half>, usize) {
+    let mut all = Vec::with_capacity(2 * list.len());
+    let low = |v: &Vector| ((v.mask & 0xff) as u8 != 0).then_some(Half { row: v.row, col: v.col, mask: v.mask as u8 });
+    let high = |v: &Vector| ((v.mask >> 8) != 0).then_some(Half { row: v.row, col: v.col + 8, mask: (v.mask >> 8) as u8 });
+    all.extend(list.iter().filter_map(low));
+    let split = all.len();
+    all.extend(list.iter().filter_map(high));
+    (all, split)
 }
 
 #[inline(always)]
@@ -84,8 +79,8 @@ pub(super) unsafe fn forward_blocks(
     list: &[Vector],
     out: *mut f32,
 ) {
-    let (low, high) = halves(list);
-    let all: Vec<Half> = low.into_iter().chain(high).collect();
+    // Every output lane is its own sum, so the halves' order does not matter here.
+    let (all, _) = halves(list);
     let plane = shape.height * shape.width;
     let block_len = shape.c_in * shape.kernel * shape.kernel * BLOCK;
     for block in 0..shape.c_out.div_ceil(BLOCK) {
@@ -164,8 +159,8 @@ unsafe fn forward_group<const NH: usize>(
     }
 }
 
-/// The AVX2 weight gradient of one item for kernels 1, 3, 5 and 7: the same sums as
-/// [`super::weight_kernel`], bit for bit. Returns false (having done nothing) for other kernels.
+/// The AVX2 weight gradient of one item: the same sums as [`super::weight_kernel`], bit for
+/// bit; kernels 1, 3, 5 and 7 blocked for AVX2, others as the generic unblocked copy.
 ///
 /// # Safety
 /// As [`super::weight_item`]; the CPU has AVX2 and FMA.
@@ -177,14 +172,15 @@ pub(super) unsafe fn weight_kernel(
     dy: &[f32],
     list: &[Vector],
     partial: &mut [f32],
-) -> bool {
-    let (low, high) = halves(list);
+) {
+    let (all, split) = halves(list);
+    let (low, high) = all.split_at(split);
     let c_out = shape.c_out;
     macro_rules! blocked {
         ($k:literal, $cb:literal) => {{
             let blocked = c_out / $cb * $cb;
-            weight_blocks::<$k, $cb>(shape, tile, buffer, dy, &low, &high, partial, 0..blocked);
-            weight_blocks::<$k, 1>(shape, tile, buffer, dy, &low, &high, partial, blocked..c_out);
+            weight_blocks::<$k, $cb>(shape, tile, buffer, dy, low, high, partial, 0..blocked);
+            weight_blocks::<$k, 1>(shape, tile, buffer, dy, low, high, partial, blocked..c_out);
         }};
     }
     match shape.kernel {
@@ -192,9 +188,8 @@ pub(super) unsafe fn weight_kernel(
         3 => blocked!(3, 2),
         5 => blocked!(5, 1),
         7 => blocked!(7, 1),
-        _ => return false,
+        _ => weight_any_kernel::<Avx2Lanes>(shape, tile, buffer, dy, list, partial),
     }
-    true
 }
 
 /// K x CB sums of 8 lanes over `halves` (all low or all high) for channels `first..first + CB`,
