@@ -41,6 +41,21 @@ pub struct EvaluateConfig {
     pub no_change_limit: u32,
     /// Do not repeat a push that changed nothing since the scene last changed (off in the paper).
     pub avoid_failed_repeats: bool,
+    /// With `avoid_failed_repeats`, also avoid the pushes whose start pixel centre lies within
+    /// this many metres (in x and in y) of a failed push's (unset: 0, the push itself only). A
+    /// network's score map is smooth, so after a failed push its maximum is usually next door.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub failed_push_reach_m: Option<f64>,
+    /// With `avoid_failed_repeats`, the orientations within this many steps of a failed push's
+    /// (around the circle of 16) that its ban covers (unset: 0, its own only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub failed_push_reach_rotations: Option<u32>,
+    /// A learned policy's maps as the mean over this many views of the state: the first 1, 2, 4
+    /// or 8 of the tabletop's symmetries in `model::symmetry`'s order (the quarter turns, then
+    /// the mirrored ones), each another scene of the same task, mapped back onto the state's
+    /// pushes (unset: 1, the state alone, as the paper). The network runs once per view.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub symmetry_views: Option<u32>,
     /// Scenarios recorded as MCAP rollouts (the first K).
     pub record: u32,
     /// Bootstrap resamples for the 95% confidence intervals.
@@ -57,7 +72,26 @@ pub struct EvaluateConfig {
 /// `evaluate.oracle_candidates` when unset.
 pub const DEFAULT_ORACLE_CANDIDATES: u32 = 64;
 
+/// Most metres `evaluate.failed_push_reach_m` may be: a third of the quick and paper tables' side.
+pub const MAX_FAILED_PUSH_REACH_M: f64 = 0.1;
+
 impl EvaluateConfig {
+    /// How far the ban of a failed push reaches on a heightmap of `pixel_m` metres per pixel:
+    /// the whole pixels that fit in `failed_push_reach_m`.
+    pub fn ban_reach(&self, pixel_m: f64) -> crate::sim::policy::BanReach {
+        // The small margin keeps a reach of exactly k pixels from rounding down to k - 1.
+        let pixels = (self.failed_push_reach_m.unwrap_or(0.0) / pixel_m + 1e-9).floor();
+        crate::sim::policy::BanReach {
+            pixels: pixels as u32,
+            rotations: self.failed_push_reach_rotations.unwrap_or(0),
+        }
+    }
+
+    /// The symmetries whose views a learned policy averages.
+    pub fn symmetry_views(&self) -> Vec<crate::model::symmetry::Symmetry> {
+        (0..self.symmetry_views.unwrap_or(1) as u8).map(crate::model::symmetry::Symmetry::from_index).collect()
+    }
+
     /// The greedy oracle's candidate cap in effect.
     pub fn oracle_candidates(&self) -> u32 {
         self.oracle_candidates.unwrap_or(DEFAULT_ORACLE_CANDIDATES)
@@ -72,6 +106,9 @@ impl Default for EvaluateConfig {
             max_pushes: 60,
             no_change_limit: 5,
             avoid_failed_repeats: false,
+            failed_push_reach_m: None,
+            failed_push_reach_rotations: None,
+            symmetry_views: None,
             record: 5,
             bootstrap_samples: 2000,
             kernels: Kernels::Fast,
@@ -1009,6 +1046,29 @@ impl EvaluateConfig {
             if value == 0 {
                 return field(name, "is 0; expected a positive count".into());
             }
+        }
+        if let Some(views) = e.symmetry_views {
+            if ![1, 2, 4, 8].contains(&views) {
+                return field("evaluate.symmetry_views", format!("is {views}; expected 1, 2, 4 or 8"));
+            }
+        }
+        let reach_m = e.failed_push_reach_m.unwrap_or(0.0);
+        if !(reach_m.is_finite() && (0.0..=MAX_FAILED_PUSH_REACH_M).contains(&reach_m)) {
+            return field(
+                "evaluate.failed_push_reach_m",
+                format!("is {reach_m}; expected a distance from 0 to {MAX_FAILED_PUSH_REACH_M} m"),
+            );
+        }
+        let rotations = e.failed_push_reach_rotations.unwrap_or(0);
+        if rotations > crate::sim::ROTATIONS / 2 {
+            return field(
+                "evaluate.failed_push_reach_rotations",
+                format!("is {rotations}; expected at most {} (half the circle of {} orientations)", crate::sim::ROTATIONS / 2, crate::sim::ROTATIONS),
+            );
+        }
+        if (reach_m > 0.0 || rotations > 0) && !e.avoid_failed_repeats {
+            let name = if reach_m > 0.0 { "evaluate.failed_push_reach_m" } else { "evaluate.failed_push_reach_rotations" };
+            return field(name, "is set, but evaluate.avoid_failed_repeats is false; expected avoid_failed_repeats = true beside it".into());
         }
         Ok(())
     }

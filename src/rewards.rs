@@ -30,7 +30,7 @@ pub struct TransitionRewards {
 
 impl RewardModel {
     pub fn new(config: &RewardConfig, world: &WorldConfig) -> Self {
-        let frame = HeightmapFrame::new(world.heightmap_resolution as usize, world.workspace_side_m);
+        let frame = HeightmapFrame::of_world(world);
         let scale = config.distance_unit_m / frame.pixel_m();
         let half = world.table_side_m / 2.0;
         Self {

@@ -270,6 +270,69 @@ fn avoiding_failed_repeats_is_an_option_recorded_in_the_summary() {
 }
 
 #[test]
+fn the_reach_of_a_failed_push_and_the_views_are_recorded_and_bad_values_refused_naming_the_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let base = std::fs::read_to_string(tiny_config()).unwrap();
+    let line = "avoid_failed_repeats = false";
+    assert!(base.contains(line), "tiny.toml lacks `{line}`");
+    let config_with = |name: &str, lines: &str| {
+        let path = dir.path().join(name);
+        std::fs::write(&path, base.replacen(line, lines, 1)).unwrap();
+        path
+    };
+    let evaluate_with = |config: &Path, out: &Path| {
+        pushbox()
+            .args(["evaluate", "--policy", "toward-box", "--scenarios", "2", "--record", "0", "--config"])
+            .arg(config)
+            .arg("--out")
+            .arg(out)
+            .output()
+            .unwrap()
+    };
+    let out = dir.path().join("reach");
+    let good = config_with("reach.toml", "avoid_failed_repeats = true\nfailed_push_reach_m = 0.03\nfailed_push_reach_rotations = 1\nsymmetry_views = 2");
+    let output = evaluate_with(&good, &out);
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let rules = &summary(&out)["rules"];
+    assert_eq!((rules["failed_push_reach_m"].as_f64(), rules["failed_push_reach_rotations"].as_u64()), (Some(0.03), Some(1)));
+    assert_eq!(rules["symmetry_views"].as_u64(), Some(2));
+    // Unset, the summary reads as summaries always did.
+    let plain = dir.path().join("plain");
+    evaluate_ok(&plain, &["--policy", "toward-box", "--scenarios", "2", "--record", "0"]);
+    for key in ["failed_push_reach_m", "failed_push_reach_rotations", "symmetry_views"] {
+        assert!(summary(&plain)["rules"].get(key).is_none(), "{key}");
+    }
+    // A model's maps over two views: the run works and records them.
+    let views = dir.path().join("views");
+    let output = pushbox()
+        .args(["evaluate", "--scenarios", "2", "--record", "1", "--config"])
+        .arg(&good)
+        .arg("--model")
+        .arg(model_dir())
+        .arg("--out")
+        .arg(&views)
+        .output()
+        .unwrap();
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    assert_eq!(summary(&views)["rules"]["symmetry_views"].as_u64(), Some(2));
+
+    let bad = dir.path().join("bad");
+    for (lines, wanted) in [
+        ("avoid_failed_repeats = false\nfailed_push_reach_m = 0.03", ["evaluate.failed_push_reach_m", "avoid_failed_repeats = true"]),
+        ("avoid_failed_repeats = false\nfailed_push_reach_rotations = 2", ["evaluate.failed_push_reach_rotations", "avoid_failed_repeats = true"]),
+        ("avoid_failed_repeats = true\nfailed_push_reach_m = -0.01", ["evaluate.failed_push_reach_m", "expected a distance from 0 to 0.1 m"]),
+        ("avoid_failed_repeats = true\nfailed_push_reach_m = 0.5", ["evaluate.failed_push_reach_m", "is 0.5"]),
+        ("avoid_failed_repeats = true\nfailed_push_reach_rotations = 9", ["evaluate.failed_push_reach_rotations", "at most 8"]),
+        ("avoid_failed_repeats = true\nfailed_push_reach_rotations = -1", ["failed_push_reach_rotations", "invalid value"]),
+        ("avoid_failed_repeats = false\nsymmetry_views = 3", ["evaluate.symmetry_views", "is 3; expected 1, 2, 4 or 8"]),
+    ] {
+        let config = config_with("bad.toml", lines);
+        assert_refused(&evaluate_with(&config, &bad), &wanted);
+        assert!(!bad.exists(), "{lines}: an output was left behind");
+    }
+}
+
+#[test]
 fn bad_input_is_refused_with_a_clear_error_and_no_output() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("eval");

@@ -79,7 +79,8 @@ pub fn run(args: SimulateArgs) -> Result<()> {
         progress: true,
     };
     tracing::info!(
-        "simulating {} episodes (seed {}) into {}",
+        "simulating {}{} episodes (seed {}) into {}",
+        options.shard.map_or(String::new(), |(i, n)| format!("shard {i}/{n} of ")),
         options.episodes,
         options.seed,
         options.out.display()

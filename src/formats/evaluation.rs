@@ -74,8 +74,17 @@ pub struct Timing {
 pub struct EvaluationRules {
     pub avoid_failed_repeats: bool,
     pub bootstrap_samples: u32,
+    /// `evaluate.failed_push_reach_m` and `_rotations` when set (absent: the failed push
+    /// itself only, as summaries without them were evaluated).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub failed_push_reach_m: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub failed_push_reach_rotations: Option<u32>,
     pub max_pushes: u32,
     pub no_change_limit: u32,
+    /// `evaluate.symmetry_views` when set (absent: the state alone).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub symmetry_views: Option<u32>,
 }
 
 /// Which model an evaluation ran, and its provenance. Fields in alphabetical order, as above.

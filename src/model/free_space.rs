@@ -48,7 +48,7 @@ pub struct FreeSpace {
 
 impl FreeSpace {
     pub fn new(world: &WorldConfig) -> Self {
-        let frame = HeightmapFrame::new(world.heightmap_resolution as usize, world.workspace_side_m);
+        let frame = HeightmapFrame::of_world(world);
         let pixel = frame.pixel_m();
         let [px, py, _] = world.pusher_size_m;
         let reach_px = ((px * px + py * py).sqrt() / 2.0 + CONTACT_MARGIN_M) / pixel;
@@ -152,7 +152,7 @@ mod tests {
 
     /// HM1 of the bare table with one 4 cm cube centred at world (x, y).
     fn with_cube(world: &WorldConfig, x: f64, y: f64) -> Vec<f32> {
-        let frame = HeightmapFrame::new(world.heightmap_resolution as usize, world.workspace_side_m);
+        let frame = HeightmapFrame::of_world(world);
         let mut map = background(&frame, world);
         let n = frame.resolution;
         for row in 0..n {

@@ -31,7 +31,7 @@ impl InputEncoder {
     pub fn new(world: &WorldConfig, train: &TrainConfig, encoding: Encoding) -> Self {
         Self {
             encoding,
-            frame: HeightmapFrame::new(world.heightmap_resolution as usize, world.workspace_side_m),
+            frame: HeightmapFrame::of_world(world),
             world: world.clone(),
             offset_m: train.heightmap_offset_m as f32,
             scale_m: train.heightmap_scale_m as f32,

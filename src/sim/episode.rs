@@ -13,7 +13,7 @@ use crate::error::Result;
 use crate::rewards::RewardModel;
 use crate::sim::oracle::ObjectPushSampler;
 use crate::seed::splitmix64;
-use crate::sim::policy::{BoxAimedSampler, Choice, ExplorationPolicy, PolicyContext, PushPolicy};
+use crate::sim::policy::{BanReach, Banned, BoxAimedSampler, Choice, ExplorationPolicy, PolicyContext, PushPolicy};
 use crate::sim::shapes::SHAPE_COUNT;
 use crate::sim::world::{BoxPlacement, PoseSample, PushPlan, PushReport, World};
 use crate::sim::{Action, PushSource};
@@ -83,6 +83,8 @@ pub struct EpisodeRules {
     pub no_change_limit: Option<u32>,
     /// Ask the policy not to repeat a push that changed nothing since the scene last changed.
     pub avoid_failed_repeats: bool,
+    /// How far each such ban reaches (the push itself only by default).
+    pub ban_reach: BanReach,
     /// Counterfactual probes before each push (0: none), drawn by `probe_rule`.
     pub probes_per_state: u32,
     pub probe_rule: ProbeRule,
@@ -224,7 +226,7 @@ pub fn run_episode(spec: &EpisodeSpec, policy: &mut dyn PushPolicy, observer: &m
         }
         let t = world.time_ns();
         observer.state(t, resolution, &hm)?;
-        let banned: &[Action] = if rules.avoid_failed_repeats { &failed } else { &[] };
+        let banned = if rules.avoid_failed_repeats { Banned { actions: &failed, reach: rules.ban_reach } } else { Banned::NONE };
         let context = PolicyContext {
             hm1: &hm,
             world: &world,
@@ -247,7 +249,7 @@ pub fn run_episode(spec: &EpisodeSpec, policy: &mut dyn PushPolicy, observer: &m
                     world: &world,
                     world_config: world_cfg,
                     sim_config: sim_cfg,
-                    banned: &tried,
+                    banned: Banned::exact(&tried),
                 };
                 let turns = probers.len();
                 let probe_choice = probers[index as usize % turns].choose(&context, &mut probe_rng)?;
@@ -378,6 +380,7 @@ mod tests {
             max_pushes,
             no_change_limit: None,
             avoid_failed_repeats: false,
+            ban_reach: BanReach::default(),
             probes_per_state,
             probe_rule,
         }
@@ -459,7 +462,7 @@ mod tests {
     impl PushPolicy for Outcomes {
         fn choose(&mut self, context: &PolicyContext, _rng: &mut ChaCha8Rng) -> Result<Choice> {
             let wanted = self.script.remove(0);
-            self.banned_seen.push(context.banned.to_vec());
+            self.banned_seen.push(context.banned.actions.to_vec());
             let resolution = context.world.frame.resolution as u32;
             let mut after = Vec::new();
             for rotation in (0..crate::sim::ROTATIONS).step_by(4) {
@@ -487,7 +490,7 @@ mod tests {
 
     fn stop_rule_episode(script: &[Wanted], max_pushes: u32, avoid_failed_repeats: bool) -> (EpisodeSummary, Outcomes) {
         let config = tiny_config();
-        let rules = EpisodeRules { max_pushes, no_change_limit: Some(5), avoid_failed_repeats, probes_per_state: 0, probe_rule: ProbeRule::Exploration };
+        let rules = EpisodeRules { max_pushes, no_change_limit: Some(5), avoid_failed_repeats, ban_reach: BanReach::default(), probes_per_state: 0, probe_rule: ProbeRule::Exploration };
         let mut policy = Outcomes::new(&config, script);
         let summary = run_episode(&EpisodeSpec { config: &config, index: 0, seed: 5, rules }, &mut policy, &mut ()).unwrap();
         (summary, policy)

@@ -19,6 +19,11 @@ impl HeightmapFrame {
         Self { resolution, side_m }
     }
 
+    /// The frame of a world's heightmaps.
+    pub fn of_world(world: &crate::config::WorldConfig) -> Self {
+        Self::new(world.heightmap_resolution as usize, world.workspace_side_m)
+    }
+
     /// Pixel size s in metres.
     pub fn pixel_m(&self) -> f64 {
         self.side_m / self.resolution as f64

@@ -195,6 +195,7 @@ impl PushPolicy for GreedyOraclePolicy {
 mod tests {
     use super::*;
     use crate::config::SimulationConfig;
+    use crate::sim::policy::Banned;
     use crate::sim::world::{BoxPlacement, TableSide, World};
     use rand::SeedableRng;
 
@@ -217,7 +218,7 @@ mod tests {
         let (world_config, sim_config, world) = scene(&[(4, [half - 0.04, 0.0])]);
         let mut hm = Vec::new();
         world.render_hm1(&mut hm);
-        let context = PolicyContext { hm1: &hm, world: &world, world_config: &world_config, sim_config: &sim_config, banned: &[] };
+        let context = PolicyContext { hm1: &hm, world: &world, world_config: &world_config, sim_config: &sim_config, banned: Banned::NONE };
         let mut oracle = GreedyOraclePolicy::new(&RewardConfig::default(), &world_config, 64);
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let choice = oracle.choose(&context, &mut rng).unwrap();
@@ -244,7 +245,7 @@ mod tests {
         let (world_config, sim_config, world) = scene(&[(0, [-0.05, 0.03]), (4, [0.04, -0.06])]);
         let mut hm = Vec::new();
         world.render_hm1(&mut hm);
-        let context = PolicyContext { hm1: &hm, world: &world, world_config: &world_config, sim_config: &sim_config, banned: &[] };
+        let context = PolicyContext { hm1: &hm, world: &world, world_config: &world_config, sim_config: &sim_config, banned: Banned::NONE };
         let choose = |context: &PolicyContext| {
             let mut oracle = GreedyOraclePolicy::new(&RewardConfig::default(), &world_config, 24);
             let choice = oracle.choose(context, &mut ChaCha8Rng::seed_from_u64(5)).unwrap();
@@ -254,7 +255,7 @@ mod tests {
         assert_eq!(choose(&context), (first, simulated));
         assert_eq!(simulated, 24, "a scene with two blocks has more than 24 candidates, thinned to the cap");
         let banned = [first];
-        let context = PolicyContext { banned: &banned, ..context };
+        let context = PolicyContext { banned: Banned::exact(&banned), ..context };
         assert_ne!(choose(&context).0, first);
     }
 
@@ -266,7 +267,7 @@ mod tests {
         let mut hm = Vec::new();
         world.render_hm1(&mut hm);
         let threshold = RewardConfig::default().object_threshold_m;
-        let context = PolicyContext { hm1: &hm, world: &world, world_config: &world_config, sim_config: &sim_config, banned: &[] };
+        let context = PolicyContext { hm1: &hm, world: &world, world_config: &world_config, sim_config: &sim_config, banned: Banned::NONE };
         let aimed = object_pushes(&context, threshold);
         assert!(aimed.len() > 32, "two blocks give many pushes to aim: {}", aimed.len());
         let draw = |context: &PolicyContext, seed: u64| -> Vec<Action> {
@@ -279,7 +280,7 @@ mod tests {
         assert_eq!(draw(&context, 9), drawn);
         assert_ne!(draw(&context, 10), drawn);
         let banned = drawn.clone();
-        let context = PolicyContext { banned: &banned, ..context };
+        let context = PolicyContext { banned: Banned::exact(&banned), ..context };
         assert!(draw(&context, 9).iter().all(|a| !banned.contains(a)));
     }
 }

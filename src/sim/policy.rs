@@ -21,8 +21,72 @@ pub struct PolicyContext<'a> {
     pub world_config: &'a WorldConfig,
     pub sim_config: &'a SimulationConfig,
     /// Pushes that changed nothing since the scene last changed, when the episode asks policies
-    /// not to repeat them.
-    pub banned: &'a [Action],
+    /// not to repeat them (with the pushes near them, by the episode's reach).
+    pub banned: Banned<'a>,
+}
+
+/// How far the ban of a push that changed nothing reaches: every push whose start pixel lies
+/// within `pixels` of its start pixel in row and in column, at an orientation within `rotations`
+/// steps of its own (around the circle). Zero and zero bans the push itself only.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct BanReach {
+    pub pixels: u32,
+    pub rotations: u32,
+}
+
+/// The pushes a policy must not choose: `actions` and, by `reach`, the pushes near them.
+#[derive(Debug, Clone, Copy)]
+pub struct Banned<'a> {
+    pub actions: &'a [Action],
+    pub reach: BanReach,
+}
+
+impl<'a> Banned<'a> {
+    /// Nothing banned.
+    pub const NONE: Banned<'static> = Banned { actions: &[], reach: BanReach { pixels: 0, rotations: 0 } };
+
+    /// Exactly these pushes.
+    pub fn exact(actions: &'a [Action]) -> Self {
+        Self { actions, reach: BanReach::default() }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.actions.is_empty()
+    }
+
+    pub fn contains(&self, action: &Action) -> bool {
+        self.actions.iter().any(|b| self.reaches(b, action))
+    }
+
+    /// Whether the ban of `failed` covers `action`.
+    fn reaches(&self, failed: &Action, action: &Action) -> bool {
+        let steps = failed.rotation.abs_diff(action.rotation) % ROTATIONS;
+        let steps = steps.min(ROTATIONS - steps);
+        steps <= self.reach.rotations
+            && failed.row.abs_diff(action.row) <= self.reach.pixels
+            && failed.col.abs_diff(action.col) <= self.reach.pixels
+    }
+
+    /// Marks every banned push of a res x res grid in `mask`, indexed (k, row, col) row-major
+    /// as the policies' score maps are: the same set as [`Banned::contains`], without testing
+    /// each of the 16 res^2 pushes against every ban.
+    pub fn mark(&self, resolution: u32, mask: &mut [bool]) {
+        let n = resolution as usize;
+        debug_assert_eq!(mask.len(), ROTATIONS as usize * n * n);
+        let reach = self.reach;
+        let rotations = reach.rotations.min(ROTATIONS / 2) as i64;
+        for failed in self.actions.iter().filter(|a| a.row < resolution && a.col < resolution) {
+            let rows = failed.row.saturating_sub(reach.pixels)..=(failed.row + reach.pixels).min(resolution - 1);
+            let cols = failed.col.saturating_sub(reach.pixels)..=(failed.col + reach.pixels).min(resolution - 1);
+            for dk in -rotations..=rotations {
+                let k = (failed.rotation as i64 + dk).rem_euclid(ROTATIONS as i64) as usize;
+                for row in rows.clone() {
+                    let start = (k * n + row as usize) * n;
+                    mask[start + *cols.start() as usize..=start + *cols.end() as usize].fill(true);
+                }
+            }
+        }
+    }
 }
 
 /// A chosen push, with what a learned policy knew about it.
@@ -339,7 +403,7 @@ mod tests {
             world: &world,
             world_config: &world_config,
             sim_config: &sim_config,
-            banned: &[],
+            banned: Banned::NONE,
         };
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let choice = TowardBoxPolicy::new().choose(&context, &mut rng).unwrap();
@@ -358,7 +422,7 @@ mod tests {
         );
         // A banned push is not repeated.
         let banned = [choice.action];
-        let context = PolicyContext { banned: &banned, ..context };
+        let context = PolicyContext { banned: Banned::exact(&banned), ..context };
         let again = TowardBoxPolicy::new().choose(&context, &mut rng).unwrap();
         assert_ne!(again.action, choice.action);
     }
@@ -376,7 +440,7 @@ mod tests {
                 world: &world,
                 world_config: &world_config,
                 sim_config: &sim_config,
-                banned: &tried,
+                banned: Banned::exact(&tried),
             };
             let choice = sampler.choose(&context, &mut rng).unwrap();
             assert_eq!(choice.source, PushSource::Policy, "a reachable block is pushed, not the fallback");
@@ -390,5 +454,41 @@ mod tests {
             tried.push(choice.action);
         }
         assert!(rotations.len() >= 3, "the orientations do not vary: {rotations:?}");
+    }
+
+    #[test]
+    fn a_ban_covers_the_pushes_within_its_reach_and_its_map_says_the_same() {
+        let n = 10u32;
+        let failed = [Action { rotation: 15, row: 0, col: 7 }, Action { rotation: 3, row: 9, col: 9 }];
+        for (pixels, rotations) in [(0, 0), (1, 0), (2, 1), (3, 2), (12, 8)] {
+            let banned = Banned { actions: &failed, reach: BanReach { pixels, rotations } };
+            let mut mask = vec![false; (ROTATIONS * n * n) as usize];
+            banned.mark(n, &mut mask);
+            let mut covered = 0;
+            for rotation in 0..ROTATIONS {
+                for row in 0..n {
+                    for col in 0..n {
+                        let action = Action { rotation, row, col };
+                        let index = ((rotation * n + row) * n + col) as usize;
+                        assert_eq!(mask[index], banned.contains(&action), "{action:?} at reach ({pixels}, {rotations})");
+                        covered += mask[index] as u32;
+                    }
+                }
+            }
+            // The failed pushes themselves always; around the circle (15 and 0 are neighbours),
+            // clipped at the grid's edges.
+            assert!(failed.iter().all(|a| banned.contains(a)));
+            let expected = match (pixels, rotations) {
+                (0, 0) => 2,
+                (1, 0) => 2 * 3 + 2 * 2,
+                (2, 1) => 3 * (3 * 5) + 3 * (3 * 3),
+                (3, 2) => 5 * (4 * 6) + 5 * (4 * 4),
+                _ => ROTATIONS * n * n,
+            };
+            assert_eq!(covered, expected, "reach ({pixels}, {rotations})");
+        }
+        assert!(Banned::NONE.is_empty() && !Banned::NONE.contains(&failed[0]));
+        let exact = Banned::exact(&failed);
+        assert!(!exact.contains(&Action { rotation: 0, row: 0, col: 7 }), "exact bans reach no neighbour");
     }
 }

@@ -263,7 +263,7 @@ fn pose_of(body: &RigidBody) -> RigidPose {
 impl World {
     /// An empty scene (floor, table, box, parked pusher) for one scenario.
     pub fn new(world: &WorldConfig, sim: &SimulationConfig, box_placement: BoxPlacement) -> Self {
-        let frame = HeightmapFrame::new(world.heightmap_resolution as usize, world.workspace_side_m);
+        let frame = HeightmapFrame::of_world(world);
         let mut physics = PhysicsWorld::new();
         physics.gravity = Vector::new(0.0, 0.0, -9.81);
         let params = &mut physics.integration_parameters;

@@ -28,6 +28,7 @@ use crate::provenance;
 use crate::seed::episode_seed;
 use crate::formats::episode_recorder::{McapRecorder, RecordingContext};
 use crate::formats::experience::DatasetProvenance;
+use crate::sim::frame::HeightmapFrame;
 use crate::sim::episode::{run_episode, EndReason, EpisodeRules, EpisodeSpec, EpisodeSummary};
 use crate::sim::oracle::GreedyOraclePolicy;
 use crate::sim::policy::{Choice, ExplorationPolicy, PolicyContext, PushPolicy, TowardBoxPolicy};
@@ -160,6 +161,7 @@ pub fn run(options: &EvaluateOptions) -> Result<EvaluationSummary> {
         max_pushes: rules_config.max_pushes,
         no_change_limit: Some(rules_config.no_change_limit),
         avoid_failed_repeats: rules_config.avoid_failed_repeats,
+        ban_reach: rules_config.ban_reach(HeightmapFrame::of_world(&options.config.config.world).pixel_m()),
         // Evaluation measures a policy; probes are collection's.
         probes_per_state: 0,
         probe_rule: Default::default(),
@@ -241,11 +243,10 @@ fn roll_out(
     let make_policy = || -> Box<dyn PushPolicy> {
         match (&options.policy, model, &encoder) {
             (PolicyChoice::Model(_), Some(loaded), Some(encoder)) => {
-                Box::new(LearnedPolicy::new(
-                    loaded.model.clone().with_kernels(rules_config.kernels),
-                    encoder.clone(),
-                    device.clone(),
-                ))
+                Box::new(
+                    LearnedPolicy::new(loaded.model.clone().with_kernels(rules_config.kernels), encoder.clone(), device.clone())
+                        .with_views(&rules_config.symmetry_views()),
+                )
             }
             (PolicyChoice::Random, ..) => Box::new(ExplorationPolicy::new(Some(1.0))),
             (PolicyChoice::TowardBox, ..) => Box::new(TowardBoxPolicy::new()),
@@ -403,6 +404,9 @@ fn summarize(
             no_change_limit: rules_config.no_change_limit,
             avoid_failed_repeats: rules.avoid_failed_repeats,
             bootstrap_samples: rules_config.bootstrap_samples,
+            failed_push_reach_m: rules_config.failed_push_reach_m,
+            failed_push_reach_rotations: rules_config.failed_push_reach_rotations,
+            symmetry_views: rules_config.symmetry_views,
         },
         metrics,
         push_cap_hits: end_reasons.get(EndReason::MaxPushes.name()).copied().unwrap_or(0),

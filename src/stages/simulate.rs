@@ -185,6 +185,8 @@ impl EpisodeRun<'_> {
                 max_pushes: config.simulation.max_pushes,
                 no_change_limit: None,
                 avoid_failed_repeats,
+                // The model-driven rounds ban the failed push itself; their data were measured so.
+                ban_reach: Default::default(),
                 probes_per_state: config.simulation.probes_per_state,
                 probe_rule: config.simulation.probe_rule,
             },

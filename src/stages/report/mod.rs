@@ -709,8 +709,20 @@ fn policies_section(page: &mut Page, evaluations: &[Evaluation]) -> Result<()> {
         let mut what = Vec::new();
         if e.summary.rules.avoid_failed_repeats {
             what.push("a push that changed nothing is not repeated until the scene changes (evaluate.avoid_failed_repeats)".to_string());
+            let rules = &e.summary.rules;
+            let (metres, rotations) = (rules.failed_push_reach_m.unwrap_or(0.0), rules.failed_push_reach_rotations.unwrap_or(0));
+            if metres > 0.0 || rotations > 0 {
+                what.push(format!(
+                    "nor a push within {metres} m and {rotations} orientation steps of it (evaluate.failed_push_reach_m, _rotations)"
+                ));
+            }
         }
         if let Some(m) = &e.model {
+            if let Some(views) = e.summary.rules.symmetry_views.filter(|&v| v > 1) {
+                what.push(format!(
+                    "the policy's maps are the mean of {views} symmetric views of each state (evaluate.symmetry_views)"
+                ));
+            }
             what.extend(m.loaded.card.train.additions_to_the_paper());
             what.extend(iterated_collection(&m.loaded.card));
         }
