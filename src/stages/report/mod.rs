@@ -713,7 +713,7 @@ fn policies_section(page: &mut Page, evaluations: &[Evaluation]) -> Result<()> {
             let (metres, rotations) = (rules.failed_push_reach_m.unwrap_or(0.0), rules.failed_push_reach_rotations.unwrap_or(0));
             if metres > 0.0 || rotations > 0 {
                 what.push(format!(
-                    "nor a push within {metres} m and {rotations} orientation steps of it (evaluate.failed_push_reach_m, _rotations)"
+                    "nor a push starting within {metres} m of it at an orientation up to {rotations} of 16 steps away (evaluate.failed_push_reach_m, _rotations)"
                 ));
             }
         }
