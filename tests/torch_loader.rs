@@ -30,6 +30,27 @@ fn the_pytorch_loader_reproduces_every_variant_and_encoding() {
             pairs.push((name, model, eval));
         }
     }
+    // The policy with the quick profiles' reading of the score map: wider bans, eight views.
+    let base = std::fs::read_to_string(tiny_config()).unwrap();
+    let line = "avoid_failed_repeats = false";
+    assert!(base.contains(line), "tiny.toml lacks `{line}`");
+    let views_config = dir.path().join("tiny-views.toml");
+    let rules = "avoid_failed_repeats = true\nfailed_push_reach_m = 0.04\nfailed_push_reach_rotations = 1\nsymmetry_views = 8";
+    std::fs::write(&views_config, base.replacen(line, rules, 1)).unwrap();
+    let (name, model) = (pairs[7].0.clone(), pairs[7].1.clone());
+    assert_eq!(name, "mhead-visenc");
+    let eval = dir.path().join("eval").join("mhead-visenc-views");
+    run_ok(
+        pushbox()
+            .args(["evaluate", "--config"])
+            .arg(&views_config)
+            .arg("--model")
+            .arg(&model)
+            .arg("--out")
+            .arg(&eval)
+            .args(["--scenarios", "3", "--record", "3"]),
+    );
+    pairs.push((name, model, eval));
     let onnx = dir.path().join("onnx");
     std::fs::create_dir_all(&onnx).unwrap();
     let mut command = std::process::Command::new(torch_python());
@@ -47,6 +68,7 @@ fn the_pytorch_loader_reproduces_every_variant_and_encoding() {
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
     assert_eq!(lines.len(), pairs.len());
+    assert_eq!(lines.last().unwrap()["views"], 8, "the last pair is checked with its eight views");
     for (line, (name, ..)) in lines.iter().zip(&pairs) {
         // The measured differences, for `cargo test --test torch_loader -- --nocapture`.
         eprintln!("{line}");

@@ -23,7 +23,7 @@ from .network import ROTATIONS, PushNetwork
 CARD_FORMAT = "pushbox-model"
 CARD_FORMAT_VERSIONS = (2,)
 
-__all__ = ["PushboxModel", "load", "encode_input", "choose_push", "ROTATIONS"]
+__all__ = ["PushboxModel", "load", "encode_input", "view_maps", "choose_push", "ROTATIONS"]
 
 
 class CardError(ValueError):
@@ -129,17 +129,89 @@ def encode_input(card, hm1, box_uv, box_side, box_inner_width_m):
     return torch.from_numpy(x.reshape(1, 1, res, res)), torch.from_numpy(p)
 
 
-def choose_push(score, banned=()):
+def _symmetry(index):
+    """Symmetry `index` in 0..8 of pushbox's order (`src/model/symmetry.rs`): (mirror, turns),
+    the mirror x -> -x first, then counter-clockwise quarter turns."""
+    return index >= 4, index % 4
+
+
+def _view_of_action(mirror, turns, k, row, col, res):
+    """Where push (k, row, col) goes under the symmetry; works on numpy arrays too."""
+    if mirror:
+        col = res - 1 - col
+        k = (ROTATIONS + ROTATIONS // 2 - k) % ROTATIONS
+    for _ in range(turns):
+        row, col = col, res - 1 - row
+    return (k + turns * ROTATIONS // 4) % ROTATIONS, row, col
+
+
+def view_maps(model, hm1, box_uv, box_side, box_inner_width_m, views=1):
+    """The maps `evaluate`'s policy reads with `evaluate.symmetry_views = views` (1, 2, 4 or 8):
+    the network's q, mask and score [16, res, res] on each of the first `views` of the tabletop's
+    symmetric views of the state, mapped back onto the state's own pushes and averaged in view
+    order (one view: the network's own maps). Arguments as `encode_input`."""
+    if views not in (1, 2, 4, 8):
+        raise ValueError(f"views is {views}; expected 1, 2, 4 or 8")
+    res = model.card["network"]["resolution"]
+    last = np.float32(res - 1)
+    hm = np.array(hm1, dtype=np.float32).reshape(res, res)
+    inputs, boxes = [], []
+    for index in range(views):
+        mirror, turns = _symmetry(index)
+        moved = hm[:, ::-1] if mirror else hm
+        u, v = np.float32(box_uv[0]), np.float32(box_uv[1])
+        side = box_side % 4
+        if mirror:
+            u, side = last - u, (6 - side) % 4
+        for _ in range(turns):
+            moved = np.rot90(moved, -1)
+            u, v = last - v, u
+        x, p = encode_input(model.card, np.ascontiguousarray(moved), (u, v), (side + turns) % 4, box_inner_width_m)
+        inputs.append(x)
+        boxes.append(p)
+    with torch.no_grad():
+        out = model(torch.cat(inputs), torch.cat(boxes))
+    k, row, col = np.meshgrid(np.arange(ROTATIONS), np.arange(res), np.arange(res), indexing="ij")
+    averaged = {}
+    for name, maps in out.items():
+        if maps is None:
+            averaged[name] = None
+            continue
+        maps = maps.numpy()
+        if views == 1:
+            averaged[name] = torch.from_numpy(maps[0].copy())
+            continue
+        total = np.zeros((ROTATIONS, res, res), dtype=np.float32)
+        for index in range(views):
+            k2, row2, col2 = _view_of_action(*_symmetry(index), k, row, col, res)
+            total = total + maps[index][k2, row2, col2]
+        averaged[name] = torch.from_numpy(total * np.float32(1.0 / views))
+    return averaged
+
+
+def choose_push(score, banned=(), reach=(0, 0)):
     """The push `evaluate`'s policy takes from a score map [16, res, res]: the first maximum in
     (rotation, row, col) order, skipping NaN and the `banned` (rotation, row, col) pushes (those
-    that changed nothing since the scene last changed). Returns (rotation, row, col)."""
+    that changed nothing since the scene last changed) with, by `reach` = (pixels, rotation
+    steps), every push whose start pixel is within that many pixels in row and in column at an
+    orientation within that many steps around the circle (`evaluate.failed_push_reach_m` in
+    pixels, floored, and `evaluate.failed_push_reach_rotations`). Should the bans cover every
+    push, they are ignored, as pushbox does. Returns (rotation, row, col)."""
     flat = score.detach().reshape(-1).to(torch.float32).clone()
     res = score.shape[-1]
     plane = res * res
     flat[torch.isnan(flat)] = -math.inf
-    for k, row, col in banned:
-        flat[k * plane + row * res + col] = -math.inf
     if bool(torch.isinf(flat).all()) and bool((flat < 0).all()):
-        raise ValueError("the score map holds no number outside the banned pushes")
-    index = int(torch.argmax(flat))  # the first maximum
+        raise ValueError("the score map holds no number")
+    pixels, steps = reach
+    steps = min(steps, ROTATIONS // 2)
+    cube = flat.clone().reshape(ROTATIONS, res, res)
+    for k, row, col in banned:
+        for dk in range(-steps, steps + 1):
+            kk = (k + dk) % ROTATIONS
+            cube[kk, max(0, row - pixels) : row + pixels + 1, max(0, col - pixels) : col + pixels + 1] = -math.inf
+    candidates = cube.reshape(-1)
+    if bool(torch.isinf(candidates).all()) and bool((candidates < 0).all()):
+        candidates = flat
+    index = int(torch.argmax(candidates))  # the first maximum
     return index // plane, (index % plane) // res, index % res

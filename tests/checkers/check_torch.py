@@ -2,7 +2,8 @@
 state of every recorded rollout of a model's evaluation, the loader's input, network and policy
 must give the Q and mask values `/push` logged at the chosen push, the score map `/policy/score`
 logged for the chosen orientation, and the same chosen push (with the pushes that changed nothing
-since the last change banned, as `evaluate.avoid_failed_repeats` does). With --onnx, the same for
+since the last change banned, as `evaluate.avoid_failed_repeats` does, with the reach and the
+symmetric views of the rollout's `[evaluate]` settings). With --onnx, the same for
 the ONNX export run by onnxruntime. Prints one JSON object; exits non-zero on any difference.
 
 usage: check_torch.py [--onnx-dir DIR] MODEL_DIR EVAL_DIR [MODEL_DIR EVAL_DIR ...]
@@ -65,6 +66,16 @@ def main():
         print(json.dumps(check(model_dir, eval_dir, onnx_path)))
 
 
+def is_banned(push, banned, reach):
+    """Whether `choose_push` with these bans and this reach skips `push`."""
+    pixels, steps = reach
+    for k, row, col in banned:
+        turn = abs(push[0] - k) % pushbox_torch.ROTATIONS
+        if min(turn, pushbox_torch.ROTATIONS - turn) <= steps and abs(push[1] - row) <= pixels and abs(push[2] - col) <= pixels:
+            return True
+    return False
+
+
 def check(model_dir, eval_dir, onnx_path):
     model = pushbox_torch.load(model_dir)
     session = None
@@ -76,7 +87,7 @@ def check(model_dir, eval_dir, onnx_path):
     rollouts = sorted(glob.glob(os.path.join(eval_dir, "rollouts", "*.mcap")))
     if not rollouts:
         fail(f"{eval_dir}: no recorded rollouts")
-    states, worst_q, worst_score, worst_onnx = 0, 0.0, 0.0, 0.0
+    states, ties, worst_q, worst_score, worst_onnx = 0, 0, 0.0, 0.0, 0.0
     for path in rollouts:
         episode, config, heightmaps, pushes, scores = read_rollout(path)
         if len(scores) != len(pushes):
@@ -86,7 +97,10 @@ def check(model_dir, eval_dir, onnx_path):
         rewards = config.get("rewards", {})
         threshold = np.float32(rewards.get("change_threshold_m", 0.001))
         tau = rewards.get("tau_mask_px_224", 450.0) * (0.002 / pixel) ** 2
-        avoid = config.get("evaluate", {}).get("avoid_failed_repeats", False)
+        rules = config.get("evaluate", {})
+        avoid = rules.get("avoid_failed_repeats", False)
+        reach = (math.floor(rules.get("failed_push_reach_m", 0.0) / pixel + 1e-9), rules.get("failed_push_reach_rotations", 0))
+        views = rules.get("symmetry_views", 1)
         banned = []
         for step, push in enumerate(pushes):
             x, p = pushbox_torch.encode_input(
@@ -98,10 +112,23 @@ def check(model_dir, eval_dir, onnx_path):
             )
             with torch.no_grad():
                 out = model(x, p)
+            if views > 1:
+                # The policy's maps are the views' means; the ONNX check below stays on the state's own.
+                box = ((float(episode["box_u"]), float(episode["box_v"])), int(episode["box_side"]), float(episode["box_inner_width_m"]))
+                averaged = pushbox_torch.view_maps(model, heightmaps[step], *box, views=views)
+                out = dict(out, **{name: None if m is None else m.unsqueeze(0) for name, m in averaged.items()}, plain=out)
             logged = (push.rotation, push.row, push.col)
-            chosen = pushbox_torch.choose_push(out["score"][0], banned if avoid else ())
+            chosen = pushbox_torch.choose_push(out["score"][0], banned if avoid else (), reach)
             if chosen != logged:
-                fail(f"{path} step {step}: the loader chooses {chosen}, pushbox pushed {logged}")
+                # Averaged views sum in another rounding than pushbox's, and the views of a nearly
+                # symmetric scene give nearly equal scores at symmetric pushes: a push that ties the
+                # loader's maximum to float tolerance, and is not banned, is the same choice.
+                tie = views > 1 and not is_banned(logged, banned if avoid else (), reach) and close(
+                    float(out["score"][0][chosen]), float(out["score"][0][logged])
+                )
+                if not tie:
+                    fail(f"{path} step {step}: the loader chooses {chosen}, pushbox pushed {logged}")
+                ties += 1
             k, row, col = logged
             q = float(out["q"][0, k, row, col])
             if not close(q, push.q_value):
@@ -124,7 +151,7 @@ def check(model_dir, eval_dir, onnx_path):
                 wanted = {i.name for i in session.get_inputs()}
                 feed = {name: t.numpy() for name, t in (("heightmap", x), ("p_box", p)) if name in wanted}
                 onnx_score = session.run(["score"], feed)[0]
-                reference = out["score"].numpy()
+                reference = out.get("plain", out)["score"].numpy()
                 onnx_difference = float(np.abs(onnx_score - reference).max()) / max(float(np.abs(reference).max()), 1e-6)
                 if onnx_difference > RELATIVE:
                     fail(f"{path} step {step}: the ONNX score differs from PyTorch's by {onnx_difference:.2e}")
@@ -138,6 +165,8 @@ def check(model_dir, eval_dir, onnx_path):
         "encoding": model.card["network"]["encoding"],
         "rollouts": len(rollouts),
         "states": states,
+        "views": views,
+        "tied_choices": ties,
         "worst_q_relative": worst_q,
         "worst_score_relative": worst_score,
         "worst_onnx_relative": worst_onnx if session is not None else None,
