@@ -7,6 +7,20 @@ mod common;
 
 use common::*;
 
+/// Evaluates `model` on three scenarios with `config`, recording all three rollouts into `eval`.
+fn evaluate_recorded(config: &std::path::Path, model: &std::path::Path, eval: &std::path::Path) {
+    run_ok(
+        pushbox()
+            .args(["evaluate", "--config"])
+            .arg(config)
+            .arg("--model")
+            .arg(model)
+            .arg("--out")
+            .arg(eval)
+            .args(["--scenarios", "3", "--record", "3"]),
+    );
+}
+
 #[test]
 fn the_pytorch_loader_reproduces_every_variant_and_encoding() {
     let dir = tempfile::tempdir().unwrap();
@@ -17,16 +31,7 @@ fn the_pytorch_loader_reproduces_every_variant_and_encoding() {
             let model = dir.path().join("models").join(&name);
             run_ok(&mut train_tiny_command(&model, &["--model", variant, "--encoding", encoding, "--seed", "3"]));
             let eval = dir.path().join("eval").join(&name);
-            run_ok(
-                pushbox()
-                    .args(["evaluate", "--config"])
-                    .arg(tiny_config())
-                    .arg("--model")
-                    .arg(&model)
-                    .arg("--out")
-                    .arg(&eval)
-                    .args(["--scenarios", "3", "--record", "3"]),
-            );
+            evaluate_recorded(&tiny_config(), &model, &eval);
             pairs.push((name, model, eval));
         }
     }
@@ -40,16 +45,7 @@ fn the_pytorch_loader_reproduces_every_variant_and_encoding() {
     let (name, model) = (pairs[7].0.clone(), pairs[7].1.clone());
     assert_eq!(name, "mhead-visenc");
     let eval = dir.path().join("eval").join("mhead-visenc-views");
-    run_ok(
-        pushbox()
-            .args(["evaluate", "--config"])
-            .arg(&views_config)
-            .arg("--model")
-            .arg(&model)
-            .arg("--out")
-            .arg(&eval)
-            .args(["--scenarios", "3", "--record", "3"]),
-    );
+    evaluate_recorded(&views_config, &model, &eval);
     pairs.push((name, model, eval));
     let onnx = dir.path().join("onnx");
     std::fs::create_dir_all(&onnx).unwrap();

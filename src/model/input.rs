@@ -17,6 +17,19 @@ pub struct BoxInfo {
     pub inner_width_m: f32,
 }
 
+impl BoxInfo {
+    /// The box of a simulated world, as a policy sees it.
+    pub fn of_world(world: &crate::sim::world::World) -> Self {
+        let (x, y) = world.box_placement.p_box_m();
+        let (u, v) = world.frame.world_to_uv(x, y);
+        Self {
+            uv: [u as f32, v as f32],
+            side: world.box_placement.side as u8,
+            inner_width_m: world.box_placement.inner_width_m as f32,
+        }
+    }
+}
+
 /// Builds network inputs from stored heightmaps.
 #[derive(Debug, Clone)]
 pub struct InputEncoder {

@@ -129,15 +129,7 @@ impl LearnedPolicy {
 impl PushPolicy for LearnedPolicy {
     fn choose(&mut self, context: &PolicyContext, _rng: &mut ChaCha8Rng) -> Result<Choice> {
         let started = Instant::now();
-        let world = context.world;
-        let (x, y) = world.box_placement.p_box_m();
-        let (u, v) = world.frame.world_to_uv(x, y);
-        let info = BoxInfo {
-            uv: [u as f32, v as f32],
-            side: world.box_placement.side as u8,
-            inner_width_m: world.box_placement.inner_width_m as f32,
-        };
-        let maps = self.maps(context.hm1, &info)?;
+        let maps = self.maps(context.hm1, &BoxInfo::of_world(context.world))?;
         let n = self.encoder.resolution();
         let plane = n * n;
         let mut banned = vec![false; maps.score.len()];
@@ -219,29 +211,30 @@ mod tests {
     use crate::sim::world::{BoxPlacement, TableSide, World};
     use rand::SeedableRng;
 
+    /// An untrained MHead VisEnc network at `n` px, its encoder, and a world with one block on the
+    /// table and the box at `side`, with its HM1.
+    fn untrained_network_and_scene(n: u32, side: TableSide, offset_m: f64, yaw: f64) -> (PushModel, InputEncoder, WorldConfig, SimulationConfig, World, Vec<f32>) {
+        let world_config = WorldConfig { heightmap_resolution: n, ..WorldConfig::default() };
+        let sim_config = SimulationConfig::default();
+        let train = TrainConfig { model: Variant::MHead, front_channels: 4, channels: 8, head_kernel: 3, ..TrainConfig::default() };
+        let (net, mask_net) = network_configs(&train, n as usize);
+        let model = PushModel::new(&net, mask_net.as_ref(), &Device::flex());
+        let encoder = InputEncoder::new(&world_config, &train, Encoding::VisEnc);
+        let mut world = World::new(&world_config, &sim_config, BoxPlacement::new(&world_config, side, offset_m, 0.15));
+        world.place_block(4, [-0.06, 0.02, world_config.table_height_m + 0.03], yaw);
+        let mut hm = Vec::new();
+        world.render_hm1(&mut hm);
+        (model, encoder, world_config, sim_config, world, hm)
+    }
+
     /// After a ban the policy takes the first maximum of the score map outside the banned
     /// pushes, the failed push's neighbours included.
     #[test]
     fn the_policy_takes_the_best_push_outside_the_reach_of_the_bans() {
         let n = 32u32;
-        let device = Device::flex();
-        let world_config = WorldConfig { heightmap_resolution: n, ..WorldConfig::default() };
-        let sim_config = SimulationConfig::default();
-        let train = TrainConfig { model: Variant::MHead, front_channels: 4, channels: 8, head_kernel: 3, ..TrainConfig::default() };
-        let (net, mask_net) = network_configs(&train, n as usize);
-        let mut policy = LearnedPolicy::new(
-            PushModel::new(&net, mask_net.as_ref(), &device),
-            InputEncoder::new(&world_config, &train, Encoding::VisEnc),
-            device,
-        );
-        let mut world = World::new(&world_config, &sim_config, BoxPlacement::new(&world_config, TableSide::PlusX, 0.0, 0.15));
-        world.place_block(4, [-0.06, 0.02, world_config.table_height_m + 0.03], 0.0);
-        let mut hm = Vec::new();
-        world.render_hm1(&mut hm);
-        let (x, y) = world.box_placement.p_box_m();
-        let (u, v) = world.frame.world_to_uv(x, y);
-        let info = BoxInfo { uv: [u as f32, v as f32], side: world.box_placement.side as u8, inner_width_m: world.box_placement.inner_width_m as f32 };
-        let score = policy.maps(&hm, &info).unwrap().score;
+        let (model, encoder, world_config, sim_config, world, hm) = untrained_network_and_scene(n, TableSide::PlusX, 0.0, 0.0);
+        let mut policy = LearnedPolicy::new(model, encoder, Device::flex());
+        let score = policy.maps(&hm, &BoxInfo::of_world(&world)).unwrap().score;
         let index_of = |a: &Action| ((a.rotation * n + a.row) * n + a.col) as usize;
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let context = |banned| PolicyContext { hm1: &hm, world: &world, world_config: &world_config, sim_config: &sim_config, banned };
@@ -268,23 +261,12 @@ mod tests {
     #[test]
     fn the_views_average_into_maps_that_move_with_the_state() {
         let n = 16usize;
+        let (model, encoder, _, _, world, hm) = untrained_network_and_scene(n as u32, TableSide::PlusY, 0.03, 0.4);
         let device = Device::flex();
-        let world_config = WorldConfig { heightmap_resolution: n as u32, ..WorldConfig::default() };
-        let sim_config = SimulationConfig::default();
-        let train = TrainConfig { model: Variant::MHead, front_channels: 4, channels: 8, head_kernel: 3, ..TrainConfig::default() };
-        let (net, mask_net) = network_configs(&train, n);
-        let model = PushModel::new(&net, mask_net.as_ref(), &device);
-        let encoder = InputEncoder::new(&world_config, &train, Encoding::VisEnc);
         let plain = LearnedPolicy::new(model.clone(), encoder.clone(), device.clone());
         let all: Vec<Symmetry> = (0..8).map(Symmetry::from_index).collect();
         let averaged = LearnedPolicy::new(model, encoder, device).with_views(&all);
-        let mut world = World::new(&world_config, &sim_config, BoxPlacement::new(&world_config, TableSide::PlusY, 0.03, 0.15));
-        world.place_block(4, [-0.06, 0.02, world_config.table_height_m + 0.03], 0.4);
-        let mut hm = Vec::new();
-        world.render_hm1(&mut hm);
-        let (x, y) = world.box_placement.p_box_m();
-        let (u, v) = world.frame.world_to_uv(x, y);
-        let info = BoxInfo { uv: [u as f32, v as f32], side: world.box_placement.side as u8, inner_width_m: 0.15 };
+        let info = BoxInfo::of_world(&world);
         let one = plain.maps(&hm, &info).unwrap();
         let direct = plain.model.forward(
             Tensor::<4>::from_data(TensorData::new({ let mut i = Vec::new(); plain.encoder.push_input(&mut i, &hm, &info); i }, [1, 1, n, n]), &plain.device),
