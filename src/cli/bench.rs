@@ -50,8 +50,8 @@ pub struct BenchNetArgs {
     /// Worker threads (default: all cores).
     #[arg(long)]
     pub jobs: Option<usize>,
-    /// Also measure this machine's multiply-add peak on the same threads (an AVX-512 FMA loop,
-    /// 0.3 s) and print the network's fraction of it.
+    /// Also measure this machine's multiply-add peak on the same threads (an FMA loop at the
+    /// CPU's widest vectors, AVX-512 or AVX2, 0.3 s) and print the network's fraction of it.
     #[arg(long)]
     pub peak: bool,
 }

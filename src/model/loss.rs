@@ -193,7 +193,7 @@ pub struct LabelTensors {
 impl LabelTensors {
     /// The sum of every label's weighted squared error, mean over the batch.
     pub fn mse(&self, prediction: Tensor<4>) -> Tensor<1> {
-        ((prediction - self.target.clone()).powi_scalar(2) * self.weight.clone())
+        crate::model::fast::weighted_square_error(prediction, self.target.clone(), self.weight.clone(), crate::model::fast::Kernels::Fast)
             .sum()
             .div_scalar(self.size)
             .add_scalar(self.mse_constant)

@@ -16,7 +16,7 @@ use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
-use crate::model::fast::{batch_norm, conv2d, max_pool2x2, sigmoid, upsample2x, Kernels};
+use crate::model::fast::{add, batch_norm, conv2d, max_pool2x2, mul, sigmoid, upsample2x, Kernels};
 use crate::sim::ROTATIONS;
 
 /// Hourglass levels: the bottleneck is res / 2^LEVELS.
@@ -90,7 +90,7 @@ impl Residual {
             Some(c) => conv2d(c, x, kernels),
             None => x,
         };
-        batch_norm(&self.out_bn, body + shortcut, true, kernels)
+        batch_norm(&self.out_bn, add(body, shortcut, kernels), true, kernels)
     }
 }
 
@@ -207,7 +207,7 @@ impl Outputs {
     /// Q_m = Q (Hadamard) M, when both heads exist.
     pub fn q_masked(&self) -> Option<Tensor<4>> {
         match (&self.q, &self.mask) {
-            (Some(q), Some(m)) => Some(q.clone() * m.clone()),
+            (Some(q), Some(m)) => Some(mul(q.clone(), m.clone(), Kernels::Fast)),
             _ => None,
         }
     }
@@ -299,7 +299,7 @@ impl PushNetwork {
         x = self.bottleneck.forward(x, kernels);
         let mut target_up = target;
         for level in (0..LEVELS).rev() {
-            x = upsample2x(&self.up, x, kernels) + skips[level].clone();
+            x = add(upsample2x(&self.up, x, kernels), skips[level].clone(), kernels);
             if let Some(t) = target_up.take() {
                 let t = upsample2x(&self.up, t, kernels);
                 x = Tensor::cat(vec![x, t.clone()], 1);

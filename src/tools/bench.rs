@@ -305,21 +305,27 @@ pub fn bench_net(options: &NetBenchOptions) -> Result<NetBenchResult> {
 const PEAK_SECONDS: f64 = 0.3;
 
 /// This machine's f32 multiply-add throughput in GFLOP/s on every thread of the current rayon
-/// pool at once: each runs independent chains of 16-lane AVX-512 fused multiply-adds (enough
-/// chains to cover the instruction's latency on two FMA units). `None` without AVX-512.
+/// pool at once: each runs independent chains of fused multiply-adds (enough chains to cover the
+/// instruction's latency on two FMA units) at the widest vectors the CPU has, 16 lanes with
+/// AVX-512F, else 8 with AVX2 and FMA. `None` on a CPU with neither.
 pub fn fma_peak_gflops() -> Option<f64> {
     #[cfg(target_arch = "x86_64")]
     {
-        if !crate::model::fast::path::KernelPath::Avx512.runs_here() {
+        use crate::model::fast::path::KernelPath;
+        let chains: unsafe fn(usize) -> f64 = if KernelPath::Avx512.runs_here() {
+            fma_chains_avx512
+        } else if KernelPath::Avx2.runs_here() {
+            fma_chains_avx2
+        } else {
             return None;
-        }
+        };
         let started = Instant::now();
         let flops: Vec<f64> = rayon::broadcast(|_| {
             let mut flops = 0.0;
             let begun = Instant::now();
             while begun.elapsed().as_secs_f64() < PEAK_SECONDS {
-                // SAFETY: AVX-512F was checked above.
-                flops += unsafe { fma_chains(1 << 20) };
+                // SAFETY: the CPU's support for the chosen instructions was checked above.
+                flops += unsafe { chains(1 << 20) };
             }
             flops
         });
@@ -334,7 +340,7 @@ pub fn fma_peak_gflops() -> Option<f64> {
 /// `rounds` rounds of 16 independent 16-lane FMAs; returns the floating-point operations done.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn fma_chains(rounds: usize) -> f64 {
+unsafe fn fma_chains_avx512(rounds: usize) -> f64 {
     use std::arch::x86_64::*;
     const CHAINS: usize = 16;
     let mut acc = [_mm512_set1_ps(1.0); CHAINS];
@@ -351,4 +357,29 @@ unsafe fn fma_chains(rounds: usize) -> f64 {
     // Keeps the loop from being optimized away.
     std::hint::black_box(_mm512_reduce_add_ps(total));
     (rounds * CHAINS * 16 * 2) as f64
+}
+
+/// `rounds` rounds of 12 independent 8-lane FMAs (12 of AVX2's 16 registers, the rest for the
+/// two operands); returns the floating-point operations done.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn fma_chains_avx2(rounds: usize) -> f64 {
+    use std::arch::x86_64::*;
+    const CHAINS: usize = 12;
+    let mut acc = [_mm256_set1_ps(1.0); CHAINS];
+    let (a, b) = (_mm256_set1_ps(0.999_999), _mm256_set1_ps(1e-7));
+    for _ in 0..rounds {
+        for chain in acc.iter_mut() {
+            *chain = _mm256_fmadd_ps(*chain, a, b);
+        }
+    }
+    let mut total = _mm256_setzero_ps();
+    for chain in acc {
+        total = _mm256_add_ps(total, chain);
+    }
+    let mut lanes = [0f32; 8];
+    _mm256_storeu_ps(lanes.as_mut_ptr(), total);
+    // Keeps the loop from being optimized away.
+    std::hint::black_box(lanes);
+    (rounds * CHAINS * 8 * 2) as f64
 }

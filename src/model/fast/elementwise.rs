@@ -1,5 +1,7 @@
-//! The network's element-wise transcendental functions (the mask head's sigmoid, the
-//! cross-entropy's softplus term) computed with the `libm` crate, forward and backward.
+//! The network's element-wise operations: the transcendental functions (the mask head's sigmoid,
+//! the cross-entropy's softplus term) computed with the `libm` crate, forward and backward, and
+//! the residual and skip additions, in parallel chunks (burn Flex adds on one thread, a serial
+//! stretch between parallel kernels).
 //!
 //! Burn computes exp and log through the C library, whose x86-64 builds pick a different code
 //! path on CPUs with FMA; the results may then differ in the last bit, and a model's training
@@ -44,21 +46,85 @@ pub fn softplus_neg_abs_derivative(x: f32) -> f32 {
 
 /// `f` of every value, in parallel chunks (each value on its own, so the split changes nothing).
 pub fn map(values: &[f32], f: impl Fn(f32) -> f32 + Sync) -> Vec<f32> {
-    let mut out = vec![0.0f32; values.len()];
-    out.par_chunks_mut(CHUNK).zip(values.par_chunks(CHUNK)).for_each(|(out, values)| {
-        out.iter_mut().zip(values).for_each(|(o, &v)| *o = f(v));
+    let mut out = Vec::with_capacity(values.len());
+    out.spare_capacity_mut().par_chunks_mut(CHUNK).zip(values.par_chunks(CHUNK)).for_each(|(out, values)| {
+        out.iter_mut().zip(values).for_each(|(o, &v)| {
+            o.write(f(v));
+        });
     });
+    // SAFETY: the chunks cover all `values.len()` slots and each slot was written above.
+    unsafe { out.set_len(values.len()) };
     out
 }
 
 /// `f(a_i, b_i)` of every pair, in parallel chunks.
 pub fn map2(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Sync) -> Vec<f32> {
     assert_eq!(a.len(), b.len(), "element-wise operands differ in length");
-    let mut out = vec![0.0f32; a.len()];
-    out.par_chunks_mut(CHUNK).zip(a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK))).for_each(|(out, (a, b))| {
-        out.iter_mut().zip(a.iter().zip(b)).for_each(|(o, (&x, &y))| *o = f(x, y));
+    let mut out = Vec::with_capacity(a.len());
+    out.spare_capacity_mut().par_chunks_mut(CHUNK).zip(a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK))).for_each(|(out, (a, b))| {
+        out.iter_mut().zip(a.iter().zip(b)).for_each(|(o, (&x, &y))| {
+            o.write(f(x, y));
+        });
     });
+    // SAFETY: the chunks cover all `a.len()` slots and each slot was written above.
+    unsafe { out.set_len(a.len()) };
     out
+}
+
+/// a + b, value by value: one rounding each, so the same bits as burn's addition.
+pub fn add(a: &[f32], b: &[f32]) -> Vec<f32> {
+    map2(a, b, |x, y| x + y)
+}
+
+/// `f(a_i, b_i, c_i)` of every triple, in parallel chunks.
+pub fn map3(a: &[f32], b: &[f32], c: &[f32], f: impl Fn(f32, f32, f32) -> f32 + Sync) -> Vec<f32> {
+    assert!(a.len() == b.len() && a.len() == c.len(), "element-wise operands differ in length");
+    let mut out = Vec::with_capacity(a.len());
+    out.spare_capacity_mut()
+        .par_chunks_mut(CHUNK)
+        .zip(a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK).zip(c.par_chunks(CHUNK))))
+        .for_each(|(out, (a, (b, c)))| {
+            for (o, ((&x, &y), &z)) in out.iter_mut().zip(a.iter().zip(b).zip(c)) {
+                o.write(f(x, y, z));
+            }
+        });
+    // SAFETY: the chunks cover all `a.len()` slots and each slot was written above.
+    unsafe { out.set_len(a.len()) };
+    out
+}
+
+/// The weighted squared error ((p - t)(p - t)) w of one value, rounded where burn's
+/// `(p - t).powi_scalar(2) * w` rounds (its square is a product of the difference with itself).
+#[inline]
+pub fn weighted_square_error(p: f32, t: f32, w: f32) -> f32 {
+    let d = p - t;
+    (d * d) * w
+}
+
+/// [`weighted_square_error_gradient`] of every value, in parallel chunks.
+pub fn weighted_square_error_gradients(p: &[f32], t: &[f32], w: &[f32], g: &[f32]) -> Vec<f32> {
+    assert!(p.len() == t.len() && p.len() == w.len() && p.len() == g.len(), "element-wise operands differ in length");
+    let mut out = Vec::with_capacity(p.len());
+    out.spare_capacity_mut()
+        .par_chunks_mut(CHUNK)
+        .zip(p.par_chunks(CHUNK).zip(t.par_chunks(CHUNK)).zip(w.par_chunks(CHUNK).zip(g.par_chunks(CHUNK))))
+        .for_each(|(out, ((p, t), (w, g)))| {
+            for (i, o) in out.iter_mut().enumerate() {
+                o.write(weighted_square_error_gradient(p[i], t[i], w[i], g[i]));
+            }
+        });
+    // SAFETY: the chunks cover all `p.len()` slots and each slot was written above.
+    unsafe { out.set_len(p.len()) };
+    out
+}
+
+/// d/dp of [`weighted_square_error`] times the output's gradient g, as burn's autodiff forms it:
+/// the product's gradient g w, times the difference once for each factor of the square, the two
+/// added.
+#[inline]
+pub fn weighted_square_error_gradient(p: f32, t: f32, w: f32, g: f32) -> f32 {
+    let (d, gs) = (p - t, g * w);
+    gs * d + gs * d
 }
 
 #[cfg(test)]
@@ -94,5 +160,41 @@ mod tests {
         let one: Vec<u32> = run(1).into_iter().map(f32::to_bits).collect();
         let three: Vec<u32> = run(3).into_iter().map(f32::to_bits).collect();
         assert_eq!(one, three);
+    }
+
+    #[test]
+    fn the_square_error_and_its_gradient_are_burns_expression() {
+        use burn::tensor::{Tensor, TensorData};
+        let device = burn::tensor::Device::flex().autodiff();
+        let n = 257;
+        let values = |seed: f32| -> Vec<f32> { (0..n).map(|i| ((i as f32 + seed) * 0.731).sin() * 3.0).collect() };
+        let (p, t, w, g) = (values(0.0), values(1.0), values(2.0).iter().map(|v| v.abs()).collect::<Vec<_>>(), values(3.0));
+        let tensor = |v: &[f32]| Tensor::<1>::from_data(TensorData::new(v.to_vec(), [n]), &device);
+        let prediction = tensor(&p).require_grad();
+        let e = (prediction.clone() - tensor(&t)).powi_scalar(2) * tensor(&w);
+        let grads = (e.clone() * tensor(&g)).sum().backward();
+        let burn_e: Vec<f32> = e.into_data().try_to_vec().unwrap();
+        let burn_gp: Vec<f32> = prediction.grad(&grads).unwrap().into_data().try_to_vec().unwrap();
+        for i in 0..n {
+            assert_eq!(weighted_square_error(p[i], t[i], w[i]).to_bits(), burn_e[i].to_bits(), "value {i}");
+            assert_eq!(weighted_square_error_gradient(p[i], t[i], w[i], g[i]).to_bits(), burn_gp[i].to_bits(), "gradient {i}");
+        }
+    }
+
+    #[test]
+    fn add_is_every_pair_summed_for_any_length_and_thread_count() {
+        // Lengths below, at and around the chunk size, and one of several chunks with a tail.
+        for len in [0, 1, 7, CHUNK - 1, CHUNK, CHUNK + 1, 3 * CHUNK + 5] {
+            let a: Vec<f32> = (0..len).map(|i| (i as f32 * 0.37).sin() * 1e3).collect();
+            let b: Vec<f32> = (0..len).map(|i| (i as f32 * 1.91).cos() * 1e-2).collect();
+            for threads in [1, 3] {
+                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+                let sum = pool.install(|| add(&a, &b));
+                assert_eq!(sum.len(), len);
+                for i in 0..len {
+                    assert_eq!(sum[i].to_bits(), (a[i] + b[i]).to_bits(), "len {len}, value {i}, {threads} threads");
+                }
+            }
+        }
     }
 }

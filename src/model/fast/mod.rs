@@ -96,6 +96,16 @@ pub trait FastOps: Backend {
     /// x2 bilinear upsampling with aligned corners over [b, c, h, w].
     fn upsample2x(x: FloatTensor<Self>) -> FloatTensor<Self>;
 
+    /// a + b for two tensors of the same shape (see [`elementwise::add`]).
+    fn add(a: FloatTensor<Self>, b: FloatTensor<Self>) -> FloatTensor<Self>;
+
+    /// a * b for two tensors of the same shape.
+    fn mul(a: FloatTensor<Self>, b: FloatTensor<Self>) -> FloatTensor<Self>;
+
+    /// ((p - t)(p - t)) w for three tensors of the same shape (see
+    /// [`elementwise::weighted_square_error`]).
+    fn weighted_square_error(p: FloatTensor<Self>, t: FloatTensor<Self>, w: FloatTensor<Self>) -> FloatTensor<Self>;
+
     /// The logistic function of every value (see [`elementwise`]).
     fn sigmoid(x: FloatTensor<Self>) -> FloatTensor<Self>;
 
@@ -195,6 +205,21 @@ fn flex_map2(a: &FlexTensor, b: &FlexTensor, f: impl Fn(f32, f32) -> f32 + Sync)
     flex_tensor(elementwise::map2(&contiguous_values(a), &contiguous_values(b), f), shape_of(a))
 }
 
+fn flex_add(a: &FlexTensor, b: &FlexTensor) -> FlexTensor {
+    assert_eq!(shape_of(a), shape_of(b), "fast add: operands of different shapes");
+    flex_tensor(elementwise::add(&contiguous_values(a), &contiguous_values(b)), shape_of(a))
+}
+
+fn flex_mul(a: &FlexTensor, b: &FlexTensor) -> FlexTensor {
+    assert_eq!(shape_of(a), shape_of(b), "fast mul: operands of different shapes");
+    flex_map2(a, b, |x, y| x * y)
+}
+
+fn flex_map3(a: &FlexTensor, b: &FlexTensor, c: &FlexTensor, f: impl Fn(f32, f32, f32) -> f32 + Sync) -> FlexTensor {
+    assert!(shape_of(a) == shape_of(b) && shape_of(a) == shape_of(c), "fast element-wise op: operands of different shapes");
+    flex_tensor(elementwise::map3(&contiguous_values(a), &contiguous_values(b), &contiguous_values(c), f), shape_of(a))
+}
+
 fn flex_upsample2x(x: &FlexTensor) -> FlexTensor {
     let [batch, channels, height, width] = dims4(x);
     flex_tensor(planes(x).upsample2x(&contiguous_values(x)), vec![batch, channels, 2 * height, 2 * width])
@@ -223,6 +248,18 @@ impl FastOps for Flex {
 
     fn same_conv2d(x: FlexTensor, weight: FlexTensor, bias: FlexTensor) -> FlexTensor {
         flex_same_conv2d(&x, &weight, &bias)
+    }
+
+    fn add(a: FlexTensor, b: FlexTensor) -> FlexTensor {
+        flex_add(&a, &b)
+    }
+
+    fn mul(a: FlexTensor, b: FlexTensor) -> FlexTensor {
+        flex_mul(&a, &b)
+    }
+
+    fn weighted_square_error(p: FlexTensor, t: FlexTensor, w: FlexTensor) -> FlexTensor {
+        flex_map3(&p, &t, &w, elementwise::weighted_square_error)
     }
 
     fn sigmoid(x: FlexTensor) -> FlexTensor {
@@ -362,6 +399,84 @@ impl Backward<Flex, 1> for Upsample2xBackward {
 }
 
 #[derive(Debug)]
+struct AddBackward;
+
+impl Backward<Flex, 2> for AddBackward {
+    type State = ();
+
+    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let [node_a, node_b] = ops.parents;
+        let grad_y: FlexTensor = grads.consume::<Flex>(&ops.node);
+        // Both operands receive the output's gradient, as from burn's own addition.
+        match (node_a, node_b) {
+            (Some(a), Some(b)) => {
+                grads.register::<Flex>(a.id, grad_y.clone());
+                grads.register::<Flex>(b.id, grad_y);
+            }
+            (Some(node), None) | (None, Some(node)) => grads.register::<Flex>(node.id, grad_y),
+            (None, None) => {}
+        }
+    }
+}
+
+#[derive(Debug)]
+struct MulBackward;
+
+impl Backward<Flex, 2> for MulBackward {
+    /// Both operands.
+    type State = (FlexTensor, FlexTensor);
+
+    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let [node_a, node_b] = ops.parents;
+        let grad_y: FlexTensor = grads.consume::<Flex>(&ops.node);
+        let (a, b) = ops.state;
+        // In burn's order: the left operand's gradient first (g b), then the right's (g a).
+        if let Some(node) = node_a {
+            grads.register::<Flex>(node.id, flex_map2(&grad_y, &b, |g, b| g * b));
+        }
+        if let Some(node) = node_b {
+            grads.register::<Flex>(node.id, flex_map2(&grad_y, &a, |g, a| g * a));
+        }
+    }
+}
+
+#[derive(Debug)]
+struct WeightedSquareErrorBackward;
+
+impl Backward<Flex, 3> for WeightedSquareErrorBackward {
+    /// The prediction, target and weight.
+    type State = (FlexTensor, FlexTensor, FlexTensor);
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let [node_p, node_t, node_w] = ops.parents;
+        let grad_y: FlexTensor = grads.consume::<Flex>(&ops.node);
+        let (p, t, w) = ops.state;
+        if node_p.is_some() || node_t.is_some() {
+            let grad_p = flex_tensor(
+                elementwise::weighted_square_error_gradients(
+                    &contiguous_values(&p),
+                    &contiguous_values(&t),
+                    &contiguous_values(&w),
+                    &contiguous_values(&grad_y),
+                ),
+                shape_of(&p),
+            );
+            // The difference's gradient goes to the target negated, as from burn's subtraction.
+            if let Some(node) = node_t {
+                grads.register::<Flex>(node.id, flex_map(&grad_p, |g| -g));
+            }
+            if let Some(node) = node_p {
+                grads.register::<Flex>(node.id, grad_p);
+            }
+        }
+        if let Some(node) = node_w {
+            // g times the square, as from burn's product.
+            grads.register::<Flex>(node.id, flex_map3(&p, &t, &grad_y, |p, t, g| g * ((p - t) * (p - t))));
+        }
+    }
+}
+
+#[derive(Debug)]
 struct SigmoidBackward;
 
 impl Backward<Flex, 1> for SigmoidBackward {
@@ -395,6 +510,29 @@ impl Backward<Flex, 1> for SoftplusNegAbsBackward {
 }
 
 impl<C: CheckpointStrategy> FastOps for Autodiff<Flex, C> {
+    fn add(a: FloatTensor<Self>, b: FloatTensor<Self>) -> FloatTensor<Self> {
+        let sum = flex_add(a.primitive(), b.primitive());
+        AddBackward.prepare::<C>([a.node(), b.node()]).compute_bound().stateless(sum)
+    }
+
+    fn mul(a: FloatTensor<Self>, b: FloatTensor<Self>) -> FloatTensor<Self> {
+        match MulBackward.prepare::<C>([a.node(), b.node()]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let y = flex_mul(a.primitive(), b.primitive());
+                prep.finish((a.primitive().clone(), b.primitive().clone()), y)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(flex_mul(a.primitive(), b.primitive())),
+        }
+    }
+
+    fn weighted_square_error(p: FloatTensor<Self>, t: FloatTensor<Self>, w: FloatTensor<Self>) -> FloatTensor<Self> {
+        let y = flex_map3(p.primitive(), t.primitive(), w.primitive(), elementwise::weighted_square_error);
+        match WeightedSquareErrorBackward.prepare::<C>([p.node(), t.node(), w.node()]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => prep.finish((p.primitive().clone(), t.primitive().clone(), w.primitive().clone()), y),
+            OpsKind::UnTracked(prep) => prep.finish(y),
+        }
+    }
+
     fn sigmoid(x: FloatTensor<Self>) -> FloatTensor<Self> {
         match SigmoidBackward.prepare::<C>([x.node()]).compute_bound().stateful() {
             OpsKind::Tracked(prep) => {
@@ -590,21 +728,48 @@ pub fn batch_norm(bn: &BatchNorm, x: Tensor<4>, relu: bool, kernels: Kernels) ->
     );
     let (mean, variance) = (Tensor::<1>::from_dispatch(mean), Tensor::<1>::from_dispatch(variance));
     let device = mean.device();
-    let running_mean = bn
-        .running_mean
-        .value_sync()
-        .to_device(&device)
-        .mul_scalar(1.0 - bn.momentum)
-        .add(mean.detach().mul_scalar(bn.momentum));
-    let running_var = bn
-        .running_var
-        .value_sync()
-        .to_device(&device)
-        .mul_scalar(1.0 - bn.momentum)
-        .add(variance.detach().mul_scalar(bn.momentum));
-    bn.running_mean.update(running_mean.detach());
-    bn.running_var.update(running_var.detach());
+    bn.running_mean.update(running_update(bn.running_mean.value_sync(), mean, bn.momentum, &device));
+    bn.running_var.update(running_update(bn.running_var.value_sync(), variance, bn.momentum, &device));
     Tensor::from_dispatch(y)
+}
+
+/// burn's `BatchNorm` update of a running statistic, `running * (1 - momentum) + batch *
+/// momentum`, on the host values: each product and the sum rounded once in f32, with the
+/// momentum rounded to f32 as burn's scalar operations round it, so the bits are those of its
+/// four tensor operations, without their dispatch through autodiff for a vector of a few dozen
+/// values per layer and step.
+fn running_update(running: Tensor<1>, batch: Tensor<1>, momentum: f64, device: &burn::tensor::Device) -> Tensor<1> {
+    let values = |t: Tensor<1>| t.into_data().try_to_vec::<f32>().expect("the network runs in f32");
+    let (keep, take) = ((1.0 - momentum) as f32, momentum as f32);
+    let updated: Vec<f32> = values(running).iter().zip(values(batch.detach())).map(|(&r, b)| r * keep + b * take).collect();
+    let len = updated.len();
+    Tensor::from_data(TensorData::new(updated, [len]), device)
+}
+
+/// `a + b` through the chosen kernels: on the fast path in parallel chunks, with the same bits.
+/// Operands of different shapes (burn broadcasts them) take burn's addition.
+pub fn add(a: Tensor<4>, b: Tensor<4>, kernels: Kernels) -> Tensor<4> {
+    if !fast_on(kernels, &a) || !on_flex(&b) || a.dims() != b.dims() {
+        return a + b;
+    }
+    Tensor::from_dispatch(<Dispatch as FastOps>::add(a.into_dispatch(), b.into_dispatch()))
+}
+
+/// `a * b` through the chosen kernels, as [`add`].
+pub fn mul(a: Tensor<4>, b: Tensor<4>, kernels: Kernels) -> Tensor<4> {
+    if !fast_on(kernels, &a) || !on_flex(&b) || a.dims() != b.dims() {
+        return a * b;
+    }
+    Tensor::from_dispatch(<Dispatch as FastOps>::mul(a.into_dispatch(), b.into_dispatch()))
+}
+
+/// `(p - t).powi_scalar(2) * w` through the chosen kernels, in one parallel pass forward and one
+/// backward with burn's bits (operands of different shapes take burn's ops).
+pub fn weighted_square_error(p: Tensor<4>, t: Tensor<4>, w: Tensor<4>, kernels: Kernels) -> Tensor<4> {
+    if !fast_on(kernels, &p) || !on_flex(&t) || !on_flex(&w) || p.dims() != t.dims() || p.dims() != w.dims() {
+        return (p - t).powi_scalar(2) * w;
+    }
+    Tensor::from_dispatch(<Dispatch as FastOps>::weighted_square_error(p.into_dispatch(), t.into_dispatch(), w.into_dispatch()))
 }
 
 /// The logistic function through the chosen kernels (`libm`'s exp on the fast path).
@@ -793,6 +958,40 @@ mod tests {
             let burn = batch_norm(&bn, x, relu, Kernels::Burn).into_data();
             let bits = |data: TensorData| data.try_to_vec::<f32>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
             assert_eq!(bits(fast), bits(burn), "b{batch} c{channels} {size}px relu {relu}");
+        }
+    }
+
+    /// The element-wise operations give burn's bits in values and in every operand's gradient,
+    /// an operand shared by both sides (x * x, x + x) included.
+    #[test]
+    fn fast_elementwise_operations_equal_burns_bit_for_bit_in_values_and_gradients() {
+        let device = Device::flex().autodiff();
+        let bits = |t: Tensor<4>| -> Vec<u32> { t.into_data().try_to_vec::<f32>().unwrap().into_iter().map(f32::to_bits).collect() };
+        // More values than one parallel chunk, so that the split is exercised.
+        let shape = [3, 5, 37, 41];
+        let draw = || Tensor::<4>::random(shape, Distribution::Default, &device) * 4.0 - 2.0;
+        let (a0, b0, w0, g) = (draw(), draw(), draw().abs(), draw());
+        type Op = fn(Tensor<4>, Tensor<4>, Tensor<4>, Kernels) -> Tensor<4>;
+        let ops: [(&str, Op); 5] = [
+            ("add", |a, b, _, k| add(a, b, k)),
+            ("add shared", |a, _, _, k| add(a.clone(), a, k)),
+            ("mul", |a, b, _, k| mul(a, b, k)),
+            ("mul shared", |a, _, _, k| mul(a.clone(), a, k)),
+            ("weighted square error", |a, b, w, k| weighted_square_error(a, b, w, k)),
+        ];
+        for (name, op) in ops {
+            let run = |kernels: Kernels| {
+                let (a, b, w) = (a0.clone().require_grad(), b0.clone().require_grad(), w0.clone().require_grad());
+                let y = op(a.clone(), b.clone(), w.clone(), kernels);
+                let grads = (y.clone() * g.clone()).sum().backward();
+                let grad = |t: &Tensor<4>| t.grad(&grads).map(bits);
+                (bits(y.inner()), grad(&a), grad(&b), grad(&w))
+            };
+            let (fast, burn) = (run(Kernels::Fast), run(Kernels::Burn));
+            assert!(fast.0 == burn.0, "{name}: values differ");
+            assert!(fast.1 == burn.1, "{name}: first operand's gradients differ");
+            assert!(fast.2 == burn.2, "{name}: second operand's gradients differ");
+            assert!(fast.3 == burn.3, "{name}: weight gradients differ");
         }
     }
 
