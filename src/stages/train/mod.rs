@@ -474,133 +474,177 @@ impl<'o> Trainer<'o> {
         let bar = crate::progress::progress_bar("train", "batches", total_batches, self.options.progress);
         let rng = self.epoch_rng(epoch);
         // Its own stream, so that turning augmentation on leaves the batch order as it was.
-        let mut augment_rng = ChaCha8Rng::seed_from_u64(splitmix64(self.epoch_rng(epoch).random::<u64>() ^ AUGMENT_STREAM));
+        let augment_rng = ChaCha8Rng::seed_from_u64(splitmix64(self.epoch_rng(epoch).random::<u64>() ^ AUGMENT_STREAM));
         let with_next = self.target.is_some();
         let mut sums = TermLosses::default();
         let (mut batches_done, mut samples) = (0u64, 0u64);
         let source = std::mem::replace(&mut self.source, Source::Memory(Experiences::default()));
         let train_episodes = self.train_episodes.clone();
-        // Batches and their label maps are built on a thread of their own, one batch ahead of the
-        // network: they depend on the rows alone (and on the live weights only through a
-        // double-DQN target, whose labels are then built here, after the batch arrives). The
-        // batches come in the same order with the same contents, so the weights are the same.
+        // Batches and their label maps are built one batch ahead of the network: they depend on
+        // the rows alone (and on the live weights only through a double-DQN target, whose labels
+        // are then built here, after the batch arrives). The batches come in the same order with
+        // the same contents however they are built, so the weights are the same.
+        //
+        // With two or more workers (kept awake between operations, `install_with_awake_workers`)
+        // each batch is a job of the training's own pool, which the worker that is not running
+        // the step takes up in the gaps between kernels: a thread of its own would be a third
+        // runnable thread on the workers' cores, and the scheduler would take its time from the
+        // step as often as from the idle worker. With one worker it runs on a thread of its own
+        // (the one worker never waits for work, and the thread can use another core).
         let labels_ahead = self.target.is_none();
         let (encoder, free_space, start_heights, probes) =
             (&self.encoder, self.free_space.as_ref(), self.start_heights.as_ref(), self.probes.as_ref());
         let (train_config, loss_assembly, train_rows) = (&self.train_config, &self.loss, &self.train_rows);
+        let prepare = move |batches: &mut Batches, augment_rng: &mut ChaCha8Rng| -> Result<Option<Prepared>> {
+            batches.next_batch().map(|rows| {
+                rows.map(|rows| {
+                    let symmetries: Option<Vec<Symmetry>> = train_config
+                        .symmetry_augmentation
+                        .then(|| (0..rows.len()).map(|_| Symmetry::from_index(augment_rng.random_range(0..8))).collect());
+                    let batch = Batch::new(&rows, encoder, with_next, free_space, start_heights, symmetries.as_deref(), probes);
+                    let labels = labels_ahead.then(|| loss_assembly.labels(&batch, &batch.reward_push, true));
+                    Prepared { batch, labels }
+                })
+            })
+        };
+        let in_pool = rayon::current_num_threads() >= 2;
+        let new_batches = || {
+            Batches::new(&source, &train_episodes, train_rows, train_config.batch_size, train_config.shuffle_buffer_rows, true, rng.clone())
+        };
+        // The pool's producer: the batches and the augmentation stream, one job at a time.
+        let producer = std::sync::Mutex::new(in_pool.then(|| (new_batches(), augment_rng.clone())));
+        let (sender, receiver) = std::sync::mpsc::sync_channel::<Result<Option<Prepared>>>(1);
         let result = std::thread::scope(|scope| -> Result<()> {
-            let (sender, receiver) = std::sync::mpsc::sync_channel::<Result<Option<Prepared>>>(1);
-            let source = &source;
-            let train_episodes = &train_episodes;
-            scope.spawn(move || {
-                // The row-parallel fills of `Batch::new` run on a pool of this thread's own, one
-                // thread wide: outside the trainer's pool they would start rayon's global pool, as
-                // wide as the machine, and `--jobs` would no longer bound the threads.
-                let own_pool = match crate::progress::worker_pool(Some(1)) {
-                    Ok(pool) => pool,
-                    Err(e) => {
-                        let _ = sender.send(Err(e));
-                        return;
-                    }
-                };
-                let mut batches = Batches::new(
-                    source,
-                    train_episodes,
-                    train_rows,
-                    train_config.batch_size,
-                    train_config.shuffle_buffer_rows,
-                    true,
-                    rng,
-                );
-                own_pool.install(|| for _ in 0..total_batches {
-                    let prepared = batches.next_batch().map(|rows| {
-                        rows.map(|rows| {
-                            let symmetries: Option<Vec<Symmetry>> = train_config
-                                .symmetry_augmentation
-                                .then(|| (0..rows.len()).map(|_| Symmetry::from_index(augment_rng.random_range(0..8))).collect());
-                            let batch =
-                                Batch::new(&rows, encoder, with_next, free_space, start_heights, symmetries.as_deref(), probes);
-                            let labels = labels_ahead.then(|| loss_assembly.labels(&batch, &batch.reward_push, true));
-                            Prepared { batch, labels }
-                        })
+            rayon::in_place_scope(|jobs| -> Result<()> {
+                let request_batch = || {
+                    let (producer, sender, prepare) = (&producer, sender.clone(), &prepare);
+                    jobs.spawn(move |_| {
+                        let mut guard = producer.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+                        let (batches, augment_rng) = guard.as_mut().expect("the pool's producer exists when batches are jobs");
+                        // The receiver outlives every job, so the send cannot fail.
+                        let _ = sender.send(prepare(batches, augment_rng));
                     });
-                    let last = !matches!(prepared, Ok(Some(_)));
-                    // A closed channel: the training stopped; so does this thread.
-                    if sender.send(prepared).is_err() || last {
-                        break;
-                    }
-                });
-            });
-            while batches_done < total_batches {
-                let next = receiver
-                    .recv()
-                    .map_err(|_| Error::Invalid("the thread that builds training batches stopped".into()))?;
-                let Some(Prepared { batch, labels }) = next? else { break };
-                let device = self.device.clone();
-                let labels = match labels {
-                    Some(labels) => labels,
-                    None => {
-                        let y = self.loss.targets(&self.model, self.target.as_ref(), &batch, &self.inference_device);
-                        self.loss.labels(&batch, &y, true)
-                    }
                 };
-                let outputs = self.model.forward(
-                    batch.heightmaps(&batch.input, self.resolution, &device),
-                    batch.p_box(&device),
-                );
-                let terms = self.loss.terms_with(&outputs, &labels);
-                let mut loss: Option<Tensor<1>> = None;
-                for (term, value) in &terms {
-                    let scalar: f32 = value.clone().into_scalar();
-                    *sums.term_mut(*term) = Some(sums.term(*term).unwrap_or(0.0) + scalar as f64);
-                    let weighted = value.clone().mul_scalar(self.train_config.loss_weights[term.index()] as f32);
-                    loss = Some(match loss {
-                        Some(l) => l + weighted,
-                        None => weighted,
+                if in_pool {
+                    request_batch();
+                } else {
+                    let sender = sender.clone();
+                    let (new_batches, prepare) = (&new_batches, &prepare);
+                    scope.spawn(move || {
+                        // The row-parallel fills of `Batch::new` run on a pool of this thread's own, one
+                        // thread wide: outside the trainer's pool they would start rayon's global pool, as
+                        // wide as the machine, and `--jobs` would no longer bound the threads.
+                        let own_pool = match crate::progress::worker_pool(Some(1)) {
+                            Ok(pool) => pool,
+                            Err(e) => {
+                                let _ = sender.send(Err(e));
+                                return;
+                            }
+                        };
+                        let mut batches = new_batches();
+                        let mut augment_rng = augment_rng;
+                        own_pool.install(|| for _ in 0..total_batches {
+                            let prepared = prepare(&mut batches, &mut augment_rng);
+                            let last = !matches!(prepared, Ok(Some(_)));
+                            // A closed channel: the training stopped; so does this thread.
+                            if sender.send(prepared).is_err() || last {
+                                break;
+                            }
+                        });
                     });
                 }
-                let loss = loss.expect("at least one loss term");
-                let value: f32 = loss.clone().into_scalar();
-                if !value.is_finite() {
-                    let kept = match self.state.epochs_done {
-                        0 => "no checkpoint was written yet".to_string(),
-                        done => format!("the last checkpoint (after epoch {done}) is kept"),
+                while batches_done < total_batches {
+                    let next = if in_pool {
+                        // Run pool jobs (the batch's own, or a kernel's) while the batch is not ready.
+                        loop {
+                            match receiver.try_recv() {
+                                Ok(next) => break next,
+                                Err(std::sync::mpsc::TryRecvError::Empty) => {
+                                    if rayon::yield_now() != Some(rayon::Yield::Executed) {
+                                        std::hint::spin_loop();
+                                    }
+                                }
+                                Err(std::sync::mpsc::TryRecvError::Disconnected) => {
+                                    return Err(Error::Invalid("the job that builds training batches stopped".into()))
+                                }
+                            }
+                        }
+                    } else {
+                        receiver
+                            .recv()
+                            .map_err(|_| Error::Invalid("the thread that builds training batches stopped".into()))?
                     };
-                    return Err(Error::Invalid(format!(
-                        "the training loss became {value} in epoch {epoch}, batch {} (terms: {}); lower \
-                         train.learning_rate or check the data; {kept}",
-                        batches_done + 1,
-                        terms
-                            .iter()
-                            .map(|(t, v)| format!("{} {}", t.name(), v.clone().into_scalar::<f32>()))
-                            .collect::<Vec<_>>()
-                            .join(", "),
-                    )));
+                    let Some(Prepared { batch, labels }) = next? else { break };
+                    if in_pool && batches_done + 1 < total_batches {
+                        request_batch();
+                    }
+                    let device = self.device.clone();
+                    let labels = match labels {
+                        Some(labels) => labels,
+                        None => {
+                            let y = self.loss.targets(&self.model, self.target.as_ref(), &batch, &self.inference_device);
+                            self.loss.labels(&batch, &y, true)
+                        }
+                    };
+                    let outputs = self.model.forward(
+                        batch.heightmaps(&batch.input, self.resolution, &device),
+                        batch.p_box(&device),
+                    );
+                    let terms = self.loss.terms_with(&outputs, &labels);
+                    let mut loss: Option<Tensor<1>> = None;
+                    for (term, value) in &terms {
+                        let scalar: f32 = value.clone().into_scalar();
+                        *sums.term_mut(*term) = Some(sums.term(*term).unwrap_or(0.0) + scalar as f64);
+                        let weighted = value.clone().mul_scalar(self.train_config.loss_weights[term.index()] as f32);
+                        loss = Some(match loss {
+                            Some(l) => l + weighted,
+                            None => weighted,
+                        });
+                    }
+                    let loss = loss.expect("at least one loss term");
+                    let value: f32 = loss.clone().into_scalar();
+                    if !value.is_finite() {
+                        let kept = match self.state.epochs_done {
+                            0 => "no checkpoint was written yet".to_string(),
+                            done => format!("the last checkpoint (after epoch {done}) is kept"),
+                        };
+                        return Err(Error::Invalid(format!(
+                            "the training loss became {value} in epoch {epoch}, batch {} (terms: {}); lower \
+                             train.learning_rate or check the data; {kept}",
+                            batches_done + 1,
+                            terms
+                                .iter()
+                                .map(|(t, v)| format!("{} {}", t.name(), v.clone().into_scalar::<f32>()))
+                                .collect::<Vec<_>>()
+                                .join(", "),
+                        )));
+                    }
+                    sums.total += value as f64;
+                    let grads = GradientsParams::from_grads(loss.backward(), &self.model);
+                    let model = std::mem::replace(&mut self.model, self.best.clone());
+                    // Not `learning_rate_at`: the batch thread holds fields of `self`.
+                    let rate = scheduled_rate(&self.train_config, total_batches, self.state.optimizer_steps);
+                    self.model = self.optimizer.step(rate, model, grads);
+                    if let Some(average) = self.average.take() {
+                        self.average = Some(crate::model::averaging::blend(average, &self.model.valid(), self.train_config.ema_decay));
+                    }
+                    self.state.optimizer_steps += 1;
+                    if self.target.is_some() && self.state.optimizer_steps % self.train_config.target_update_steps == 0 {
+                        self.target = Some(self.model.valid());
+                    }
+                    batches_done += 1;
+                    samples += batch.size as u64;
+                    bar.inc(1);
+                    bar.set_message(format!(
+                        "epoch {epoch}/{} loss {:.4}",
+                        self.train_config.epochs,
+                        sums.total / batches_done as f64
+                    ));
                 }
-                sums.total += value as f64;
-                let grads = GradientsParams::from_grads(loss.backward(), &self.model);
-                let model = std::mem::replace(&mut self.model, self.best.clone());
-                // Not `learning_rate_at`: the batch thread holds fields of `self`.
-                let rate = scheduled_rate(&self.train_config, total_batches, self.state.optimizer_steps);
-                self.model = self.optimizer.step(rate, model, grads);
-                if let Some(average) = self.average.take() {
-                    self.average = Some(crate::model::averaging::blend(average, &self.model.valid(), self.train_config.ema_decay));
-                }
-                self.state.optimizer_steps += 1;
-                if self.target.is_some() && self.state.optimizer_steps % self.train_config.target_update_steps == 0 {
-                    self.target = Some(self.model.valid());
-                }
-                batches_done += 1;
-                samples += batch.size as u64;
-                bar.inc(1);
-                bar.set_message(format!(
-                    "epoch {epoch}/{} loss {:.4}",
-                    self.train_config.epochs,
-                    sums.total / batches_done as f64
-                ));
-            }
-            Ok(())
+                Ok(())
+            })
         });
+        drop((producer, receiver));
         self.source = source;
         bar.finish_and_clear();
         result?;
