@@ -220,7 +220,7 @@ pub struct NetBenchResult {
 /// backward, Adam) or inference forward passes of the MHead VisEnc network on random input.
 pub fn bench_net(options: &NetBenchOptions) -> Result<NetBenchResult> {
     use burn::module::Module;
-    use burn::optim::{AdamConfig, GradientsParams};
+    use burn::optim::{GradientsParams, ModuleOptimizer};
     use burn::tensor::{Distribution, Tensor};
 
     use crate::model::fast::count_multiply_adds;
@@ -247,7 +247,7 @@ pub fn bench_net(options: &NetBenchOptions) -> Result<NetBenchResult> {
         device.seed(42);
         let mut net = PushNetwork::new(&config, &device).with_kernels(options.kernels);
         parameters = net.num_params();
-        let mut optim = AdamConfig::new().init();
+        let mut optim = ModuleOptimizer::from(crate::model::fast::adam::FastAdam::default());
         let x = Tensor::<4>::random([b, 1, n, n], Distribution::Default, &device);
         let p_box = Tensor::<2>::zeros([b, 2], &device);
         let tq = Tensor::<4>::random([b, 16, n, n], Distribution::Default, &device);

@@ -16,7 +16,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use burn::module::Module;
-use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -306,7 +306,8 @@ impl<'o> Trainer<'o> {
         let mut best = model.valid();
         let mut target = (train_config.gamma > 0.0).then(|| model.valid());
         let mut average = (train_config.ema_decay > 0.0).then(|| model.valid());
-        let mut optimizer = AdamConfig::new().init();
+        // burn's Adam, its update fused (the same bits and records).
+        let mut optimizer = ModuleOptimizer::from(crate::model::fast::adam::FastAdam::default());
         let state = match resume_from {
             Some((dir, state)) => {
                 checkpoint::load_models(&dir, &mut model, &mut best, target.as_mut(), average.as_mut())?;
