@@ -194,12 +194,17 @@ fn every_variant_and_encoding_trains_and_tnets_writes_two_networks() {
 fn one_seed_gives_identical_weights_and_metrics_and_another_seed_does_not() {
     let dir = tempfile::tempdir().unwrap();
     let (a, b, c) = (dir.path().join("a"), dir.path().join("b"), dir.path().join("c"));
-    // `--jobs` differs on purpose: results must not depend on the thread count.
+    let three = dir.path().join("three");
+    // `--jobs` differs on purpose: results must not depend on the thread count, nor on whether
+    // the batches are built on a thread of their own (one worker) or as jobs of the pool (two
+    // or more).
     train_ok(&a, &["--epochs", "2", "--jobs", "1"]);
     train_ok(&b, &["--epochs", "2", "--jobs", "2"]);
+    train_ok(&three, &["--epochs", "2", "--jobs", "3"]);
     train_ok(&c, &["--epochs", "2", "--seed", "9"]);
     let weights = |m: &Path| std::fs::read(m.join("weights.safetensors")).unwrap();
     assert_eq!(weights(&a), weights(&b), "same seed, different weights");
+    assert_eq!(weights(&a), weights(&three), "same seed, different weights at 3 threads");
     assert_eq!(losses(&python_view(&a)), losses(&python_view(&b)));
     assert_ne!(weights(&a), weights(&c), "another seed gave the same weights");
 }
