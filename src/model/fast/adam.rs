@@ -14,9 +14,8 @@ use burn::optim::{AdaptiveMomentumState, Adam, AdamConfig, AdamState, LearningRa
 use burn::tensor::{Device, Tensor};
 use rayon::prelude::*;
 
-use super::FastOps;
 use burn::backend::flex::FlexTensor;
-use burn::backend::Dispatch;
+use burn::backend::Flex;
 
 /// Values per parallel chunk (the update is a handful of operations per value).
 const CHUNK: usize = 1 << 13;
@@ -115,29 +114,21 @@ impl Optimizer for FastAdam {
         grad: Tensor<D>,
         state: Option<Self::State<D>>,
     ) -> (Tensor<D>, Option<Self::State<D>>) {
-        let on_flex = |t: &Tensor<D>| t.device() == Device::flex() && !t.device().is_autodiff();
-        if !on_flex(&tensor) || !on_flex(&grad) || state.as_ref().is_some_and(|s| s.momentum.max_moment_2.is_some()) {
-            return self.reference.step(lr, tensor, grad, state);
-        }
-        let time = state.as_ref().map_or(1, |s| s.momentum.time + 1);
-        let s = AdamScalars::new(BETA_1, BETA_2, EPSILON, time, lr);
-        // At the first update there are no moments; the gradient stands in for them, unread.
-        let first = state.is_none();
-        let (moment_1, moment_2) = match state {
-            Some(state) => (state.momentum.moment_1, state.momentum.moment_2),
-            None => (grad.clone(), grad.clone()),
+        // Flex's own tensors (an autodiff tensor, or one of another backend, is not one).
+        let flex = |t: &Tensor<D>| t.clone().try_into_primitive::<Flex>().ok();
+        let moments = match &state {
+            None => Some(None),
+            Some(s) if s.momentum.max_moment_2.is_none() => flex(&s.momentum.moment_1).zip(flex(&s.momentum.moment_2)).map(Some),
+            Some(_) => None,
         };
-        let (param, moment_1, moment_2) = <Dispatch as FastOps>::adam_update(
-            tensor.into_dispatch(),
-            grad.into_dispatch(),
-            moment_1.into_dispatch(),
-            moment_2.into_dispatch(),
-            first,
-            [s.beta_1, s.one_minus_beta_1, s.beta_2, s.one_minus_beta_2],
-            [s.combined_factor, s.epsilon_term, s.learning_rate],
-        );
-        let momentum = AdaptiveMomentumState::new(time, Tensor::from_dispatch(moment_1), Tensor::from_dispatch(moment_2));
-        (Tensor::from_dispatch(param), Some(AdamState::new(momentum)))
+        let (Some(param), Some(gradient), Some(moments)) = (flex(&tensor), flex(&grad), moments) else {
+            return self.reference.step(lr, tensor, grad, state);
+        };
+        let time = state.as_ref().map_or(1, |s| s.momentum.time + 1);
+        let scalars = AdamScalars::new(BETA_1, BETA_2, EPSILON, time, lr);
+        let [param, moment_1, moment_2] = flex_update(&param, &gradient, moments.as_ref().map(|(m, v)| (m, v)), &scalars);
+        let momentum = AdaptiveMomentumState::new(time, Tensor::from_primitive::<Flex>(moment_1), Tensor::from_primitive::<Flex>(moment_2));
+        (Tensor::from_primitive::<Flex>(param), Some(AdamState::new(momentum)))
     }
 
     fn to_device<const D: usize>(state: Self::State<D>, device: &Device) -> Self::State<D> {
@@ -145,17 +136,8 @@ impl Optimizer for FastAdam {
     }
 }
 
-impl AdamScalars {
-    /// The scalars from the two groups [`FastOps::adam_update`] passes them in.
-    pub(super) fn from_groups(betas: [f32; 4], rest: [f32; 3]) -> Self {
-        let [beta_1, one_minus_beta_1, beta_2, one_minus_beta_2] = betas;
-        let [combined_factor, epsilon_term, learning_rate] = rest;
-        Self { beta_1, one_minus_beta_1, beta_2, one_minus_beta_2, combined_factor, epsilon_term, learning_rate }
-    }
-}
-
-/// The Flex side of [`FastOps::adam_update`].
-pub(super) fn flex_update(
+/// [`update`] on Flex tensors of the same shape.
+fn flex_update(
     param: &FlexTensor,
     grad: &FlexTensor,
     moments: Option<(&FlexTensor, &FlexTensor)>,

@@ -103,21 +103,6 @@ pub trait FastOps: Backend {
     /// a * b for two tensors of the same shape.
     fn mul(a: FloatTensor<Self>, b: FloatTensor<Self>) -> FloatTensor<Self>;
 
-    /// One Adam update of a parameter (see [`adam`]): the new parameter and moments from the
-    /// gradient and the moments before it (at the `first` update there are none, and the
-    /// moments passed are not read), with the scalars of [`adam::AdamScalars`] as `[beta_1,
-    /// 1 - beta_1, beta_2, 1 - beta_2]` and `[combined factor, epsilon term, learning rate]`.
-    #[allow(clippy::too_many_arguments)]
-    fn adam_update(
-        param: FloatTensor<Self>,
-        grad: FloatTensor<Self>,
-        moment_1: FloatTensor<Self>,
-        moment_2: FloatTensor<Self>,
-        first: bool,
-        betas: [f32; 4],
-        rest: [f32; 3],
-    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
-
     /// ((p - t)(p - t)) w for three tensors of the same shape (see
     /// [`elementwise::weighted_square_error`]).
     fn weighted_square_error(p: FloatTensor<Self>, t: FloatTensor<Self>, w: FloatTensor<Self>) -> FloatTensor<Self>;
@@ -272,20 +257,6 @@ impl FastOps for Flex {
 
     fn mul(a: FlexTensor, b: FlexTensor) -> FlexTensor {
         flex_mul(&a, &b)
-    }
-
-    fn adam_update(
-        param: FlexTensor,
-        grad: FlexTensor,
-        moment_1: FlexTensor,
-        moment_2: FlexTensor,
-        first: bool,
-        betas: [f32; 4],
-        rest: [f32; 3],
-    ) -> (FlexTensor, FlexTensor, FlexTensor) {
-        let moments = (!first).then_some((&moment_1, &moment_2));
-        let [p, m, v] = adam::flex_update(&param, &grad, moments, &adam::AdamScalars::from_groups(betas, rest));
-        (p, m, v)
     }
 
     fn weighted_square_error(p: FlexTensor, t: FlexTensor, w: FlexTensor) -> FlexTensor {
@@ -543,21 +514,6 @@ impl<C: CheckpointStrategy> FastOps for Autodiff<Flex, C> {
     fn add(a: FloatTensor<Self>, b: FloatTensor<Self>) -> FloatTensor<Self> {
         let sum = flex_add(a.primitive(), b.primitive());
         AddBackward.prepare::<C>([a.node(), b.node()]).compute_bound().stateless(sum)
-    }
-
-    /// Optimizer tensors are never tracked: the update runs on the inner tensors.
-    fn adam_update(
-        param: FloatTensor<Self>,
-        grad: FloatTensor<Self>,
-        moment_1: FloatTensor<Self>,
-        moment_2: FloatTensor<Self>,
-        first: bool,
-        betas: [f32; 4],
-        rest: [f32; 3],
-    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
-        let moments = (!first).then_some((moment_1.primitive(), moment_2.primitive()));
-        let [p, m, v] = adam::flex_update(param.primitive(), grad.primitive(), moments, &adam::AdamScalars::from_groups(betas, rest));
-        (Self::from_inner(p), Self::from_inner(m), Self::from_inner(v))
     }
 
     fn mul(a: FloatTensor<Self>, b: FloatTensor<Self>) -> FloatTensor<Self> {
