@@ -149,6 +149,31 @@ struct Prepared {
     labels: Option<losses::BatchLabels>,
 }
 
+/// The next prepared batch. As a job of the training's pool (`in_pool`) the waiting worker runs
+/// pool jobs (the batch's own, or a kernel's) until it is ready; from a thread of its own it
+/// blocks. The outer error: the job or thread is gone.
+fn receive_batch(
+    receiver: &std::sync::mpsc::Receiver<Result<Option<Prepared>>>,
+    in_pool: bool,
+) -> Result<Result<Option<Prepared>>> {
+    if !in_pool {
+        return receiver.recv().map_err(|_| Error::Invalid("the thread that builds training batches stopped".into()));
+    }
+    loop {
+        match receiver.try_recv() {
+            Ok(next) => return Ok(next),
+            Err(std::sync::mpsc::TryRecvError::Empty) => {
+                if rayon::yield_now() != Some(rayon::Yield::Executed) {
+                    std::hint::spin_loop();
+                }
+            }
+            Err(std::sync::mpsc::TryRecvError::Disconnected) => {
+                return Err(Error::Invalid("the job that builds training batches stopped".into()))
+            }
+        }
+    }
+}
+
 struct Trainer<'o> {
     options: &'o TrainOptions,
     train_config: TrainConfig,
@@ -555,27 +580,7 @@ impl<'o> Trainer<'o> {
                     });
                 }
                 while batches_done < total_batches {
-                    let next = if in_pool {
-                        // Run pool jobs (the batch's own, or a kernel's) while the batch is not ready.
-                        loop {
-                            match receiver.try_recv() {
-                                Ok(next) => break next,
-                                Err(std::sync::mpsc::TryRecvError::Empty) => {
-                                    if rayon::yield_now() != Some(rayon::Yield::Executed) {
-                                        std::hint::spin_loop();
-                                    }
-                                }
-                                Err(std::sync::mpsc::TryRecvError::Disconnected) => {
-                                    return Err(Error::Invalid("the job that builds training batches stopped".into()))
-                                }
-                            }
-                        }
-                    } else {
-                        receiver
-                            .recv()
-                            .map_err(|_| Error::Invalid("the thread that builds training batches stopped".into()))?
-                    };
-                    let Some(Prepared { batch, labels }) = next? else { break };
+                    let Some(Prepared { batch, labels }) = receive_batch(&receiver, in_pool)?? else { break };
                     if in_pool && batches_done + 1 < total_batches {
                         request_batch();
                     }
