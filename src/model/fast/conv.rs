@@ -598,7 +598,7 @@ mod tests {
     /// gradient of 1 / 3 / 5-7 kernels; in the AVX2 copy 4 forward, 8 / 2 / 1), widths whose
     /// last vector's upper 8 lanes are empty (5, 7, 21) or partial (9), and a 9x9 kernel (the
     /// weight gradient's unblocked copy).
-    const DIRECT_SHAPES: [SameConv; 11] = [
+    const DIRECT_SHAPES: [SameConv; 12] = [
         SameConv { batch: 2, c_in: 3, c_out: 8, height: 6, width: 7, kernel: 3 },
         SameConv { batch: 1, c_in: 5, c_out: 16, height: 9, width: 21, kernel: 5 },
         SameConv { batch: 3, c_in: 2, c_out: 8, height: 5, width: 5, kernel: 7 },
@@ -610,6 +610,8 @@ mod tests {
         SameConv { batch: 2, c_in: 4, c_out: 11, height: 5, width: 9, kernel: 3 },
         SameConv { batch: 1, c_in: 2, c_out: 6, height: 6, width: 18, kernel: 7 },
         SameConv { batch: 2, c_in: 3, c_out: 9, height: 7, width: 20, kernel: 9 },
+        // A 1x1 kernel over rows of whole 16-lane vectors: its rows are read in place.
+        SameConv { batch: 2, c_in: 5, c_out: 12, height: 9, width: 32, kernel: 1 },
     ];
 
     /// Each copy of the direct kernels, called directly (not through the dispatch): the forward

@@ -41,6 +41,8 @@ const FORWARD_ROWS: usize = 16;
 const GRADIENT_ROWS: usize = 16;
 /// Items per call the forward tiling aims for.
 const TARGET_ITEMS: usize = 16;
+/// The largest plane (64 x 64) whose rows a tile reads in place ([`Tile::in_place`]).
+const IN_PLACE_PLANE: usize = 64 * 64;
 
 thread_local! {
     /// Each worker's padded input tile, kept across calls.
@@ -239,25 +241,52 @@ fn gradient_block(kernel: usize) -> usize {
 }
 
 /// The zero-padded input rows of one item: `c_in` planes of `rows + 2 pad` rows, each
-/// `stride` values wide, the input's columns starting at `pad`.
+/// `stride` values wide, the input's columns starting at `pad`, one plane every `plane` values.
 #[derive(Debug, Clone, Copy)]
 struct Tile {
     rows: usize,
     stride: usize,
+    plane: usize,
 }
 
 impl Tile {
     fn new(shape: &SameConv, rows: usize) -> Self {
         let pad = shape.kernel / 2;
-        Self {
-            rows: rows + 2 * pad,
-            // Every 16-lane load of the last (partial) vector, shifted by up to 2 pad, stays inside.
-            stride: shape.width.div_ceil(LANES) * LANES + 2 * pad,
-        }
+        let rows = rows + 2 * pad;
+        // Every 16-lane load of the last (partial) vector, shifted by up to 2 pad, stays inside.
+        let stride = shape.width.div_ceil(LANES) * LANES + 2 * pad;
+        Self { rows, stride, plane: rows * stride }
+    }
+
+    /// The item's rows read in place from the image ([c_in, h, w]), where they already are the
+    /// tile: a 1x1 kernel (no padding) over rows of whole 16-lane vectors, on planes of at most
+    /// [`IN_PLACE_PLANE`] values. Most of the layers at the quick network's full resolution are
+    /// such, and the copy would be all of their tile's cost; on larger planes an item's rows of
+    /// every channel lie too far apart, and the copy's contiguous tile reads faster.
+    fn in_place(shape: &SameConv, rows: usize) -> Option<Self> {
+        let plane = shape.height * shape.width;
+        (shape.kernel == 1 && shape.width % LANES == 0 && plane <= IN_PLACE_PLANE).then_some(Self {
+            rows,
+            stride: shape.width,
+            plane,
+        })
     }
 
     fn plane(&self) -> usize {
-        self.rows * self.stride
+        self.plane
+    }
+
+    /// The tile of the item whose first row is `row0` in `x_image` ([c_in, h, w]): the image
+    /// itself from that row when the rows can be read in place, else `buffer` filled.
+    fn of<'a>(shape: &SameConv, rows: usize, x_image: &'a [f32], row0: usize, buffer: &'a mut Vec<f32>) -> (Self, &'a [f32]) {
+        match Self::in_place(shape, rows) {
+            Some(tile) => (tile, &x_image[row0 * shape.width..]),
+            None => {
+                let tile = Self::new(shape, rows);
+                tile.fill(shape, x_image, row0, buffer);
+                (tile, buffer.as_slice())
+            }
+        }
     }
 
     /// Fills `buffer` with input rows `row0 - pad .. row0 + rows + pad` of `x_image`
@@ -355,11 +384,10 @@ pub fn forward_on(copy: KernelPath, shape: &SameConv, x: &[f32], weight: &[f32],
             work.par_iter().for_each(|&(image, row0, rows)| {
                 let y = y;
                 TILE.with_borrow_mut(|buffer| {
-                    let tile = Tile::new(shape, rows);
-                    tile.fill(shape, &x[image * image_len..][..image_len], row0, buffer);
+                    let (tile, input) = Tile::of(shape, rows, &x[image * image_len..][..image_len], row0, buffer);
                     let list = vectors(shape.width, rows);
                     let out = y.0.add(image * shape.c_out * plane + row0 * shape.width);
-                    forward_item(copy, shape, &tile, buffer, &packed, bias, &list, out);
+                    forward_item(copy, shape, &tile, input, &packed, bias, &list, out);
                 })
             })
         })
@@ -522,12 +550,11 @@ pub fn weight_gradient_on(copy: KernelPath, shape: &SameConv, x: &[f32], grad_y:
     sum_in_fixed_groups(&work, shape.weight_len(), |group, partial| {
         TILE.with_borrow_mut(|buffer| {
             for &(image, row0, rows) in group {
-                let tile = Tile::new(shape, rows);
-                tile.fill(shape, &x[image * image_len..][..image_len], row0, buffer);
+                let (tile, input) = Tile::of(shape, rows, &x[image * image_len..][..image_len], row0, buffer);
                 let list = vectors(shape.width, rows);
                 let dy = &grad_y[image * shape.c_out * plane + row0 * shape.width..];
                 // SAFETY: dy holds all c_out channels of the item's rows from this offset.
-                unsafe { weight_item(copy, shape, &tile, buffer, dy, &list, partial) };
+                unsafe { weight_item(copy, shape, &tile, input, dy, &list, partial) };
             }
         })
     })
