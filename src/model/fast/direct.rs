@@ -5,7 +5,8 @@
 //! The im2col + GEMM path moves k^2 copies of the input through memory and then has the GEMM
 //! pack them again; for the push network's 7x7 heads (16 output channels, ~70% of its
 //! arithmetic) that traffic, not the arithmetic, set the speed. Here each work item copies its
-//! input rows once into a zero-padded tile, and the kernels vectorize along output pixels: the
+//! input rows once into a zero-padded tile (or, for a 1x1 layer over small planes of whole
+//! vectors, reads them where they are), and the kernels vectorize along output pixels: the
 //! forward pass keeps 8 output channels x `NB` 16-pixel vectors in registers and reads each
 //! weight as a broadcast (output channels past a multiple of 8 run as zero weights and are not
 //! stored); the weight gradient keeps k x `CB` (kx, output channel) sums of 16-pixel products in
