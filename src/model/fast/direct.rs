@@ -273,10 +273,6 @@ impl Tile {
         })
     }
 
-    fn plane(&self) -> usize {
-        self.plane
-    }
-
     /// The tile of the item whose first row is `row0` in `x_image` ([c_in, h, w]): the image
     /// itself from that row when the rows can be read in place, else `buffer` filled.
     fn of<'a>(shape: &SameConv, rows: usize, x_image: &'a [f32], row0: usize, buffer: &'a mut Vec<f32>) -> (Self, &'a [f32]) {
@@ -294,12 +290,12 @@ impl Tile {
     /// ([c_in, h, w]), zero outside the image.
     fn fill(&self, shape: &SameConv, x_image: &[f32], row0: usize, buffer: &mut Vec<f32>) {
         let (pad, h, w) = (shape.kernel / 2, shape.height, shape.width);
-        let len = shape.c_in * self.plane();
+        let len = shape.c_in * self.plane;
         buffer.clear();
         buffer.resize(len, 0.0);
         for ci in 0..shape.c_in {
             let plane = &x_image[ci * h * w..(ci + 1) * h * w];
-            let out = &mut buffer[ci * self.plane()..(ci + 1) * self.plane()];
+            let out = &mut buffer[ci * self.plane..(ci + 1) * self.plane];
             for r in 0..self.rows {
                 let source = (row0 + r) as isize - pad as isize;
                 if source < 0 || source >= h as isize {
@@ -493,7 +489,7 @@ unsafe fn forward_group<V: Lanes, const NB: usize>(
     group: &[Vector],
     out: *mut f32,
 ) {
-    let (k, stride, tile_plane) = (shape.kernel, tile.stride, tile.plane());
+    let (k, stride, tile_plane) = (shape.kernel, tile.stride, tile.plane);
     let plane = shape.height * shape.width;
     let base = buffer.as_ptr();
     let mut starts = [base; NB];
@@ -615,7 +611,7 @@ unsafe fn weight_kernel<V: Lanes>(shape: &SameConv, tile: &Tile, buffer: &[f32],
 /// as in [`weight_blocks`], so the result does not depend on which of the two ran.
 #[inline(always)]
 unsafe fn weight_any_kernel<V: Lanes>(shape: &SameConv, tile: &Tile, buffer: &[f32], dy: &[f32], list: &[Vector], partial: &mut [f32]) {
-    let (k, stride, tile_plane) = (shape.kernel, tile.stride, tile.plane());
+    let (k, stride, tile_plane) = (shape.kernel, tile.stride, tile.plane);
     let plane = shape.height * shape.width;
     let (base, dy) = (buffer.as_ptr(), dy.as_ptr());
     for co in 0..shape.c_out {
@@ -648,7 +644,7 @@ unsafe fn weight_blocks<V: Lanes, const K: usize, const CB: usize>(
     partial: &mut [f32],
     channels: std::ops::Range<usize>,
 ) {
-    let (stride, tile_plane) = (tile.stride, tile.plane());
+    let (stride, tile_plane) = (tile.stride, tile.plane);
     let plane = shape.height * shape.width;
     let base = buffer.as_ptr();
     let dy = dy.as_ptr();

@@ -119,7 +119,7 @@ unsafe fn forward_group<const NH: usize>(
     group: &[Half],
     out: *mut f32,
 ) {
-    let (k, stride, tile_plane) = (shape.kernel, tile.stride, tile.plane());
+    let (k, stride, tile_plane) = (shape.kernel, tile.stride, tile.plane);
     let plane = shape.height * shape.width;
     let base = buffer.as_ptr();
     let mut starts = [base; NH];
@@ -233,7 +233,7 @@ unsafe fn weight_blocks<const K: usize, const CB: usize>(
     partial: &mut [f32],
     channels: std::ops::Range<usize>,
 ) {
-    let (stride, tile_plane) = (tile.stride, tile.plane());
+    let (stride, tile_plane) = (tile.stride, tile.plane);
     let plane = shape.height * shape.width;
     let base = buffer.as_ptr();
     let dy = dy.as_ptr();
