@@ -1,10 +1,10 @@
 # pushbox pipelines: simulate -> extract -> train -> evaluate -> report with real file targets.
 #
-#   make -f pipelines/Makefile PROFILE=quick            # the main job; ends with the report's path
+#   make -f pipelines/Makefile PROFILE=quick            # the main job (two rounds); ends with the report's path
 #   make -f pipelines/Makefile PROFILE=quick ablation   # the paper's model grid (Tables II and III)
 #   make -j2 -f pipelines/Makefile PROFILE=quick JOBS=--jobs=1 ablation   # the same, two trainings at a time
 #   make -f pipelines/Makefile PROFILE=quick study      # N_ObjB against the budget, with and without probes
-#   make -f pipelines/Makefile PROFILE=quick-rounds     # the quick profile in three rounds of collection
+#   make -f pipelines/Makefile PROFILE=quick-rounds     # the quick profile with a third round of collection
 #   make -f pipelines/Makefile PROFILE=tiny RUN=/tmp/x  # outputs under another directory
 #   make -f pipelines/Makefile PROFILE=paper FEATURES=cuda DEVICE=cuda   # train and evaluate on a GPU
 #
@@ -151,10 +151,13 @@ $(RUN)/baselines/%/summary.json: $(STAMPS)/evaluate.sha
 # so far into $(RUN)/round<r>/, and trains $(RUN)/models/$(MODEL).round<r> from round r-1's
 # weights (`train --init`) with ROUND_TRAIN_FLAGS. The report shows every round's model; the last
 # is the main job's result. The ablation grid and the budget study train on round 1's data.
-# quick-rounds: the quick profile in three rounds, about 27 minutes on 2 cores (docs/results.md).
+# quick: two rounds, the main job; quick-rounds: the same with a third round (docs/results.md).
+# ROUNDS=1 stops the quick profile after its first round.
+ROUNDS_quick := 2
 ROUNDS_quick-rounds := 3
 ROUNDS ?= $(or $(ROUNDS_$(PROFILE)),1)
-ROUND_TRAIN_FLAGS_quick-rounds := --epochs 15 --learning-rate 0.001
+ROUND_TRAIN_FLAGS_quick := --epochs 15 --learning-rate 0.001
+ROUND_TRAIN_FLAGS_quick-rounds := $(ROUND_TRAIN_FLAGS_quick)
 ROUND_TRAIN_FLAGS ?= $(ROUND_TRAIN_FLAGS_$(PROFILE))
 # The flags are not in the config, so a stamp holds them.
 ROUND_FLAGS_STAMP := $(STAMPS)/round-train-flags
