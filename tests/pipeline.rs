@@ -1,6 +1,7 @@
 //! The tiny pipeline through `make -f pipelines/Makefile`: every stage's output, a second `make`
 //! that does nothing, a killed stage that leaves no target make considers up to date, an
-//! interrupted training that make resumes, and the ablation grid's one report.
+//! interrupted training that make resumes, the ablation grid's one report, and the rounds of the
+//! quick profiles.
 
 mod common;
 
@@ -292,4 +293,38 @@ fn the_rounds_of_an_iterated_collection_run_through_make() {
             assert_eq!(after.get(path), Some(time), "ROUNDS=4 touched {}", relative.display());
         }
     }
+}
+
+/// The commands `make -n` would run for a profile, with outputs under `run`.
+fn dry_run(run: &Path, profile: &str, extra: &[&str]) -> String {
+    let output = Command::new("make")
+        .arg("-C")
+        .arg(repo_root())
+        .args(["-n", "-f", "pipelines/Makefile"])
+        .arg(format!("PROFILE={profile}"))
+        .arg(format!("RUN={}", run.display()))
+        .arg(format!("BIN={}", env!("CARGO_BIN_EXE_pushbox")))
+        .args(extra)
+        .output()
+        .unwrap();
+    assert!(output.status.success(), "make -n failed: {}", String::from_utf8_lossy(&output.stderr));
+    String::from_utf8(output.stdout).unwrap()
+}
+
+/// The README's main job is the quick profile in two rounds (round 2 driven by round 1's model
+/// and retrained from its weights with the rounds' flags), `ROUNDS=1` stops after round 1, and
+/// `quick-rounds` adds a third round.
+#[test]
+fn the_quick_main_job_runs_two_rounds_and_quick_rounds_three() {
+    let dir = tempfile::tempdir().unwrap();
+    let main = dry_run(&dir.path().join("quick"), "quick", &[]);
+    assert!(main.contains("--round 2 --model"), "{main}");
+    let retrain = main.lines().find(|l| l.contains(" train ") && l.contains("--out") && l.contains("models/mhead-visenc.round2 ")).unwrap_or_default();
+    assert!(retrain.contains("--init") && retrain.contains("--epochs 15 --learning-rate 0.001"), "{main}");
+    assert!(main.contains("eval/mhead-visenc.round2"), "the main job does not evaluate round 2:\n{main}");
+    assert!(!main.contains("--round 3"), "{main}");
+    let one = dry_run(&dir.path().join("one"), "quick", &["ROUNDS=1"]);
+    assert!(one.contains("models/mhead-visenc") && !one.contains("--round"), "{one}");
+    let three = dry_run(&dir.path().join("three"), "quick-rounds", &[]);
+    assert!(three.contains("--round 3 --model") && !three.contains("--round 4"), "{three}");
 }
