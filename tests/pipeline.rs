@@ -12,11 +12,17 @@ use std::time::SystemTime;
 use common::*;
 
 fn make(run: &Path, extra: &[String]) -> Command {
+    make_profile("tiny", run, extra)
+}
+
+/// `make -f pipelines/Makefile` for `profile` with its outputs under `run`, on the tests' binary.
+fn make_profile(profile: &str, run: &Path, extra: &[String]) -> Command {
     let mut command = Command::new("make");
     command
         .arg("-C")
         .arg(repo_root())
-        .args(["-f", "pipelines/Makefile", "PROFILE=tiny"])
+        .args(["-f", "pipelines/Makefile"])
+        .arg(format!("PROFILE={profile}"))
         .arg(format!("RUN={}", run.display()))
         .arg(format!("BIN={}", env!("CARGO_BIN_EXE_pushbox")))
         .args(extra);
@@ -297,16 +303,8 @@ fn the_rounds_of_an_iterated_collection_run_through_make() {
 
 /// The commands `make -n` would run for a profile, with outputs under `run`.
 fn dry_run(run: &Path, profile: &str, extra: &[&str]) -> String {
-    let output = Command::new("make")
-        .arg("-C")
-        .arg(repo_root())
-        .args(["-n", "-f", "pipelines/Makefile"])
-        .arg(format!("PROFILE={profile}"))
-        .arg(format!("RUN={}", run.display()))
-        .arg(format!("BIN={}", env!("CARGO_BIN_EXE_pushbox")))
-        .args(extra)
-        .output()
-        .unwrap();
+    let extra: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
+    let output = make_profile(profile, run, &extra).arg("-n").output().unwrap();
     assert!(output.status.success(), "make -n failed: {}", String::from_utf8_lossy(&output.stderr));
     String::from_utf8(output.stdout).unwrap()
 }
