@@ -16,7 +16,7 @@ fn make(run: &Path, extra: &[String]) -> Command {
 }
 
 /// `make -f pipelines/Makefile` for `profile` with its outputs under `run`, on the tests' binary.
-fn make_profile(profile: &str, run: &Path, extra: &[String]) -> Command {
+fn make_profile(profile: &str, run: &Path, extra: &[impl AsRef<std::ffi::OsStr>]) -> Command {
     let mut command = Command::new("make");
     command
         .arg("-C")
@@ -303,8 +303,7 @@ fn the_rounds_of_an_iterated_collection_run_through_make() {
 
 /// The commands `make -n` would run for a profile, with outputs under `run`.
 fn dry_run(run: &Path, profile: &str, extra: &[&str]) -> String {
-    let extra: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
-    let output = make_profile(profile, run, &extra).arg("-n").output().unwrap();
+    let output = make_profile(profile, run, extra).arg("-n").output().unwrap();
     assert!(output.status.success(), "make -n failed: {}", String::from_utf8_lossy(&output.stderr));
     String::from_utf8(output.stdout).unwrap()
 }
