@@ -299,21 +299,21 @@ impl Backward<Flex, 3> for BatchNormInferUntracked {
 struct BatchNormTrainBackward;
 
 impl Backward<Flex, 3> for BatchNormTrainBackward {
-    /// The checkpointed input and gamma, then the output (the ReLU mask), mean and variance as
-    /// the forward pass computed them.
+    /// The checkpointed input and gamma, then beta, and the mean and variance as the forward pass
+    /// computed them (with gamma and beta they give back the ReLU's mask).
     type State = (NodeId, NodeId, FlexTensor, FlexTensor, FlexTensor, f64, bool);
 
     fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, checkpointer: &mut Checkpointer) {
         let [node_x, node_gamma, node_beta] = ops.parents;
         let grad_y: FlexTensor = grads.consume::<Flex>(&ops.node);
-        let (x_state, gamma_state, y, mean, variance, epsilon, relu) = ops.state;
+        let (x_state, gamma_state, beta, mean, variance, epsilon, relu) = ops.state;
         let x: FlexTensor = checkpointer.retrieve_node_output(x_state);
         let gamma: FlexTensor = checkpointer.retrieve_node_output(gamma_state);
         let layout = channel_layout(&x);
         let gradients = layout.backward(
             &contiguous_values(&x),
-            &contiguous_values(&y),
             &contiguous_values(&gamma),
+            &contiguous_values(&beta),
             &contiguous_values(&mean),
             &contiguous_values(&variance),
             epsilon,
@@ -625,7 +625,7 @@ impl<C: CheckpointStrategy> FastOps for Autodiff<Flex, C> {
                 let x_state = prep.checkpoint(&x);
                 let gamma_state = prep.checkpoint(&gamma);
                 let [y, mean, variance] = flex_batch_norm_train(x.primitive(), gamma.primitive(), beta.primitive(), epsilon, relu);
-                let state = (x_state, gamma_state, y.clone(), mean.clone(), variance.clone(), epsilon, relu);
+                let state = (x_state, gamma_state, beta.primitive().clone(), mean.clone(), variance.clone(), epsilon, relu);
                 (prep.finish(state, y), Self::from_inner(mean), Self::from_inner(variance))
             }
             OpsKind::UnTracked(prep) => {

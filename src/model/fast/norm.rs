@@ -77,35 +77,16 @@ fn lane_sum2(xs: &[f32], ys: &[f32], f: impl Fn(f32, f32) -> f32) -> f64 {
     total
 }
 
-/// The same over triples of slices.
+/// The gradient reaching the normalization: `grad` where the ReLU let the output through. The
+/// forward output was `max(x * scale + shift, 0)`, which is positive exactly where the same
+/// expression recomputed here is (a NaN gave 0 there and fails `> 0` here), so the mask is the
+/// forward pass's, bit for bit, without reading its output.
 #[inline(always)]
-fn lane_sum3(xs: &[f32], ys: &[f32], zs: &[f32], f: impl Fn(f32, f32, f32) -> f32) -> f64 {
-    let mut lanes = [0.0f32; LANES];
-    let (cx, cy, cz) = (
-        xs.chunks_exact(LANES),
-        ys.chunks_exact(LANES),
-        zs.chunks_exact(LANES),
-    );
-    let (tx, ty, tz) = (cx.remainder(), cy.remainder(), cz.remainder());
-    for ((a, b), c) in cx.zip(cy).zip(cz) {
-        for (((acc, &u), &v), &w) in lanes.iter_mut().zip(a).zip(b).zip(c) {
-            *acc += f(u, v, w);
-        }
-    }
-    let mut total: f64 = lanes.iter().map(|&v| v as f64).sum();
-    for ((&u, &v), &w) in tx.iter().zip(ty).zip(tz) {
-        total += f(u, v, w) as f64;
-    }
-    total
-}
-
-/// The gradient reaching the normalization: grad_y where the ReLU let the output through.
-#[inline(always)]
-fn masked(relu: bool, y: f32, g: f32) -> f32 {
-    if relu && y <= 0.0 {
+fn passed(relu: bool, x: f32, scale: f32, shift: f32, grad: f32) -> f32 {
+    if relu && !(x * scale + shift > 0.0) {
         0.0
     } else {
-        g
+        grad
     }
 }
 
@@ -123,6 +104,7 @@ struct InferenceAffine {
 #[derive(Debug, Clone, Copy)]
 struct ChannelStats {
     gamma: f32,
+    beta: f32,
     mean: f32,
     variance: f32,
 }
@@ -218,7 +200,6 @@ impl ChannelLayout {
         &self,
         c: usize,
         x: &[f32],
-        y: &[f32],
         grad_y: &[f32],
         stats: ChannelStats,
         epsilon: f64,
@@ -228,23 +209,26 @@ impl ChannelLayout {
         let n = self.count();
         let inv_std = 1.0 / (stats.variance + epsilon as f32).sqrt();
         let m = stats.mean;
+        // The forward pass's own scale and shift (`forward_channel`), for the ReLU's mask.
+        let forward_scale = stats.gamma / (stats.variance + epsilon as f32).sqrt();
+        let forward_shift = stats.beta - m * forward_scale;
         let (mut sum_g, mut sum_gx) = (0.0f64, 0.0f64);
         for b in 0..self.batch {
             let range = self.segment(b, c);
-            let (xs, ys, gs) = (&x[range.clone()], &y[range.clone()], &grad_y[range]);
-            sum_g += lane_sum2(ys, gs, |yv, gv| masked(relu, yv, gv));
-            sum_gx += lane_sum3(xs, ys, gs, |xv, yv, gv| masked(relu, yv, gv) * (xv - m))
+            let (xs, gs) = (&x[range.clone()], &grad_y[range]);
+            sum_g += lane_sum2(xs, gs, |xv, gv| passed(relu, xv, forward_scale, forward_shift, gv));
+            sum_gx += lane_sum2(xs, gs, |xv, gv| passed(relu, xv, forward_scale, forward_shift, gv) * (xv - m))
                 * inv_std as f64;
         }
         let (mean_g, mean_gx) = ((sum_g / n) as f32, (sum_gx / n) as f32);
         let scale = stats.gamma * inv_std;
         for b in 0..self.batch {
             let range = self.segment(b, c);
-            let (xs, ys, gs) = (&x[range.clone()], &y[range.clone()], &grad_y[range.clone()]);
+            let (xs, gs) = (&x[range.clone()], &grad_y[range.clone()]);
             let dst = std::slice::from_raw_parts_mut(out.add(range.start), range.len());
-            for (((d, &xv), &yv), &gv) in dst.iter_mut().zip(xs).zip(ys).zip(gs) {
+            for ((d, &xv), &gv) in dst.iter_mut().zip(xs).zip(gs) {
                 let xhat = (xv - m) * inv_std;
-                *d = scale * (masked(relu, yv, gv) - mean_g - xhat * mean_gx);
+                *d = scale * (passed(relu, xv, forward_scale, forward_shift, gv) - mean_g - xhat * mean_gx);
             }
         }
         (sum_gx as f32, sum_g as f32)
@@ -352,14 +336,14 @@ impl ChannelLayout {
         }
     }
 
-    /// Gradients for the output gradient `grad_y`; `y` is the forward output (its sign is the
-    /// ReLU's mask).
+    /// Gradients for the output gradient `grad_y`, from the forward pass's input, parameters and
+    /// statistics (which give back its ReLU mask).
     #[allow(clippy::too_many_arguments)]
     pub fn backward(
         &self,
         x: &[f32],
-        y: &[f32],
         gamma: &[f32],
+        beta: &[f32],
         mean: &[f32],
         variance: &[f32],
         epsilon: f64,
@@ -367,8 +351,12 @@ impl ChannelLayout {
         grad_y: &[f32],
     ) -> NormGradients {
         assert!(
-            x.len() == self.len() && y.len() == self.len() && grad_y.len() == self.len(),
+            x.len() == self.len() && grad_y.len() == self.len(),
             "batch norm backward lengths for {self:?}"
+        );
+        assert!(
+            [gamma.len(), beta.len(), mean.len(), variance.len()] == [self.channels; 4],
+            "batch norm backward parameters for {self:?}"
         );
         let mut sums = Vec::new();
         let fill = |dx: *mut f32| {
@@ -377,9 +365,9 @@ impl ChannelLayout {
                 .into_par_iter()
                 .map(|c| {
                     let out = out;
-                    let channel = ChannelStats { gamma: gamma[c], mean: mean[c], variance: variance[c] };
+                    let channel = ChannelStats { gamma: gamma[c], beta: beta[c], mean: mean[c], variance: variance[c] };
                     // SAFETY: channel c's segments are written by this task only.
-                    unsafe { vectorized!(self.backward_channel(c, x, y, grad_y, channel, epsilon, relu, out.0)) }
+                    unsafe { vectorized!(self.backward_channel(c, x, grad_y, channel, epsilon, relu, out.0)) }
                 })
                 .collect();
         };
@@ -457,7 +445,7 @@ mod tests {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
         pool.install(|| {
             let forward = layout.forward(&x, &gamma, &beta, 1e-5, relu);
-            let grads = layout.backward(&x, &forward.y, &gamma, &forward.mean, &forward.variance, 1e-5, relu, &g);
+            let grads = layout.backward(&x, &gamma, &beta, &forward.mean, &forward.variance, 1e-5, relu, &g);
             (forward, grads)
         })
     }
@@ -496,7 +484,7 @@ mod tests {
         }
         // A plane that is not a multiple of 16 exercises the scalar tails too.
         let layout = ChannelLayout { batch: 2, channels: 3, plane: 77 };
-        let (x, y, g) = (values(layout.len(), 9), values(layout.len(), 10), values(layout.len(), 11));
+        let (x, g) = (values(layout.len(), 9), values(layout.len(), 11));
         for copy in copies {
             // The body is inlined into the copy's compiled function (a `dyn` call would not be).
             // SAFETY: `copy` runs on this CPU (checked above).
@@ -518,10 +506,10 @@ mod tests {
                     let b = unsafe { layout.forward_channel(c, &x, 1.3, -0.2, 1e-5, relu, out_b.as_mut_ptr()) };
                     assert_eq!((a.0.to_bits(), a.1.to_bits()), (b.0.to_bits(), b.1.to_bits()), "{copy:?}");
                     assert_eq!(bits(&out_a.borrow()), bits(&out_b), "{copy:?}");
-                    let stats = ChannelStats { gamma: 0.7, mean: a.0, variance: a.1 };
+                    let stats = ChannelStats { gamma: 1.3, beta: -0.2, mean: a.0, variance: a.1 };
                     // SAFETY: as above.
-                    let a = on!(|l| l.backward_channel(c, &x, &y, &g, stats, 1e-5, relu, out_a.borrow_mut().as_mut_ptr()));
-                    let b = unsafe { layout.backward_channel(c, &x, &y, &g, stats, 1e-5, relu, out_b.as_mut_ptr()) };
+                    let a = on!(|l| l.backward_channel(c, &x, &g, stats, 1e-5, relu, out_a.borrow_mut().as_mut_ptr()));
+                    let b = unsafe { layout.backward_channel(c, &x, &g, stats, 1e-5, relu, out_b.as_mut_ptr()) };
                     assert_eq!((a.0.to_bits(), a.1.to_bits()), (b.0.to_bits(), b.1.to_bits()), "{copy:?}");
                     assert_eq!(bits(&out_a.borrow()), bits(&out_b), "{copy:?}");
                 }
@@ -544,8 +532,8 @@ mod tests {
             let forward = layout.forward(&x, &gamma, &beta, 1e-5, relu);
             let grads = layout.backward(
                 &x,
-                &forward.y,
                 &gamma,
+                &beta,
                 &forward.mean,
                 &forward.variance,
                 1e-5,
