@@ -232,11 +232,12 @@ pub fn fits_weight_gradient(shape: &SameConv) -> bool {
     fits_forward(shape)
 }
 
-/// Output channels per weight-gradient block: CB x k sums stay in the registers.
+/// Output channels per weight-gradient block: CB x k sums stay in the registers (for a 1x1
+/// kernel, CB x [`GRADIENT_INPUTS_1X1`]).
 fn gradient_block(kernel: usize) -> usize {
     match kernel {
-        1 => 16,
-        3 => 8,
+        1 => 8,
+        3 => 4,
         _ => 4,
     }
 }
@@ -587,11 +588,11 @@ unsafe fn weight_kernel<V: Lanes>(shape: &SameConv, tile: &Tile, buffer: &[f32],
     let blocked = shape.c_out / gradient_block(shape.kernel) * gradient_block(shape.kernel);
     match shape.kernel {
         1 => {
-            weight_blocks::<V, 1, 16>(shape, tile, buffer, dy, list, partial, 0..blocked);
+            weight_blocks_1x1::<V, 8, GRADIENT_INPUTS_1X1>(shape, tile, buffer, dy, list, partial, 0..blocked);
             weight_blocks::<V, 1, 1>(shape, tile, buffer, dy, list, partial, blocked..shape.c_out);
         }
         3 => {
-            weight_blocks::<V, 3, 8>(shape, tile, buffer, dy, list, partial, 0..blocked);
+            weight_blocks::<V, 3, 4>(shape, tile, buffer, dy, list, partial, 0..blocked);
             weight_blocks::<V, 3, 1>(shape, tile, buffer, dy, list, partial, blocked..shape.c_out);
         }
         5 => {
@@ -627,6 +628,78 @@ unsafe fn weight_any_kernel<V: Lanes>(shape: &SameConv, tile: &Tile, buffer: &[f
                     partial[((co * shape.c_in + ci) * k + ky) * k + kx] += acc.sum();
                 }
             }
+        }
+    }
+}
+
+/// Input channels per 1x1 weight-gradient block: 8 output x 3 input channels of sums take 24
+/// registers, and each pixel vector costs 8 + 3 loads for 24 multiply-adds (a block of 16
+/// output channels x 1 input channel loads 17 vectors for 16, and its 16 rows of dy outgrow the
+/// first-level cache).
+const GRADIENT_INPUTS_1X1: usize = 3;
+
+/// The 1x1 weight gradient for the blocks of CB output channels in `channels` (a multiple of CB
+/// long), CI input channels at a time (the input channels left after the last whole group run
+/// one by one): CB x CI vector sums over the item's pixels of dy[co] * x[ci], reduced into
+/// `partial`. Each (co, ci) sum is the same chain of multiply-adds over the item's vectors as in
+/// [`weight_blocks`], so the blocking changes no bit.
+#[inline(always)]
+unsafe fn weight_blocks_1x1<V: Lanes, const CB: usize, const CI: usize>(
+    shape: &SameConv,
+    tile: &Tile,
+    buffer: &[f32],
+    dy: &[f32],
+    list: &[Vector],
+    partial: &mut [f32],
+    channels: std::ops::Range<usize>,
+) {
+    let grouped = shape.c_in / CI * CI;
+    for first in channels.step_by(CB) {
+        for ci in (0..grouped).step_by(CI) {
+            inputs_1x1::<V, CB, CI>(shape, tile, buffer, dy, list, partial, first, ci);
+        }
+        for ci in grouped..shape.c_in {
+            inputs_1x1::<V, CB, 1>(shape, tile, buffer, dy, list, partial, first, ci);
+        }
+    }
+}
+
+/// Output channels `first .. first + CB` x input channels `first_in .. first_in + CI` of a 1x1
+/// weight gradient over one item.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn inputs_1x1<V: Lanes, const CB: usize, const CI: usize>(
+    shape: &SameConv,
+    tile: &Tile,
+    buffer: &[f32],
+    dy: &[f32],
+    list: &[Vector],
+    partial: &mut [f32],
+    first: usize,
+    first_in: usize,
+) {
+    let (stride, tile_plane) = (tile.stride, tile.plane);
+    let plane = shape.height * shape.width;
+    let rows = buffer.as_ptr().add(first_in * tile_plane);
+    let dy_block = dy.as_ptr().add(first * plane);
+    let mut acc = [[V::zero(); CI]; CB];
+    for v in list {
+        let x_at = rows.add(v.row * stride + v.col);
+        let mut xv = [V::zero(); CI];
+        for j in 0..CI {
+            xv[j] = V::load(x_at.add(j * tile_plane));
+        }
+        let dy_at = dy_block.add(v.row * shape.width + v.col);
+        for c in 0..CB {
+            let g = V::load_masked(v.mask, dy_at.add(c * plane));
+            for j in 0..CI {
+                acc[c][j] = V::mul_add(g, xv[j], acc[c][j]);
+            }
+        }
+    }
+    for c in 0..CB {
+        for j in 0..CI {
+            partial[(first + c) * shape.c_in + first_in + j] += acc[c][j].sum();
         }
     }
 }
