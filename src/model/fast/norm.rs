@@ -4,8 +4,10 @@
 //! Burn's batch norm computes its statistics through transposed copies of the activation and
 //! its backward through a dozen element-wise passes, each a new tensor; the ReLU after it is one
 //! more pass each way. Here each channel is two read passes for the statistics and one write pass
-//! forward, and two passes backward. Channels run in parallel and every sum runs in a fixed
-//! order, so results do not depend on threads or scheduling.
+//! forward, and backward two read passes for its sums and one write pass, each reading the
+//! forward input and the output gradient (the ReLU's mask is recomputed from the input, not read
+//! from the output). Channels run in parallel and every sum runs in a fixed order, so results do
+//! not depend on threads or scheduling.
 
 use rayon::prelude::*;
 
@@ -452,6 +454,38 @@ mod tests {
 
     fn bits(values: &[f32]) -> Vec<u32> {
         values.iter().map(|v| v.to_bits()).collect()
+    }
+
+    /// The backward pass recomputes the ReLU's mask from the input: a gradient already masked by
+    /// the forward output's sign must give the same bits as the unmasked one, which fails if the
+    /// two masks differ anywhere.
+    #[test]
+    fn the_recomputed_relu_mask_is_the_forward_outputs() {
+        let layout = ChannelLayout { batch: 3, channels: 5, plane: 53 };
+        let x = values(layout.len(), 21);
+        // Negative and positive scales, so both signs of the pre-activation cross zero.
+        let gamma = vec![1.7, -0.6, 0.05, -2.3, 0.9];
+        let beta = vec![0.3, -0.1, 0.0, 0.8, -1.2];
+        let g: Vec<f32> = values(layout.len(), 22).iter().map(|v| v + 3.0).collect();
+        let forward = layout.forward(&x, &gamma, &beta, 1e-5, true);
+        let zeros = forward.y.iter().filter(|&&v| v == 0.0).count();
+        assert!(zeros > layout.len() / 5 && zeros < layout.len() * 4 / 5, "{zeros} of {} outputs are zero", layout.len());
+        let masked: Vec<f32> = g.iter().zip(&forward.y).map(|(&gv, &yv)| if yv > 0.0 { gv } else { 0.0 }).collect();
+        let plain = layout.backward(&x, &gamma, &beta, &forward.mean, &forward.variance, 1e-5, true, &g);
+        let premasked = layout.backward(&x, &gamma, &beta, &forward.mean, &forward.variance, 1e-5, true, &masked);
+        assert_eq!(bits(&plain.x), bits(&premasked.x));
+        assert_eq!(bits(&plain.gamma), bits(&premasked.gamma));
+        assert_eq!(bits(&plain.beta), bits(&premasked.beta));
+        // And it keeps every value the forward output let through: beta's gradient is the sum of
+        // the kept gradients, each at least 1 here.
+        for c in 0..layout.channels {
+            let kept: f64 = (0..layout.batch)
+                .flat_map(|b| layout.segment(b, c))
+                .filter(|&i| forward.y[i] > 0.0)
+                .map(|i| g[i] as f64)
+                .sum();
+            assert!((plain.beta[c] as f64 - kept).abs() < 1e-3, "channel {c}: {} against {kept}", plain.beta[c]);
+        }
     }
 
     #[test]
