@@ -10,6 +10,8 @@
 
 use rayon::prelude::*;
 
+use super::transcendental;
+
 /// Values per parallel chunk: element-wise work is cheap, so chunks are large.
 const CHUNK: usize = 1 << 14;
 
@@ -54,6 +56,31 @@ pub fn map(values: &[f32], f: impl Fn(f32) -> f32 + Sync) -> Vec<f32> {
     });
     // SAFETY: the chunks cover all `values.len()` slots and each slot was written above.
     unsafe { out.set_len(values.len()) };
+    out
+}
+
+/// [`sigmoid`] or [`softplus_neg_abs`] of every value ([`transcendental::Function`]), in
+/// parallel chunks, 16 values at a time on the AVX-512 path (the same bits).
+pub fn map_transcendental(values: &[f32], f: transcendental::Function) -> Vec<f32> {
+    let mut out = Vec::with_capacity(values.len());
+    out.spare_capacity_mut().par_chunks_mut(CHUNK).zip(values.par_chunks(CHUNK)).for_each(|(out, values)| {
+        transcendental::apply(f, values, out);
+    });
+    // SAFETY: the chunks cover all `values.len()` slots and `apply` writes every slot.
+    unsafe { out.set_len(values.len()) };
+    out
+}
+
+/// g * [`softplus_neg_abs_derivative`](x) of every pair, in parallel chunks (see
+/// [`map_transcendental`]).
+pub fn softplus_neg_abs_gradients(x: &[f32], g: &[f32]) -> Vec<f32> {
+    assert_eq!(x.len(), g.len(), "element-wise operands differ in length");
+    let mut out = Vec::with_capacity(x.len());
+    out.spare_capacity_mut().par_chunks_mut(CHUNK).zip(x.par_chunks(CHUNK).zip(g.par_chunks(CHUNK))).for_each(|(out, (x, g))| {
+        transcendental::softplus_neg_abs_gradient(x, g, out);
+    });
+    // SAFETY: as in `map_transcendental`.
+    unsafe { out.set_len(x.len()) };
     out
 }
 

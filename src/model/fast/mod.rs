@@ -15,6 +15,7 @@ pub mod elementwise;
 pub mod norm;
 pub mod path;
 pub mod resample;
+pub mod transcendental;
 
 /// Runs `body` (inlined) in a function compiled with AVX-512F enabled, so that the code it holds,
 /// and the intrinsics that code inlines, are compiled for it.
@@ -58,6 +59,7 @@ use burn::tensor::{Tensor, TensorData};
 use self::conv::SameConv;
 use self::norm::ChannelLayout;
 use self::resample::Planes;
+use self::transcendental::Function;
 
 pub use crate::config::Kernels;
 
@@ -202,6 +204,10 @@ fn flex_map(x: &FlexTensor, f: impl Fn(f32) -> f32 + Sync) -> FlexTensor {
     flex_tensor(elementwise::map(&contiguous_values(x), f), shape_of(x))
 }
 
+fn flex_transcendental(x: &FlexTensor, f: Function) -> FlexTensor {
+    flex_tensor(elementwise::map_transcendental(&contiguous_values(x), f), shape_of(x))
+}
+
 fn flex_map2(a: &FlexTensor, b: &FlexTensor, f: impl Fn(f32, f32) -> f32 + Sync) -> FlexTensor {
     flex_tensor(elementwise::map2(&contiguous_values(a), &contiguous_values(b), f), shape_of(a))
 }
@@ -264,11 +270,11 @@ impl FastOps for Flex {
     }
 
     fn sigmoid(x: FlexTensor) -> FlexTensor {
-        flex_map(&x, elementwise::sigmoid)
+        flex_transcendental(&x, Function::Sigmoid)
     }
 
     fn softplus_neg_abs(x: FlexTensor) -> FlexTensor {
-        flex_map(&x, elementwise::softplus_neg_abs)
+        flex_transcendental(&x, Function::SoftplusNegAbs)
     }
 
     fn batch_norm_train(
@@ -505,7 +511,7 @@ impl Backward<Flex, 1> for SoftplusNegAbsBackward {
         let grad_y: FlexTensor = grads.consume::<Flex>(&ops.node);
         let x: FlexTensor = checkpointer.retrieve_node_output(ops.state);
         if let Some(node) = node_x {
-            grads.register::<Flex>(node.id, flex_map2(&x, &grad_y, |x, g| g * elementwise::softplus_neg_abs_derivative(x)));
+            grads.register::<Flex>(node.id, flex_tensor(elementwise::softplus_neg_abs_gradients(&contiguous_values(&x), &contiguous_values(&grad_y)), shape_of(&x)));
         }
     }
 }
@@ -537,10 +543,10 @@ impl<C: CheckpointStrategy> FastOps for Autodiff<Flex, C> {
     fn sigmoid(x: FloatTensor<Self>) -> FloatTensor<Self> {
         match SigmoidBackward.prepare::<C>([x.node()]).compute_bound().stateful() {
             OpsKind::Tracked(prep) => {
-                let y = flex_map(x.primitive(), elementwise::sigmoid);
+                let y = flex_transcendental(x.primitive(), Function::Sigmoid);
                 prep.finish(y.clone(), y)
             }
-            OpsKind::UnTracked(prep) => prep.finish(flex_map(x.primitive(), elementwise::sigmoid)),
+            OpsKind::UnTracked(prep) => prep.finish(flex_transcendental(x.primitive(), Function::Sigmoid)),
         }
     }
 
@@ -548,10 +554,10 @@ impl<C: CheckpointStrategy> FastOps for Autodiff<Flex, C> {
         match SoftplusNegAbsBackward.prepare::<C>([x.node()]).compute_bound().stateful() {
             OpsKind::Tracked(mut prep) => {
                 let x_state = prep.checkpoint(&x);
-                let y = flex_map(x.primitive(), elementwise::softplus_neg_abs);
+                let y = flex_transcendental(x.primitive(), Function::SoftplusNegAbs);
                 prep.finish(x_state, y)
             }
-            OpsKind::UnTracked(prep) => prep.finish(flex_map(x.primitive(), elementwise::softplus_neg_abs)),
+            OpsKind::UnTracked(prep) => prep.finish(flex_transcendental(x.primitive(), Function::SoftplusNegAbs)),
         }
     }
 
