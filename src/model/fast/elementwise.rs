@@ -6,7 +6,8 @@
 //! Burn computes exp and log through the C library, whose x86-64 builds pick a different code
 //! path on CPUs with FMA; the results may then differ in the last bit, and a model's training
 //! with them. `libm`'s are plain Rust compiled into the binary, so they give the same bits on
-//! every CPU.
+//! every CPU. The slices of them ([`map_transcendental`], [`softplus_neg_abs_gradients`]) run 16
+//! values at a time on the AVX-512 path ([`transcendental`]), with the same bits.
 
 use rayon::prelude::*;
 
