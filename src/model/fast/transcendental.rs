@@ -28,7 +28,8 @@ const LG2: f32 = 0.40000972152;
 const LG3: f32 = 0.28498786688;
 const LG4: f32 = 0.24279078841;
 
-/// One of the three functions.
+/// The functions of one value that [`apply`] computes (the softplus gradient, which also reads
+/// the output gradient, is [`softplus_neg_abs_gradient`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Function {
     /// [`elementwise::sigmoid`].
