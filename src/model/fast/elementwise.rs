@@ -72,8 +72,8 @@ pub fn map_transcendental(values: &[f32], f: transcendental::Function) -> Vec<f3
     out
 }
 
-/// g * [`softplus_neg_abs_derivative`](x) of every pair, in parallel chunks (see
-/// [`map_transcendental`]).
+/// g * softplus_neg_abs_derivative(x) of every pair ([`softplus_neg_abs_derivative`]), in
+/// parallel chunks (see [`map_transcendental`]).
 pub fn softplus_neg_abs_gradients(x: &[f32], g: &[f32]) -> Vec<f32> {
     assert_eq!(x.len(), g.len(), "element-wise operands differ in length");
     let mut out = Vec::with_capacity(x.len());
