@@ -678,30 +678,46 @@ unsafe fn inputs_1x1<V: Lanes, const CB: usize, const CI: usize>(
     first: usize,
     first_in: usize,
 ) {
-    let (stride, tile_plane) = (tile.stride, tile.plane);
     let plane = shape.height * shape.width;
-    let rows = buffer.as_ptr().add(first_in * tile_plane);
-    let dy_block = dy.as_ptr().add(first * plane);
-    let mut acc = [[V::zero(); CI]; CB];
-    for v in list {
-        let x_at = rows.add(v.row * stride + v.col);
-        let mut xv = [V::zero(); CI];
-        for j in 0..CI {
-            xv[j] = V::load(x_at.add(j * tile_plane));
-        }
-        let dy_at = dy_block.add(v.row * shape.width + v.col);
-        for c in 0..CB {
-            let g = V::load_masked(v.mask, dy_at.add(c * plane));
-            for j in 0..CI {
-                acc[c][j] = V::mul_add(g, xv[j], acc[c][j]);
-            }
-        }
-    }
+    let rows = buffer.as_ptr().add(first_in * tile.plane);
+    let acc = item_sums::<V, CI, CB>(shape, tile, rows, tile.plane, dy.as_ptr().add(first * plane), list);
     for c in 0..CB {
         for j in 0..CI {
             partial[(first + c) * shape.c_in + first_in + j] += acc[c][j].sum();
         }
     }
+}
+
+/// CB x N vector sums over the item's vectors of dy[c] * x[n], where x[n] of a vector is read
+/// `tap_stride * n` values after its place in the tile rows at `rows`: the shifts of one kernel
+/// row (`tap_stride` 1, N = k) or the input planes of a 1x1 group (`tap_stride` the tile's plane).
+/// dy_block points at (the block's first channel, the item's first row).
+#[inline(always)]
+unsafe fn item_sums<V: Lanes, const N: usize, const CB: usize>(
+    shape: &SameConv,
+    tile: &Tile,
+    rows: *const f32,
+    tap_stride: usize,
+    dy_block: *const f32,
+    list: &[Vector],
+) -> [[V; N]; CB] {
+    let plane = shape.height * shape.width;
+    let mut acc = [[V::zero(); N]; CB];
+    for v in list {
+        let x_at = rows.add(v.row * tile.stride + v.col);
+        let mut xv = [V::zero(); N];
+        for n in 0..N {
+            xv[n] = V::load(x_at.add(n * tap_stride));
+        }
+        let dy_at = dy_block.add(v.row * shape.width + v.col);
+        for c in 0..CB {
+            let g = V::load_masked(v.mask, dy_at.add(c * plane));
+            for n in 0..N {
+                acc[c][n] = V::mul_add(g, xv[n], acc[c][n]);
+            }
+        }
+    }
+    acc
 }
 
 /// For each block of CB output channels in `channels` (a multiple of CB long), input channel and
@@ -726,21 +742,7 @@ unsafe fn weight_blocks<V: Lanes, const K: usize, const CB: usize>(
         for ci in 0..shape.c_in {
             for ky in 0..K {
                 let rows = base.add(ci * tile_plane + ky * stride);
-                let mut acc = [[V::zero(); K]; CB];
-                for v in list {
-                    let x_at = rows.add(v.row * stride + v.col);
-                    let mut xv = [V::zero(); K];
-                    for kx in 0..K {
-                        xv[kx] = V::load(x_at.add(kx));
-                    }
-                    let dy_at = dy_block.add(v.row * shape.width + v.col);
-                    for c in 0..CB {
-                        let g = V::load_masked(v.mask, dy_at.add(c * plane));
-                        for kx in 0..K {
-                            acc[c][kx] = V::mul_add(g, xv[kx], acc[c][kx]);
-                        }
-                    }
-                }
+                let acc = item_sums::<V, K, CB>(shape, tile, rows, 1, dy_block, list);
                 for c in 0..CB {
                     let co = first + c;
                     let at = ((co * shape.c_in + ci) * K + ky) * K;
