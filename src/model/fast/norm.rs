@@ -93,6 +93,15 @@ fn passed(relu: bool, x: f32, scale: f32, shift: f32, grad: f32) -> f32 {
 }
 
 
+/// The scale and shift of one channel's training-mode normalization, y = x * scale + shift: the
+/// forward pass applies them, and the backward pass recomputes them for the ReLU's mask, so both
+/// must round them the same way.
+#[inline(always)]
+fn training_affine(gamma: f32, beta: f32, mean: f32, variance: f32, epsilon: f64) -> (f32, f32) {
+    let scale = gamma / (variance + epsilon as f32).sqrt();
+    (scale, beta - mean * scale)
+}
+
 /// One channel's inference statistics and parameters.
 #[derive(Debug, Clone, Copy)]
 struct InferenceAffine {
@@ -175,8 +184,7 @@ impl ChannelLayout {
             squares += lane_sum(&x[self.segment(b, c)], |v| (v - mean) * (v - mean));
         }
         let variance = (squares / self.count()) as f32;
-        let scale = gamma / (variance + epsilon as f32).sqrt();
-        let shift = beta - mean * scale;
+        let (scale, shift) = training_affine(gamma, beta, mean, variance, epsilon);
         for b in 0..self.batch {
             let range = self.segment(b, c);
             let seg = &x[range.clone()];
@@ -211,9 +219,8 @@ impl ChannelLayout {
         let n = self.count();
         let inv_std = 1.0 / (stats.variance + epsilon as f32).sqrt();
         let m = stats.mean;
-        // The forward pass's own scale and shift (`forward_channel`), for the ReLU's mask.
-        let forward_scale = stats.gamma / (stats.variance + epsilon as f32).sqrt();
-        let forward_shift = stats.beta - m * forward_scale;
+        // The forward pass's own scale and shift, for the ReLU's mask.
+        let (forward_scale, forward_shift) = training_affine(stats.gamma, stats.beta, m, stats.variance, epsilon);
         let (mut sum_g, mut sum_gx) = (0.0f64, 0.0f64);
         for b in 0..self.batch {
             let range = self.segment(b, c);
