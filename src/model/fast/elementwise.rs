@@ -9,6 +9,8 @@
 //! every CPU. The slices of them ([`map_transcendental`], [`softplus_neg_abs_gradients`]) run 16
 //! values at a time on the AVX-512 path ([`transcendental`]), with the same bits.
 
+use std::mem::MaybeUninit;
+
 use rayon::prelude::*;
 
 use super::transcendental;
@@ -49,54 +51,62 @@ pub fn softplus_neg_abs_derivative(x: f32) -> f32 {
 
 /// `f` of every value, in parallel chunks (each value on its own, so the split changes nothing).
 pub fn map(values: &[f32], f: impl Fn(f32) -> f32 + Sync) -> Vec<f32> {
-    let mut out = Vec::with_capacity(values.len());
-    out.spare_capacity_mut().par_chunks_mut(CHUNK).zip(values.par_chunks(CHUNK)).for_each(|(out, values)| {
-        out.iter_mut().zip(values).for_each(|(o, &v)| {
-            o.write(f(v));
-        });
+    // SAFETY: each chunk writes a value into every one of its slots.
+    unsafe {
+        filled_in_chunks(values.len(), |range, out| {
+            for (o, &v) in out.iter_mut().zip(&values[range]) {
+                o.write(f(v));
+            }
+        })
+    }
+}
+
+/// A new vector of `len` values, filled in parallel chunks of [`CHUNK`]: `fill(range, out)` gets
+/// the chunk's slots `out`, the output's values at `range`.
+///
+/// # Safety
+/// `fill` must write every slot of `out`.
+unsafe fn filled_in_chunks(len: usize, fill: impl Fn(std::ops::Range<usize>, &mut [MaybeUninit<f32>]) + Sync) -> Vec<f32> {
+    let mut out = Vec::with_capacity(len);
+    out.spare_capacity_mut()[..len].par_chunks_mut(CHUNK).enumerate().for_each(|(i, chunk)| {
+        let start = i * CHUNK;
+        fill(start..start + chunk.len(), chunk);
     });
-    // SAFETY: the chunks cover all `values.len()` slots and each slot was written above.
-    unsafe { out.set_len(values.len()) };
+    // SAFETY: the chunks cover all `len` slots and `fill` wrote each (the caller's promise).
+    unsafe { out.set_len(len) };
     out
 }
 
 /// [`sigmoid`] or [`softplus_neg_abs`] of every value ([`transcendental::Function`]), in
 /// parallel chunks, 16 values at a time on the AVX-512 path (the same bits).
 pub fn map_transcendental(values: &[f32], f: transcendental::Function) -> Vec<f32> {
-    let mut out = Vec::with_capacity(values.len());
-    out.spare_capacity_mut().par_chunks_mut(CHUNK).zip(values.par_chunks(CHUNK)).for_each(|(out, values)| {
-        transcendental::apply(f, values, out);
-    });
-    // SAFETY: the chunks cover all `values.len()` slots and `apply` writes every slot.
-    unsafe { out.set_len(values.len()) };
-    out
+    // SAFETY: `apply` writes every slot.
+    unsafe { filled_in_chunks(values.len(), |range, out| transcendental::apply(f, &values[range], out)) }
 }
 
 /// g * softplus_neg_abs_derivative(x) of every pair ([`softplus_neg_abs_derivative`]), in
 /// parallel chunks (see [`map_transcendental`]).
 pub fn softplus_neg_abs_gradients(x: &[f32], g: &[f32]) -> Vec<f32> {
     assert_eq!(x.len(), g.len(), "element-wise operands differ in length");
-    let mut out = Vec::with_capacity(x.len());
-    out.spare_capacity_mut().par_chunks_mut(CHUNK).zip(x.par_chunks(CHUNK).zip(g.par_chunks(CHUNK))).for_each(|(out, (x, g))| {
-        transcendental::softplus_neg_abs_gradient(x, g, out);
-    });
-    // SAFETY: as in `map_transcendental`.
-    unsafe { out.set_len(x.len()) };
-    out
+    // SAFETY: `softplus_neg_abs_gradient` writes every slot.
+    unsafe {
+        filled_in_chunks(x.len(), |range, out| {
+            transcendental::softplus_neg_abs_gradient(&x[range.clone()], &g[range], out)
+        })
+    }
 }
 
 /// `f(a_i, b_i)` of every pair, in parallel chunks.
 pub fn map2(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Sync) -> Vec<f32> {
     assert_eq!(a.len(), b.len(), "element-wise operands differ in length");
-    let mut out = Vec::with_capacity(a.len());
-    out.spare_capacity_mut().par_chunks_mut(CHUNK).zip(a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK))).for_each(|(out, (a, b))| {
-        out.iter_mut().zip(a.iter().zip(b)).for_each(|(o, (&x, &y))| {
-            o.write(f(x, y));
-        });
-    });
-    // SAFETY: the chunks cover all `a.len()` slots and each slot was written above.
-    unsafe { out.set_len(a.len()) };
-    out
+    // SAFETY: each chunk writes a value into every one of its slots.
+    unsafe {
+        filled_in_chunks(a.len(), |range, out| {
+            for (o, (&x, &y)) in out.iter_mut().zip(a[range.clone()].iter().zip(&b[range])) {
+                o.write(f(x, y));
+            }
+        })
+    }
 }
 
 /// a + b, value by value: one rounding each, so the same bits as burn's addition.
@@ -107,18 +117,15 @@ pub fn add(a: &[f32], b: &[f32]) -> Vec<f32> {
 /// `f(a_i, b_i, c_i)` of every triple, in parallel chunks.
 pub fn map3(a: &[f32], b: &[f32], c: &[f32], f: impl Fn(f32, f32, f32) -> f32 + Sync) -> Vec<f32> {
     assert!(a.len() == b.len() && a.len() == c.len(), "element-wise operands differ in length");
-    let mut out = Vec::with_capacity(a.len());
-    out.spare_capacity_mut()
-        .par_chunks_mut(CHUNK)
-        .zip(a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK).zip(c.par_chunks(CHUNK))))
-        .for_each(|(out, (a, (b, c)))| {
+    // SAFETY: each chunk writes a value into every one of its slots.
+    unsafe {
+        filled_in_chunks(a.len(), |range, out| {
+            let (a, b, c) = (&a[range.clone()], &b[range.clone()], &c[range]);
             for (o, ((&x, &y), &z)) in out.iter_mut().zip(a.iter().zip(b).zip(c)) {
                 o.write(f(x, y, z));
             }
-        });
-    // SAFETY: the chunks cover all `a.len()` slots and each slot was written above.
-    unsafe { out.set_len(a.len()) };
-    out
+        })
+    }
 }
 
 /// The weighted squared error ((p - t)(p - t)) w of one value, rounded where burn's
@@ -132,18 +139,15 @@ pub fn weighted_square_error(p: f32, t: f32, w: f32) -> f32 {
 /// [`weighted_square_error_gradient`] of every value, in parallel chunks.
 pub fn weighted_square_error_gradients(p: &[f32], t: &[f32], w: &[f32], g: &[f32]) -> Vec<f32> {
     assert!(p.len() == t.len() && p.len() == w.len() && p.len() == g.len(), "element-wise operands differ in length");
-    let mut out = Vec::with_capacity(p.len());
-    out.spare_capacity_mut()
-        .par_chunks_mut(CHUNK)
-        .zip(p.par_chunks(CHUNK).zip(t.par_chunks(CHUNK)).zip(w.par_chunks(CHUNK).zip(g.par_chunks(CHUNK))))
-        .for_each(|(out, ((p, t), (w, g)))| {
+    // SAFETY: each chunk writes a value into every one of its slots.
+    unsafe {
+        filled_in_chunks(p.len(), |range, out| {
+            let (p, t, w, g) = (&p[range.clone()], &t[range.clone()], &w[range.clone()], &g[range]);
             for (i, o) in out.iter_mut().enumerate() {
                 o.write(weighted_square_error_gradient(p[i], t[i], w[i], g[i]));
             }
-        });
-    // SAFETY: the chunks cover all `p.len()` slots and each slot was written above.
-    unsafe { out.set_len(p.len()) };
-    out
+        })
+    }
 }
 
 /// d/dp of [`weighted_square_error`] times the output's gradient g, as burn's autodiff forms it:

@@ -56,8 +56,15 @@ pub fn apply(f: Function, x: &[f32], out: &mut [MaybeUninit<f32>]) {
         unsafe { avx512::apply(f, x, out) };
         return;
     }
-    for (o, &v) in out.iter_mut().zip(x) {
-        o.write(f.scalar(v));
+    // One loop per function, so that each inlines its function.
+    fn each(x: &[f32], out: &mut [MaybeUninit<f32>], scalar: impl Fn(f32) -> f32) {
+        for (o, &v) in out.iter_mut().zip(x) {
+            o.write(scalar(v));
+        }
+    }
+    match f {
+        Function::Sigmoid => each(x, out, elementwise::sigmoid),
+        Function::SoftplusNegAbs => each(x, out, elementwise::softplus_neg_abs),
     }
 }
 
