@@ -383,27 +383,39 @@ fn resume_after_a_kill_at_any_moment_reaches_the_same_bytes() {
     };
 
     // Real kills: after the first checkpoint (inside epoch 2), and as the second one is written.
+    // The second checkpoint exists for milliseconds, and a poller that the other tests keep off
+    // the CPU can miss it; a run that ends unseen is tried again, a few times at most.
+    const TRIES: usize = 5;
     for (what, moment) in [("killed in epoch 2", "checkpoint/state.json"), ("killed as checkpoint 2 appears", "checkpoint.tmp")] {
-        let out = dir.path().join(what.replace(' ', "-"));
-        let mut child = command(&out, &[]).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
-        let first = out.join("checkpoint/state.json");
-        wait_while_running(&mut child, "the first checkpoint was written", || first.is_file());
-        let target = out.join(moment);
-        let mut seen = false;
-        if moment == "checkpoint.tmp" {
-            // Polled without sleeping, so the kill lands as close to the write as a test can get.
-            let guard = std::time::Instant::now() + std::time::Duration::from_secs(600);
-            while !target.exists() && child.try_wait().unwrap().is_none() {
-                assert!(std::time::Instant::now() < guard, "{what}: still waiting after ten minutes");
+        let mut killed_in_time = false;
+        for attempt in 0..TRIES {
+            let out = dir.path().join(format!("{}-{attempt}", what.replace(' ', "-")));
+            let mut child = command(&out, &[]).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
+            let first = out.join("checkpoint/state.json");
+            wait_while_running(&mut child, "the first checkpoint was written", || first.is_file());
+            let target = out.join(moment);
+            let mut seen = false;
+            if moment == "checkpoint.tmp" {
+                // Polled without sleeping, so the kill lands as close to the write as a test can get.
+                let guard = std::time::Instant::now() + std::time::Duration::from_secs(600);
+                while !target.exists() && child.try_wait().unwrap().is_none() {
+                    assert!(std::time::Instant::now() < guard, "{what}: still waiting after ten minutes");
+                }
+                seen = target.exists();
             }
-            seen = target.exists();
+            child.kill().unwrap();
+            child.wait().unwrap();
+            let finished = out.join("config.json").exists();
+            if finished && !seen {
+                continue;
+            }
+            killed_in_time = true;
+            if !finished {
+                resumed_to_the_same_bytes(&out, what);
+            }
+            break;
         }
-        child.kill().unwrap();
-        child.wait().unwrap();
-        assert!(!out.join("config.json").exists() || seen, "{what}: the run finished before the kill");
-        if !out.join("config.json").exists() {
-            resumed_to_the_same_bytes(&out, what);
-        }
+        assert!(killed_in_time, "{what}: the run finished before the kill in all {TRIES} tries");
     }
 
     // What a kill inside the second checkpoint's write leaves, made exactly.
