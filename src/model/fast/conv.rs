@@ -646,6 +646,53 @@ mod tests {
         }
     }
 
+    /// Each output of the forward kernels is the chain bias, then one fused multiply-add per input
+    /// channel and tap (zero outside the image) in that order, however many passes the input
+    /// channels take ([`direct::forward_pass_inputs`]): bit for bit on every copy here, on shapes
+    /// of one pass and of several, a partial last pass included.
+    #[test]
+    fn the_forward_sums_do_not_depend_on_its_passes_over_the_input_channels() {
+        let shapes = [
+            SameConv { batch: 1, c_in: 8, c_out: 8, height: 5, width: 17, kernel: 3 },
+            SameConv { batch: 2, c_in: 50, c_out: 11, height: 6, width: 40, kernel: 3 },
+            SameConv { batch: 1, c_in: 29, c_out: 16, height: 9, width: 21, kernel: 7 },
+        ];
+        let passes: Vec<usize> = shapes.iter().map(|s| s.c_in.div_ceil(direct::forward_pass_inputs(s))).collect();
+        assert!(passes[0] == 1 && passes[1] > 1 && passes[2] > 1, "the shapes take one pass and several: {passes:?}");
+        for (i, shape) in shapes.iter().enumerate() {
+            let x = values(shape.input_len(), 60 + i as u32);
+            let weight = values(shape.weight_len(), 160 + i as u32);
+            let bias = values(shape.c_out, 260 + i as u32);
+            let (k, pad, h, w) = (shape.kernel, shape.kernel / 2, shape.height as isize, shape.width as isize);
+            let mut chain = vec![0.0f32; shape.output_len()];
+            for b in 0..shape.batch {
+                for co in 0..shape.c_out {
+                    for oy in 0..h {
+                        for ox in 0..w {
+                            let mut acc = bias[co];
+                            for ci in 0..shape.c_in {
+                                for ky in 0..k {
+                                    for kx in 0..k {
+                                        let (iy, ix) = (oy + ky as isize - pad as isize, ox + kx as isize - pad as isize);
+                                        let inside = iy >= 0 && iy < h && ix >= 0 && ix < w;
+                                        let xv = if inside { x[((b * shape.c_in + ci) * h as usize + iy as usize) * w as usize + ix as usize] } else { 0.0 };
+                                        acc = weight[((co * shape.c_in + ci) * k + ky) * k + kx].mul_add(xv, acc);
+                                    }
+                                }
+                            }
+                            chain[((b * shape.c_out + co) * h as usize + oy as usize) * w as usize + ox as usize] = acc;
+                        }
+                    }
+                }
+            }
+            let bits = |v: &[f32]| v.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            for copy in direct_copies_here() {
+                let y = direct::forward_on(copy, shape, &x, &weight, Some(&bias));
+                assert!(bits(&y) == bits(&chain), "{copy:?} {shape:?} ({} passes): not the chain of fused multiply-adds", passes[i]);
+            }
+        }
+    }
+
     /// The AVX-512 and AVX2 registers compute what the portable copy computes, bit for bit (same
     /// operations, same order), on the direct shapes and a head shape. On a CPU with neither,
     /// only the portable copy exists, and the test says so.

@@ -40,6 +40,8 @@ const FORWARD_ROWS: usize = 16;
 /// Output rows per weight-gradient work item: each item's register sums are reduced once, so
 /// it should hold enough pixels, and its dy block (rows x width x CB) should stay in L1.
 const GRADIENT_ROWS: usize = 16;
+/// L1 bytes that one pass of the forward kernel's input rows may take ([`forward_pass_inputs`]).
+const FORWARD_PASS_BYTES: usize = 32 * 1024;
 /// Items per call the forward tiling aims for.
 const TARGET_ITEMS: usize = 16;
 /// The largest plane (64 x 64) whose rows a tile reads in place ([`Tile::in_place`]).
@@ -454,7 +456,9 @@ unsafe fn forward_blocks<V: Lanes>(
     out: *mut f32,
 ) {
     let plane = shape.height * shape.width;
-    let block_len = shape.c_in * shape.kernel * shape.kernel * BLOCK;
+    let tap_len = shape.kernel * shape.kernel * BLOCK;
+    let block_len = shape.c_in * tap_len;
+    let pass = forward_pass_inputs(shape);
     for block in 0..shape.c_out.div_ceil(BLOCK) {
         let weights = packed[block * block_len..][..block_len].as_ptr();
         let channels = (shape.c_out - block * BLOCK).min(BLOCK);
@@ -463,16 +467,34 @@ unsafe fn forward_blocks<V: Lanes>(
             b[..channels].copy_from_slice(&bias[block * BLOCK..][..channels]);
         }
         let out = out.add(block * BLOCK * plane);
-        let mut groups = list.chunks_exact(3);
-        for group in &mut groups {
-            forward_group::<V, 3>(shape, tile, buffer, weights, b, channels, group, out);
-        }
-        match groups.remainder() {
-            [] => {}
-            [one] => forward_group::<V, 1>(shape, tile, buffer, weights, b, channels, &[*one], out),
-            rest => forward_group::<V, 2>(shape, tile, buffer, weights, b, channels, rest, out),
+        for first in (0..shape.c_in).step_by(pass) {
+            let inputs = first..(first + pass).min(shape.c_in);
+            let weights = weights.add(first * tap_len);
+            let mut groups = list.chunks_exact(3);
+            for group in &mut groups {
+                forward_group::<V, 3>(shape, tile, buffer, weights, b, channels, group, inputs.clone(), out);
+            }
+            match groups.remainder() {
+                [] => {}
+                [one] => forward_group::<V, 1>(shape, tile, buffer, weights, b, channels, &[*one], inputs, out),
+                rest => forward_group::<V, 2>(shape, tile, buffer, weights, b, channels, rest, inputs, out),
+            }
         }
     }
+}
+
+/// Input channels per pass of the forward kernel over an item. One group of vectors reads
+/// `kernel` rows of every input channel of its pass; when those rows outgrow L1 (wide maps with
+/// many channels), the next group's overlapping rows come back from L2, so the channels are taken
+/// in passes whose rows fit, in equal parts. The sums carry over between passes through the
+/// output, stored and reloaded exactly, so every output adds its terms in the same order
+/// whatever the pass size.
+pub(crate) fn forward_pass_inputs(shape: &SameConv) -> usize {
+    let group_lines = (3 * LANES + shape.kernel - 1).div_ceil(16) + 1;
+    let per_channel = shape.kernel * group_lines * 64;
+    let most = (FORWARD_PASS_BYTES / per_channel).max(1);
+    let passes = shape.c_in.div_ceil(most);
+    shape.c_in.div_ceil(passes.max(1)).max(1)
 }
 
 /// 8 output channels x NB vectors: for every input channel and tap, NB shifted loads of the
@@ -488,6 +510,7 @@ unsafe fn forward_group<V: Lanes, const NB: usize>(
     bias: [f32; BLOCK],
     channels: usize,
     group: &[Vector],
+    inputs: std::ops::Range<usize>,
     out: *mut f32,
 ) {
     let (k, stride, tile_plane) = (shape.kernel, tile.stride, tile.plane);
@@ -498,13 +521,22 @@ unsafe fn forward_group<V: Lanes, const NB: usize>(
         starts[n] = base.add(group[n].row * stride + group[n].col);
     }
     let mut acc = [[V::zero(); NB]; BLOCK];
-    for c in 0..BLOCK {
-        for n in 0..NB {
-            acc[c][n] = V::splat(bias[c]);
+    if inputs.start == 0 {
+        for c in 0..BLOCK {
+            for n in 0..NB {
+                acc[c][n] = V::splat(bias[c]);
+            }
+        }
+    } else {
+        // The sums of the earlier passes, which this group stored.
+        for c in 0..channels {
+            for n in 0..NB {
+                acc[c][n] = V::load_masked(group[n].mask, out.add(c * plane + group[n].row * shape.width + group[n].col));
+            }
         }
     }
     let mut w = weights;
-    for ci in 0..shape.c_in {
+    for ci in inputs {
         for ky in 0..k {
             let offset = ci * tile_plane + ky * stride;
             for kx in 0..k {
