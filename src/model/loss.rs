@@ -202,9 +202,9 @@ impl LabelTensors {
     /// The sum of every label's weighted binary cross-entropy on logits (stable form
     /// max(x, 0) - x z + log(1 + exp(-|x|))), mean over the batch.
     pub fn bce_with_logits(&self, logits: Tensor<4>) -> Tensor<1> {
-        let softplus = crate::model::fast::softplus_neg_abs(logits.clone(), crate::model::fast::Kernels::Fast);
-        let loss = logits.clone().clamp_min(0.0) - logits * self.target.clone() + softplus;
-        (loss * self.weight.clone()).sum().div_scalar(self.size)
+        crate::model::fast::weighted_logistic_loss(logits, self.target.clone(), self.weight.clone(), crate::model::fast::Kernels::Fast)
+            .sum()
+            .div_scalar(self.size)
     }
 }
 

@@ -159,6 +159,89 @@ pub fn weighted_square_error_gradient(p: f32, t: f32, w: f32, g: f32) -> f32 {
     gs * d + gs * d
 }
 
+/// The weighted binary cross-entropy on the logit x of one value, ((max(x, 0) - x z) + sp) w, with
+/// sp = [`softplus_neg_abs`]`(x)`: the stable form, rounded where burn's
+/// `(x.clamp_min(0) - x * z + sp) * w` rounds (its clamp keeps x unless x < 0).
+#[inline]
+pub fn weighted_logistic_loss(x: f32, z: f32, w: f32, sp: f32) -> f32 {
+    let clamped = if x < 0.0 { 0.0 } else { x };
+    ((clamped - x * z) + sp) * w
+}
+
+/// [`weighted_logistic_loss`] of every value, in parallel chunks; each chunk's softplus terms are
+/// computed in place first ([`transcendental::apply`], the same bits as [`softplus_neg_abs`]).
+pub fn weighted_logistic_losses(x: &[f32], z: &[f32], w: &[f32]) -> Vec<f32> {
+    assert!(x.len() == z.len() && x.len() == w.len(), "element-wise operands differ in length");
+    // SAFETY: `apply` writes every slot, and the loop rewrites each from the value it holds.
+    unsafe {
+        filled_in_chunks(x.len(), |range, out| {
+            let (x, z, w) = (&x[range.clone()], &z[range.clone()], &w[range]);
+            transcendental::apply(transcendental::Function::SoftplusNegAbs, x, out);
+            for (i, o) in out.iter_mut().enumerate() {
+                let sp = o.assume_init();
+                o.write(weighted_logistic_loss(x[i], z[i], w[i], sp));
+            }
+        })
+    }
+}
+
+/// The gradients of [`weighted_logistic_losses`] for the output gradient g: of the logits x and,
+/// when asked, of the targets z and of the weights w, each as burn's autodiff forms it from the
+/// unfused operations (see [`logistic_loss_logit_gradient`]).
+pub struct LogisticLossGradients {
+    pub x: Vec<f32>,
+    pub z: Option<Vec<f32>>,
+    pub w: Option<Vec<f32>>,
+}
+
+/// [`LogisticLossGradients`] in parallel chunks.
+pub fn weighted_logistic_loss_gradients(x: &[f32], z: &[f32], w: &[f32], g: &[f32], want_z: bool, want_w: bool) -> LogisticLossGradients {
+    assert!(x.len() == z.len() && x.len() == w.len() && x.len() == g.len(), "element-wise operands differ in length");
+    // SAFETY: the softplus gradient writes every slot, and the loop rewrites each from the value
+    // it holds.
+    let dx = unsafe {
+        filled_in_chunks(x.len(), |range, out| {
+            let (x, z, w, g) = (&x[range.clone()], &z[range.clone()], &w[range.clone()], &g[range]);
+            // The gradient reaching the sum (clamp - x z) + sp: g w, from the weighting product.
+            let gw: Vec<f32> = g.iter().zip(w).map(|(&g, &w)| g * w).collect();
+            transcendental::softplus_neg_abs_gradient(x, &gw, out);
+            for (i, o) in out.iter_mut().enumerate() {
+                let from_softplus = o.assume_init();
+                o.write(logistic_loss_logit_gradient(x[i], z[i], gw[i], from_softplus));
+            }
+        })
+    };
+    // burn's subtraction hands the product x z the negated gradient, whose product rule gives
+    // the target -(g w) x; the weighting product gives the weight g times the unweighted loss.
+    let dz = want_z.then(|| map3(x, w, g, |x, w, g| -(g * w) * x));
+    let dw = want_w.then(|| {
+        // SAFETY: `apply` writes every slot, and the loop rewrites each from the value it holds.
+        unsafe {
+            filled_in_chunks(x.len(), |range, out| {
+                let (x, z, g) = (&x[range.clone()], &z[range.clone()], &g[range]);
+                transcendental::apply(transcendental::Function::SoftplusNegAbs, x, out);
+                for (i, o) in out.iter_mut().enumerate() {
+                    let sp = o.assume_init();
+                    let clamped = if x[i] < 0.0 { 0.0 } else { x[i] };
+                    o.write(g[i] * ((clamped - x[i] * z[i]) + sp));
+                }
+            })
+        }
+    });
+    LogisticLossGradients { x: dx, z: dz, w: dw }
+}
+
+/// d/dx of [`weighted_logistic_loss`] from the gradient gw (g w) that reaches its unweighted sum
+/// and the softplus term's share `from_softplus`: burn's autodiff adds the logit's three shares in
+/// the order its backward pass reaches them: the product x z's (-(g w) z) and the softplus's
+/// first, then the clamp's (g w where x is not below 0).
+#[inline]
+pub fn logistic_loss_logit_gradient(x: f32, z: f32, gw: f32, from_softplus: f32) -> f32 {
+    let from_product = -gw * z;
+    let from_clamp = if x < 0.0 { 0.0 } else { gw };
+    (from_product + from_softplus) + from_clamp
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -109,6 +109,10 @@ pub trait FastOps: Backend {
     /// [`elementwise::weighted_square_error`]).
     fn weighted_square_error(p: FloatTensor<Self>, t: FloatTensor<Self>, w: FloatTensor<Self>) -> FloatTensor<Self>;
 
+    /// ((max(x, 0) - x z) + log(1 + e^-|x|)) w for three tensors of the same shape: the weighted
+    /// binary cross-entropy on logits (see [`elementwise::weighted_logistic_loss`]).
+    fn weighted_logistic_loss(x: FloatTensor<Self>, z: FloatTensor<Self>, w: FloatTensor<Self>) -> FloatTensor<Self>;
+
     /// The logistic function of every value (see [`elementwise`]).
     fn sigmoid(x: FloatTensor<Self>) -> FloatTensor<Self>;
 
@@ -227,6 +231,11 @@ fn flex_map3(a: &FlexTensor, b: &FlexTensor, c: &FlexTensor, f: impl Fn(f32, f32
     flex_tensor(elementwise::map3(&contiguous_values(a), &contiguous_values(b), &contiguous_values(c), f), shape_of(a))
 }
 
+fn flex_logistic_loss(x: &FlexTensor, z: &FlexTensor, w: &FlexTensor) -> FlexTensor {
+    assert!(shape_of(x) == shape_of(z) && shape_of(x) == shape_of(w), "fast logistic loss: operands of different shapes");
+    flex_tensor(elementwise::weighted_logistic_losses(&contiguous_values(x), &contiguous_values(z), &contiguous_values(w)), shape_of(x))
+}
+
 fn flex_upsample2x(x: &FlexTensor) -> FlexTensor {
     let [batch, channels, height, width] = dims4(x);
     flex_tensor(planes(x).upsample2x(&contiguous_values(x)), vec![batch, channels, 2 * height, 2 * width])
@@ -267,6 +276,10 @@ impl FastOps for Flex {
 
     fn weighted_square_error(p: FlexTensor, t: FlexTensor, w: FlexTensor) -> FlexTensor {
         flex_map3(&p, &t, &w, elementwise::weighted_square_error)
+    }
+
+    fn weighted_logistic_loss(x: FlexTensor, z: FlexTensor, w: FlexTensor) -> FlexTensor {
+        flex_logistic_loss(&x, &z, &w)
     }
 
     fn sigmoid(x: FlexTensor) -> FlexTensor {
@@ -484,6 +497,38 @@ impl Backward<Flex, 3> for WeightedSquareErrorBackward {
 }
 
 #[derive(Debug)]
+struct LogisticLossBackward;
+
+impl Backward<Flex, 3> for LogisticLossBackward {
+    /// The logits, targets and weights.
+    type State = (FlexTensor, FlexTensor, FlexTensor);
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let [node_x, node_z, node_w] = ops.parents;
+        let grad_y: FlexTensor = grads.consume::<Flex>(&ops.node);
+        let (x, z, w) = ops.state;
+        let gradients = elementwise::weighted_logistic_loss_gradients(
+            &contiguous_values(&x),
+            &contiguous_values(&z),
+            &contiguous_values(&w),
+            &contiguous_values(&grad_y),
+            node_z.is_some(),
+            node_w.is_some(),
+        );
+        let shape = shape_of(&x);
+        if let (Some(node), Some(dw)) = (node_w, gradients.w) {
+            grads.register::<Flex>(node.id, flex_tensor(dw, shape.clone()));
+        }
+        if let (Some(node), Some(dz)) = (node_z, gradients.z) {
+            grads.register::<Flex>(node.id, flex_tensor(dz, shape.clone()));
+        }
+        if let Some(node) = node_x {
+            grads.register::<Flex>(node.id, flex_tensor(gradients.x, shape));
+        }
+    }
+}
+
+#[derive(Debug)]
 struct SigmoidBackward;
 
 impl Backward<Flex, 1> for SigmoidBackward {
@@ -536,6 +581,14 @@ impl<C: CheckpointStrategy> FastOps for Autodiff<Flex, C> {
         let y = flex_map3(p.primitive(), t.primitive(), w.primitive(), elementwise::weighted_square_error);
         match WeightedSquareErrorBackward.prepare::<C>([p.node(), t.node(), w.node()]).compute_bound().stateful() {
             OpsKind::Tracked(prep) => prep.finish((p.primitive().clone(), t.primitive().clone(), w.primitive().clone()), y),
+            OpsKind::UnTracked(prep) => prep.finish(y),
+        }
+    }
+
+    fn weighted_logistic_loss(x: FloatTensor<Self>, z: FloatTensor<Self>, w: FloatTensor<Self>) -> FloatTensor<Self> {
+        let y = flex_logistic_loss(x.primitive(), z.primitive(), w.primitive());
+        match LogisticLossBackward.prepare::<C>([x.node(), z.node(), w.node()]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => prep.finish((x.primitive().clone(), z.primitive().clone(), w.primitive().clone()), y),
             OpsKind::UnTracked(prep) => prep.finish(y),
         }
     }
@@ -779,6 +832,18 @@ pub fn weighted_square_error(p: Tensor<4>, t: Tensor<4>, w: Tensor<4>, kernels: 
     Tensor::from_dispatch(<Dispatch as FastOps>::weighted_square_error(p.into_dispatch(), t.into_dispatch(), w.into_dispatch()))
 }
 
+/// The weighted binary cross-entropy on logits, `(x.clamp_min(0) - x * z + softplus) * w` with
+/// softplus = [`softplus_neg_abs`]`(x)`, through the chosen kernels: on the fast path one parallel
+/// pass forward and one backward, with the bits of those operations on that path (operands of
+/// different shapes take them one by one).
+pub fn weighted_logistic_loss(x: Tensor<4>, z: Tensor<4>, w: Tensor<4>, kernels: Kernels) -> Tensor<4> {
+    if !fast_on(kernels, &x) || !on_flex(&z) || !on_flex(&w) || x.dims() != z.dims() || x.dims() != w.dims() {
+        let softplus = softplus_neg_abs(x.clone(), kernels);
+        return (x.clone().clamp_min(0.0) - x * z + softplus) * w;
+    }
+    Tensor::from_dispatch(<Dispatch as FastOps>::weighted_logistic_loss(x.into_dispatch(), z.into_dispatch(), w.into_dispatch()))
+}
+
 /// The logistic function through the chosen kernels (`libm`'s exp on the fast path).
 pub fn sigmoid(x: Tensor<4>, kernels: Kernels) -> Tensor<4> {
     if !fast_on(kernels, &x) {
@@ -999,6 +1064,49 @@ mod tests {
             assert!(fast.1 == burn.1, "{name}: first operand's gradients differ");
             assert!(fast.2 == burn.2, "{name}: second operand's gradients differ");
             assert!(fast.3 == burn.3, "{name}: weight gradients differ");
+        }
+    }
+
+    /// The fused logistic loss gives the bits of the operations it replaces (with the fast
+    /// softplus, which the loss used) in values and in every operand's gradient, including values
+    /// at and around the clamp's and the softplus's kinks.
+    #[test]
+    fn the_fused_logistic_loss_equals_its_operations_bit_for_bit() {
+        let device = Device::flex().autodiff();
+        let bits = |t: Tensor<4>| -> Vec<u32> { t.into_data().try_to_vec::<f32>().unwrap().into_iter().map(f32::to_bits).collect() };
+        let shape = [3, 5, 37, 41];
+        let draw = || Tensor::<4>::random(shape, Distribution::Default, &device) * 12.0 - 6.0;
+        let len = shape.iter().product::<usize>();
+        // Every 7th logit exactly 0, -0 or tiny, where the clamp and the softplus's slope turn.
+        let mut logits = draw().into_data().try_to_vec::<f32>().unwrap();
+        for (i, v) in logits.iter_mut().enumerate().step_by(7) {
+            *v = [0.0, -0.0, 1e-30, -1e-30, 95.0, -95.0][i / 7 % 6];
+        }
+        let x0 = Tensor::<4>::from_data(TensorData::new(logits, shape), &device);
+        let z0 = draw().greater_elem(0.0).float();
+        let (w0, g) = (draw().abs(), draw());
+        assert_eq!(x0.dims().iter().product::<usize>(), len);
+        for (track_z, track_w) in [(false, false), (true, true)] {
+            let run = |fused: bool| {
+                let x = x0.clone().require_grad();
+                let z = if track_z { z0.clone().require_grad() } else { z0.clone() };
+                let w = if track_w { w0.clone().require_grad() } else { w0.clone() };
+                let y = if fused {
+                    weighted_logistic_loss(x.clone(), z.clone(), w.clone(), Kernels::Fast)
+                } else {
+                    let softplus = softplus_neg_abs(x.clone(), Kernels::Fast);
+                    (x.clone().clamp_min(0.0) - x.clone() * z.clone() + softplus) * w.clone()
+                };
+                let grads = (y.clone() * g.clone()).sum().backward();
+                let grad = |t: &Tensor<4>| t.grad(&grads).map(bits);
+                (bits(y.inner()), grad(&x), grad(&z), grad(&w))
+            };
+            let (fused, parts) = (run(true), run(false));
+            let what = format!("targets tracked {track_z}, weights tracked {track_w}");
+            assert!(fused.0 == parts.0, "{what}: values differ");
+            assert!(fused.1.is_some() && fused.1 == parts.1, "{what}: logit gradients differ");
+            assert!(fused.2 == parts.2, "{what}: target gradients differ");
+            assert!(fused.3 == parts.3, "{what}: weight gradients differ");
         }
     }
 
