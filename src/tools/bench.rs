@@ -223,7 +223,7 @@ pub fn bench_net(options: &NetBenchOptions) -> Result<NetBenchResult> {
     use burn::optim::{GradientsParams, ModuleOptimizer};
     use burn::tensor::{Distribution, Tensor};
 
-    use crate::model::fast::count_multiply_adds;
+    use crate::model::fast::{count_multiply_adds, weighted_logistic_loss, weighted_square_error};
     use crate::model::network::{Encoding, NetworkConfig, PushNetwork};
 
     if options.resolution == 0 || options.resolution % 16 != 0 {
@@ -252,6 +252,7 @@ pub fn bench_net(options: &NetBenchOptions) -> Result<NetBenchResult> {
         let p_box = Tensor::<2>::zeros([b, 2], &device);
         let tq = Tensor::<4>::random([b, 16, n, n], Distribution::Default, &device);
         let tm = Tensor::<4>::random([b, 16, n, n], Distribution::Default, &device).greater_elem(0.5).float();
+        let per_value = Tensor::<4>::full([b, 16, n, n], 1.0 / (b * 16 * n * n) as f32, &device);
         let first_layer = (b * n * n * options.front_channels * 49) as u64;
         for step in 0..options.warmup + options.steps {
             let started = Instant::now();
@@ -259,9 +260,10 @@ pub fn bench_net(options: &NetBenchOptions) -> Result<NetBenchResult> {
             flop_per_step = 2.0 * (3 * multiply_adds - first_layer) as f64;
             let q = out.q.clone().expect("Q head");
             let logits = out.mask_logits.clone().expect("mask head");
-            let mse = (q - tq.clone()).powi_scalar(2).mean();
-            let softplus = crate::model::fast::softplus_neg_abs(logits.clone(), options.kernels);
-            let bce = (logits.clone().clamp_min(0.0) - logits * tm.clone() + softplus).mean();
+            // The means of the squared error and the cross-entropy, through the training
+            // stage's loss kernels (weights 1 / count make their weighted sums means).
+            let mse = weighted_square_error(q, tq.clone(), per_value.clone(), options.kernels).sum();
+            let bce = weighted_logistic_loss(logits, tm.clone(), per_value.clone(), options.kernels).sum();
             let loss = mse + bce;
             let grads = GradientsParams::from_grads(loss.backward(), &net);
             net = optim.step(1e-4, net, grads);
