@@ -69,6 +69,30 @@ trait Lanes: Copy {
     unsafe fn store_masked(self, mask: u16, at: *mut f32);
     /// The sum of the lanes: lanes i + 8, then i + 4, then i + 2, then the two left.
     unsafe fn sum(self) -> f32;
+    /// The [`Lanes::sum`] of each of four vectors, each with the same additions in the same order.
+    #[inline(always)]
+    unsafe fn sum4(vectors: [Self; 4]) -> [f32; 4] {
+        vectors.map(|v| v.sum())
+    }
+}
+
+/// `partial[at(i)] += sum of vectors[i]` for every vector, four at a time through
+/// [`Lanes::sum4`] (the weight gradient's register sums of one item, reduced once).
+#[inline(always)]
+unsafe fn add_sums<V: Lanes>(vectors: &[V], partial: &mut [f32], at: impl Fn(usize) -> usize) {
+    let mut quads = vectors.chunks_exact(4);
+    let mut i = 0;
+    for quad in &mut quads {
+        let sums = V::sum4([quad[0], quad[1], quad[2], quad[3]]);
+        for (j, sum) in sums.into_iter().enumerate() {
+            partial[at(i + j)] += sum;
+        }
+        i += 4;
+    }
+    for v in quads.remainder() {
+        partial[at(i)] += v.sum();
+        i += 1;
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -104,6 +128,26 @@ impl Lanes for Avx512Lanes {
     #[inline(always)]
     unsafe fn sum(self) -> f32 {
         std::arch::x86_64::_mm512_reduce_add_ps(self.0)
+    }
+    /// The four reductions side by side, one register operation serving all four at each step:
+    /// the 256-bit halves, then the 128-bit quarters, then pairs within each quarter, then the
+    /// two left. Each sum's lanes meet in [`Lanes::sum`]'s order (an f32 addition gives the same
+    /// bits either way round).
+    #[inline(always)]
+    unsafe fn sum4(vectors: [Self; 4]) -> [f32; 4] {
+        use std::arch::x86_64::*;
+        let [a, b, c, d] = vectors.map(|v| v.0);
+        // [a lanes 0-7 + 8-15, b the same], [c, d].
+        let ab = _mm512_add_ps(_mm512_shuffle_f32x4::<0x44>(a, b), _mm512_shuffle_f32x4::<0xEE>(a, b));
+        let cd = _mm512_add_ps(_mm512_shuffle_f32x4::<0x44>(c, d), _mm512_shuffle_f32x4::<0xEE>(c, d));
+        // One quarter per vector: lanes i + (i + 4) of its eight.
+        let four = _mm512_add_ps(_mm512_shuffle_f32x4::<0x88>(ab, cd), _mm512_shuffle_f32x4::<0xDD>(ab, cd));
+        // Within each quarter: lanes 0 + 2 and 1 + 3, then those two.
+        let two = _mm512_add_ps(four, _mm512_permute_ps::<0x4E>(four));
+        let one = _mm512_add_ps(two, _mm512_permute_ps::<0xB1>(two));
+        let mut lanes = [0.0f32; 16];
+        _mm512_storeu_ps(lanes.as_mut_ptr(), one);
+        [lanes[0], lanes[4], lanes[8], lanes[12]]
     }
 }
 
@@ -775,11 +819,16 @@ unsafe fn weight_blocks<V: Lanes, const K: usize, const CB: usize>(
             for ky in 0..K {
                 let rows = base.add(ci * tile_plane + ky * stride);
                 let acc = item_sums::<V, K, CB>(shape, tile, rows, 1, dy_block, list);
-                for c in 0..CB {
-                    let co = first + c;
-                    let at = ((co * shape.c_in + ci) * K + ky) * K;
-                    for kx in 0..K {
-                        partial[at + kx] += acc[c][kx].sum();
+                let at = ((first * shape.c_in + ci) * K + ky) * K;
+                if K <= 5 {
+                    // Four reductions at a time pay where an item has few vectors per sum (the
+                    // small maps); the 7x7 blocks' 28 sums run as fast one by one.
+                    add_sums(acc.as_flattened(), partial, |i| at + (i / K) * shape.c_in * K * K + i % K);
+                } else {
+                    for c in 0..CB {
+                        for kx in 0..K {
+                            partial[at + c * shape.c_in * K * K + kx] += acc[c][kx].sum();
+                        }
                     }
                 }
             }
