@@ -14,6 +14,71 @@ pub struct Planes {
     pub width: usize,
 }
 
+/// One output row of the 2x2 max pool: `y[c]` the largest of `top[2c]`, `top[2c + 1]`,
+/// `bottom[2c]`, `bottom[2c + 1]` and `winner[c]` its place among them (the first on ties; a NaN
+/// only when all four are).
+fn pool_row(top: &[f32], bottom: &[f32], y: &mut [f32], winner: &mut [u8]) {
+    for c in 0..y.len() {
+        let candidates = [top[2 * c], top[2 * c + 1], bottom[2 * c], bottom[2 * c + 1]];
+        let mut best = 0;
+        for (i, &v) in candidates.iter().enumerate().skip(1) {
+            if v > candidates[best] || (candidates[best].is_nan() && !v.is_nan()) {
+                best = i;
+            }
+        }
+        y[c] = candidates[best];
+        winner[c] = best as u8;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use std::arch::x86_64::*;
+
+    /// [`super::pool_row`] 16 outputs at a time, with the same comparisons in the same order.
+    ///
+    /// # Safety
+    /// The CPU must support AVX-512F; `top` and `bottom` hold `2 * y.len()` values and `winner`
+    /// `y.len()`.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn pool_row(top: &[f32], bottom: &[f32], y: &mut [f32], winner: &mut [u8]) {
+        let (even, odd) = (
+            _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30),
+            _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31),
+        );
+        let mut c = 0;
+        while c < y.len() {
+            let outputs = (y.len() - c).min(16);
+            let inputs = 2 * outputs;
+            let (low, high) = (mask(inputs.min(16)), mask(inputs.saturating_sub(16)));
+            // The two 16-value halves of 32 inputs, split into their even and odd columns.
+            let pair = |row: &[f32]| {
+                let at = row.as_ptr().add(2 * c);
+                let (a, b) = (_mm512_maskz_loadu_ps(low, at), _mm512_maskz_loadu_ps(high, at.add(16)));
+                (_mm512_permutex2var_ps(a, even, b), _mm512_permutex2var_ps(a, odd, b))
+            };
+            let ((c0, c1), (c2, c3)) = (pair(top), pair(bottom));
+            let mut best = c0;
+            let mut place = _mm512_setzero_si512();
+            for (i, v) in [(1, c1), (2, c2), (3, c3)] {
+                let greater = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(v, best);
+                let over_nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(best, best) & _mm512_cmp_ps_mask::<_CMP_ORD_Q>(v, v);
+                let take = greater | over_nan;
+                best = _mm512_mask_mov_ps(best, take, v);
+                place = _mm512_mask_mov_epi32(place, take, _mm512_set1_epi32(i));
+            }
+            let out = mask(outputs);
+            _mm512_mask_storeu_ps(y.as_mut_ptr().add(c), out, best);
+            _mm512_mask_cvtepi32_storeu_epi8(winner.as_mut_ptr().add(c) as *mut i8, out, place);
+            c += outputs;
+        }
+    }
+
+    fn mask(lanes: usize) -> __mmask16 {
+        if lanes >= 16 { u16::MAX } else { (1u16 << lanes) - 1 }
+    }
+}
+
 impl Planes {
     fn plane(&self) -> usize {
         self.height * self.width
@@ -38,18 +103,15 @@ impl Planes {
             .zip(x.par_chunks(self.plane()))
             .for_each(|((y, winner), x)| {
                 for r in 0..oh {
-                    let (top, bottom) = (&x[2 * r * self.width..], &x[(2 * r + 1) * self.width..]);
-                    for c in 0..ow {
-                        let candidates = [top[2 * c], top[2 * c + 1], bottom[2 * c], bottom[2 * c + 1]];
-                        let mut best = 0;
-                        for (i, &v) in candidates.iter().enumerate().skip(1) {
-                            if v > candidates[best] || (candidates[best].is_nan() && !v.is_nan()) {
-                                best = i;
-                            }
-                        }
-                        y[r * ow + c] = candidates[best];
-                        winner[r * ow + c] = best as u8;
+                    let (top, bottom) = (&x[2 * r * self.width..][..2 * ow], &x[(2 * r + 1) * self.width..][..2 * ow]);
+                    let (y, winner) = (&mut y[r * ow..][..ow], &mut winner[r * ow..][..ow]);
+                    #[cfg(target_arch = "x86_64")]
+                    if super::path::kernel_path() == super::path::KernelPath::Avx512 {
+                        // SAFETY: the AVX-512 path is selected only on a CPU that has AVX-512F.
+                        unsafe { avx512::pool_row(top, bottom, y, winner) };
+                        continue;
                     }
+                    pool_row(top, bottom, y, winner);
                 }
             });
         (y, winner)
@@ -168,6 +230,41 @@ mod tests {
         // that matters), so the sides differ by at most that much of their terms' sizes.
         let bound = 2.0 * f32::EPSILON as f64 * (lhs_size + rhs_size);
         assert!((lhs - rhs).abs() <= bound, "{lhs} vs {rhs} (bound {bound})");
+    }
+
+    /// The AVX-512 row gives the scalar row's values (bits) and winners, on rows of every length up
+    /// to three vectors and a part, with ties, NaNs, signed zeros and infinities among the values.
+    #[test]
+    fn the_vector_pooling_row_is_the_scalar_one() {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if !std::arch::is_x86_feature_detected!("avx512f") {
+                println!("no AVX-512F on this CPU: the vector row is not tested here");
+                return;
+            }
+            let special = [f32::NAN, 0.0, -0.0, 1.0, 1.0, f32::INFINITY, f32::NEG_INFINITY, -2.5];
+            let mut state = 12345u32;
+            for outputs in 1..=53 {
+                for round in 0..20 {
+                    let mut draw = || {
+                        state ^= state << 13;
+                        state ^= state >> 17;
+                        state ^= state << 5;
+                        if round % 2 == 0 { special[(state % 8) as usize] } else { (state % 5) as f32 - 2.0 }
+                    };
+                    let top: Vec<f32> = (0..2 * outputs).map(|_| draw()).collect();
+                    let bottom: Vec<f32> = (0..2 * outputs).map(|_| draw()).collect();
+                    let (mut y_scalar, mut w_scalar) = (vec![0.0f32; outputs], vec![0u8; outputs]);
+                    let (mut y_vector, mut w_vector) = (vec![7.0f32; outputs], vec![9u8; outputs]);
+                    pool_row(&top, &bottom, &mut y_scalar, &mut w_scalar);
+                    // SAFETY: the CPU has AVX-512F (checked above); the lengths fit.
+                    unsafe { avx512::pool_row(&top, &bottom, &mut y_vector, &mut w_vector) };
+                    let bits = |v: &[f32]| v.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(bits(&y_vector), bits(&y_scalar), "{outputs} outputs, round {round}: values");
+                    assert_eq!(w_vector, w_scalar, "{outputs} outputs, round {round}: winners");
+                }
+            }
+        }
     }
 
     #[test]
