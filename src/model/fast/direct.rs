@@ -534,6 +534,8 @@ unsafe fn forward_blocks<V: Lanes>(
 /// output, stored and reloaded exactly, so every output adds its terms in the same order
 /// whatever the pass size.
 pub(crate) fn forward_pass_inputs(shape: &SameConv) -> usize {
+    // A group's three vectors and the kernel's overhang span this many 64-byte lines of a row
+    // (16 values each), one more when the row does not start on a line.
     let group_lines = (3 * LANES + shape.kernel - 1).div_ceil(16) + 1;
     let per_channel = shape.kernel * group_lines * 64;
     let most = (FORWARD_PASS_BYTES / per_channel).max(1);
@@ -564,6 +566,9 @@ unsafe fn forward_group<V: Lanes, const NB: usize>(
     for n in 0..NB {
         starts[n] = base.add(group[n].row * stride + group[n].col);
     }
+    // Where vector v of output channel c lies: the earlier passes' sums are read back from where
+    // they were stored.
+    let output_at = |c: usize, v: &Vector| out.add(c * plane + v.row * shape.width + v.col);
     let mut acc = [[V::zero(); NB]; BLOCK];
     if inputs.start == 0 {
         for c in 0..BLOCK {
@@ -575,7 +580,7 @@ unsafe fn forward_group<V: Lanes, const NB: usize>(
         // The sums of the earlier passes, which this group stored.
         for c in 0..channels {
             for n in 0..NB {
-                acc[c][n] = V::load_masked(group[n].mask, out.add(c * plane + group[n].row * shape.width + group[n].col));
+                acc[c][n] = V::load_masked(group[n].mask, output_at(c, &group[n]));
             }
         }
     }
@@ -600,8 +605,7 @@ unsafe fn forward_group<V: Lanes, const NB: usize>(
     }
     for c in 0..channels {
         for n in 0..NB {
-            let at = out.add(c * plane + group[n].row * shape.width + group[n].col);
-            acc[c][n].store_masked(group[n].mask, at);
+            acc[c][n].store_masked(group[n].mask, output_at(c, &group[n]));
         }
     }
 }

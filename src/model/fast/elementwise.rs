@@ -1,6 +1,6 @@
 //! The network's element-wise operations: the transcendental functions (the mask head's sigmoid,
 //! the cross-entropy's softplus term) computed with the `libm` crate, forward and backward, and
-//! the residual and skip additions, in parallel chunks (burn Flex adds on one thread, a serial
+//! the residual and skip additions and the losses' per-value terms, in parallel chunks (burn Flex adds on one thread, a serial
 //! stretch between parallel kernels).
 //!
 //! Burn computes exp and log through the C library, whose x86-64 builds pick a different code
@@ -164,8 +164,15 @@ pub fn weighted_square_error_gradient(p: f32, t: f32, w: f32, g: f32) -> f32 {
 /// `(x.clamp_min(0) - x * z + sp) * w` rounds (its clamp keeps x unless x < 0).
 #[inline]
 pub fn weighted_logistic_loss(x: f32, z: f32, w: f32, sp: f32) -> f32 {
+    logistic_loss(x, z, sp) * w
+}
+
+/// (max(x, 0) - x z) + sp, the cross-entropy before its weight: the forward pass and the weight's
+/// gradient both read it, so it is written once.
+#[inline]
+fn logistic_loss(x: f32, z: f32, sp: f32) -> f32 {
     let clamped = if x < 0.0 { 0.0 } else { x };
-    ((clamped - x * z) + sp) * w
+    (clamped - x * z) + sp
 }
 
 /// [`weighted_logistic_loss`] of every value, in parallel chunks; each chunk's softplus terms are
@@ -222,8 +229,7 @@ pub fn weighted_logistic_loss_gradients(x: &[f32], z: &[f32], w: &[f32], g: &[f3
                 transcendental::apply(transcendental::Function::SoftplusNegAbs, x, out);
                 for (i, o) in out.iter_mut().enumerate() {
                     let sp = o.assume_init();
-                    let clamped = if x[i] < 0.0 { 0.0 } else { x[i] };
-                    o.write(g[i] * ((clamped - x[i] * z[i]) + sp));
+                    o.write(g[i] * logistic_loss(x[i], z[i], sp));
                 }
             })
         }
