@@ -179,14 +179,21 @@ fn logistic_loss(x: f32, z: f32, sp: f32) -> f32 {
 /// computed in place first ([`transcendental::apply`], the same bits as [`softplus_neg_abs`]).
 pub fn weighted_logistic_losses(x: &[f32], z: &[f32], w: &[f32]) -> Vec<f32> {
     assert!(x.len() == z.len() && x.len() == w.len(), "element-wise operands differ in length");
+    with_softplus(x, z, w, weighted_logistic_loss)
+}
+
+/// `f(x_i, z_i, v_i, softplus_neg_abs(x_i))` of every value, in parallel chunks: each chunk's
+/// softplus terms are computed in place first ([`transcendental::apply`], the same bits as
+/// [`softplus_neg_abs`]), then `f` replaces each. The caller checked the lengths.
+fn with_softplus(x: &[f32], z: &[f32], v: &[f32], f: impl Fn(f32, f32, f32, f32) -> f32 + Sync) -> Vec<f32> {
     // SAFETY: `apply` writes every slot, and the loop rewrites each from the value it holds.
     unsafe {
         filled_in_chunks(x.len(), |range, out| {
-            let (x, z, w) = (&x[range.clone()], &z[range.clone()], &w[range]);
+            let (x, z, v) = (&x[range.clone()], &z[range.clone()], &v[range]);
             transcendental::apply(transcendental::Function::SoftplusNegAbs, x, out);
             for (i, o) in out.iter_mut().enumerate() {
                 let sp = o.assume_init();
-                o.write(weighted_logistic_loss(x[i], z[i], w[i], sp));
+                o.write(f(x[i], z[i], v[i], sp));
             }
         })
     }
@@ -221,19 +228,7 @@ pub fn weighted_logistic_loss_gradients(x: &[f32], z: &[f32], w: &[f32], g: &[f3
     // burn's subtraction hands the product x z the negated gradient, whose product rule gives
     // the target -(g w) x; the weighting product gives the weight g times the unweighted loss.
     let dz = want_z.then(|| map3(x, w, g, |x, w, g| -(g * w) * x));
-    let dw = want_w.then(|| {
-        // SAFETY: `apply` writes every slot, and the loop rewrites each from the value it holds.
-        unsafe {
-            filled_in_chunks(x.len(), |range, out| {
-                let (x, z, g) = (&x[range.clone()], &z[range.clone()], &g[range]);
-                transcendental::apply(transcendental::Function::SoftplusNegAbs, x, out);
-                for (i, o) in out.iter_mut().enumerate() {
-                    let sp = o.assume_init();
-                    o.write(g[i] * logistic_loss(x[i], z[i], sp));
-                }
-            })
-        }
-    });
+    let dw = want_w.then(|| with_softplus(x, z, g, |x, z, g, sp| g * logistic_loss(x, z, sp)));
     LogisticLossGradients { x: dx, z: dz, w: dw }
 }
 

@@ -98,6 +98,8 @@ impl Planes {
         if oh * ow == 0 {
             return (y, winner);
         }
+        #[cfg(target_arch = "x86_64")]
+        let vector_rows = super::path::kernel_path() == super::path::KernelPath::Avx512;
         y.par_chunks_mut(oh * ow)
             .zip(winner.par_chunks_mut(oh * ow))
             .zip(x.par_chunks(self.plane()))
@@ -106,7 +108,7 @@ impl Planes {
                     let (top, bottom) = (&x[2 * r * self.width..][..2 * ow], &x[(2 * r + 1) * self.width..][..2 * ow]);
                     let (y, winner) = (&mut y[r * ow..][..ow], &mut winner[r * ow..][..ow]);
                     #[cfg(target_arch = "x86_64")]
-                    if super::path::kernel_path() == super::path::KernelPath::Avx512 {
+                    if vector_rows {
                         // SAFETY: the AVX-512 path is selected only on a CPU that has AVX-512F.
                         unsafe { avx512::pool_row(top, bottom, y, winner) };
                         continue;
