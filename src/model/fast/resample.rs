@@ -157,20 +157,31 @@ impl Planes {
     }
 
     /// x2 bilinear upsampling with aligned corners: [planes, h, w] -> [planes, 2h, 2w].
+    ///
+    /// Each output is `upper + (lower - upper) * fr`, where `upper` and `lower` interpolate the
+    /// two source rows along the columns, `row[c0] + (row[c1] - row[c0]) * fc`. That column
+    /// interpolation depends on the source row and the output column only, so it is computed
+    /// once per source row (not once for each of the two or so output rows that read it) and
+    /// the rows are then blended as whole vectors: the same operations on the same values as
+    /// per output, so the same bits.
     pub fn upsample2x(&self, x: &[f32]) -> Vec<f32> {
         assert_eq!(x.len(), self.len(), "upsample input length for {self:?}");
-        let (rows, cols) = (Self::taps(self.height), Self::taps(self.width));
+        let (rows, cols) = (Self::taps(self.height), Taps::of(self.width));
         let (oh, ow) = (2 * self.height, 2 * self.width);
         let mut y = vec![0.0f32; self.planes * oh * ow];
         y.par_chunks_mut(oh * ow).zip(x.par_chunks(self.plane())).for_each(|(y, x)| {
-            for (r, &(r0, r1, fr)) in rows.iter().enumerate() {
-                let (top, bottom) = (&x[r0 * self.width..][..self.width], &x[r1 * self.width..][..self.width]);
-                for (c, &(c0, c1, fc)) in cols.iter().enumerate() {
-                    let upper = top[c0] + (top[c1] - top[c0]) * fc;
-                    let lower = bottom[c0] + (bottom[c1] - bottom[c0]) * fc;
-                    y[r * ow + c] = upper + (lower - upper) * fr;
+            vectorized(|| {
+                let mut across = vec![0.0f32; self.height * ow];
+                for (source, out) in x.chunks_exact(self.width).zip(across.chunks_exact_mut(ow)) {
+                    cols.interpolate(source, out);
                 }
-            }
+                for (r, &(r0, r1, fr)) in rows.iter().enumerate() {
+                    let (upper, lower) = (&across[r0 * ow..][..ow], &across[r1 * ow..][..ow]);
+                    for ((y, &upper), &lower) in y[r * ow..][..ow].iter_mut().zip(upper).zip(lower) {
+                        *y = upper + (lower - upper) * fr;
+                    }
+                }
+            })
         });
         y
     }
@@ -196,9 +207,114 @@ impl Planes {
     }
 }
 
+/// Runs `body` (inlined) in a function compiled for the kernel path's instruction set, so that
+/// its row loops become vectors. Plain Rust never fuses a multiply and an add, so every path
+/// rounds alike.
+#[inline(always)]
+fn vectorized<R>(body: impl FnOnce() -> R) -> R {
+    match super::path::kernel_path() {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the path is selected only on a CPU that has its features.
+        super::path::KernelPath::Avx512 => unsafe { super::with_avx512(body) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: as above.
+        super::path::KernelPath::Avx2 => unsafe { super::with_avx2(body) },
+        _ => body(),
+    }
+}
+
+/// The column taps of the upsampling, as separate arrays for vector loads.
+struct Taps {
+    low: Vec<u32>,
+    high: Vec<u32>,
+    weight: Vec<f32>,
+    /// The source width every index is below.
+    width: usize,
+}
+
+impl Taps {
+    fn of(width: usize) -> Self {
+        let taps = Planes::taps(width);
+        assert!(taps.iter().all(|&(low, high, _)| low < width && high < width), "taps outside the row");
+        Self {
+            low: taps.iter().map(|t| t.0 as u32).collect(),
+            high: taps.iter().map(|t| t.1 as u32).collect(),
+            weight: taps.iter().map(|t| t.2).collect(),
+            width,
+        }
+    }
+
+    /// `out[c] = row[low] + (row[high] - row[low]) * weight` for every output column.
+    #[inline(always)]
+    fn interpolate(&self, row: &[f32], out: &mut [f32]) {
+        assert!(row.len() == self.width && out.len() == self.weight.len(), "interpolation lengths");
+        for (c, out) in out.iter_mut().enumerate() {
+            // SAFETY: `of` checked every index against the width, and `row` has that width.
+            let (low, high) = unsafe {
+                (*row.get_unchecked(*self.low.get_unchecked(c) as usize), *row.get_unchecked(*self.high.get_unchecked(c) as usize))
+            };
+            *out = low + (high - low) * self.weight[c];
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The upsampling as it was first written, one output at a time: the reference for the
+    /// row passes' bits.
+    fn upsample_per_output(planes: &Planes, x: &[f32]) -> Vec<f32> {
+        let (rows, cols) = (Planes::taps(planes.height), Planes::taps(planes.width));
+        let (oh, ow) = (2 * planes.height, 2 * planes.width);
+        let mut y = vec![0.0f32; planes.planes * oh * ow];
+        for (y, x) in y.chunks_mut(oh * ow).zip(x.chunks(planes.plane())) {
+            for (r, &(r0, r1, fr)) in rows.iter().enumerate() {
+                let (top, bottom) = (&x[r0 * planes.width..][..planes.width], &x[r1 * planes.width..][..planes.width]);
+                for (c, &(c0, c1, fc)) in cols.iter().enumerate() {
+                    let upper = top[c0] + (top[c1] - top[c0]) * fc;
+                    let lower = bottom[c0] + (bottom[c1] - bottom[c0]) * fc;
+                    y[r * ow + c] = upper + (lower - upper) * fr;
+                }
+            }
+        }
+        y
+    }
+
+    /// The row passes give the per-output loop's bits on maps of every size from 1 to 9 and the
+    /// hourglass's 12, 24, 28 and 56, with signed zeros, subnormals and infinities among the
+    /// values (and NaNs, compared as NaN: which NaN an operation returns when both operands are
+    /// NaN is not ours to fix).
+    #[test]
+    fn the_upsampling_row_passes_equal_the_per_output_loop_bit_for_bit() {
+        let special = [0.0, -0.0, 1e-40, -3.5e-39, f32::INFINITY, f32::NEG_INFINITY, f32::NAN, 1.0];
+        let mut state = 2463534242u32;
+        let sizes = [1, 2, 3, 4, 5, 6, 7, 8, 9, 12, 24, 28, 56];
+        let bits = |v: &[f32]| v.iter().map(|v| if v.is_nan() { u32::MAX } else { v.to_bits() }).collect::<Vec<_>>();
+        for (i, &height) in sizes.iter().enumerate() {
+            for &width in &sizes[i.saturating_sub(2)..(i + 3).min(sizes.len())] {
+                for round in 0..3 {
+                    let planes = Planes { planes: 3, height, width };
+                    let mut draw = |len: usize| -> Vec<f32> {
+                        (0..len)
+                            .map(|_| {
+                                state ^= state << 13;
+                                state ^= state >> 17;
+                                state ^= state << 5;
+                                match round {
+                                    0 => (state % 2001) as f32 / 1000.0 - 1.0,
+                                    1 if state % 7 == 0 => special[(state >> 8) as usize % special.len()],
+                                    _ => f32::from_bits(0x3f80_0000 | (state >> 9)) - 1.5,
+                                }
+                            })
+                            .collect()
+                    };
+                    let x = draw(planes.len());
+                    assert_eq!(bits(&planes.upsample2x(&x)), bits(&upsample_per_output(&planes, &x)), "{planes:?} round {round}");
+                }
+            }
+        }
+    }
 
     #[test]
     fn upsampling_keeps_corners_and_interpolates_linearly() {
