@@ -79,29 +79,40 @@ pub(crate) unsafe fn written_by(len: usize, write: impl FnOnce(*mut f32)) -> Vec
     values
 }
 
-/// The sum of `len`-value partial results over `items`, split into [`GRADIENT_GROUPS`] groups of
-/// consecutive items that rayon runs in parallel: `add` accumulates one group into its zeroed
-/// partial, and the partials are summed in group order, so the result never depends on the
-/// thread count or on scheduling.
+/// `items` split into at most [`GRADIENT_GROUPS`] groups of consecutive items: the same groups
+/// for any thread count.
+pub(crate) fn fixed_groups<T>(items: &[T]) -> std::slice::Chunks<'_, T> {
+    items.chunks(items.len().div_ceil(GRADIENT_GROUPS).max(1))
+}
+
+/// The sum of the groups' partial results, in group order.
+pub(crate) fn add_partials<'a>(partials: impl IntoIterator<Item = &'a [f32]>, len: usize) -> Vec<f32> {
+    let mut total = vec![0.0f32; len];
+    for partial in partials {
+        total.iter_mut().zip(partial).for_each(|(t, p)| *t += p);
+    }
+    total
+}
+
+/// The sum of `len`-value partial results over `items`, split into [`fixed_groups`] that rayon
+/// runs in parallel: `add` accumulates one group into its zeroed partial, and the partials are
+/// summed in group order ([`add_partials`]), so the result never depends on the thread count or
+/// on scheduling.
 pub(crate) fn sum_in_fixed_groups<T: Sync>(
     items: &[T],
     len: usize,
     add: impl Fn(&[T], &mut [f32]) + Sync,
 ) -> Vec<f32> {
-    let group_len = items.len().div_ceil(GRADIENT_GROUPS).max(1);
-    let partials: Vec<Vec<f32>> = items
-        .par_chunks(group_len)
+    let groups: Vec<&[T]> = fixed_groups(items).collect();
+    let partials: Vec<Vec<f32>> = groups
+        .par_iter()
         .map(|group| {
             let mut partial = vec![0.0f32; len];
             add(group, &mut partial);
             partial
         })
         .collect();
-    let mut total = vec![0.0f32; len];
-    for partial in &partials {
-        total.iter_mut().zip(partial).for_each(|(t, p)| *t += p);
-    }
-    total
+    add_partials(partials.iter().map(Vec::as_slice), len)
 }
 
 impl SameConv {
@@ -310,6 +321,19 @@ impl SameConv {
             "output gradient length for {self:?}"
         );
         let [want_x, want_weight, want_bias] = want;
+        if direct::fits_backward(self) {
+            let flipped = want_x.then(|| self.flipped(weight));
+            let bias_channel = |co: usize| self.bias_channel(grad_y, co);
+            let [x, weight, bias] = direct::backward(
+                self,
+                x,
+                grad_y,
+                flipped.as_deref(),
+                want_weight,
+                want_bias.then_some(&bias_channel as &(dyn Fn(usize) -> f32 + Sync)),
+            );
+            return ConvGradients { x, weight, bias };
+        }
         // The three gradients are independent; running them side by side gives the threads
         // more work per call than any one of them has on the small feature maps.
         let (x_grad, (weight_grad, bias_grad)) = rayon::join(
@@ -330,6 +354,16 @@ impl SameConv {
 
     /// dx is the same convolution of dy with the kernel flipped and its channel axes swapped.
     fn input_gradient(&self, weight: &[f32], grad_y: &[f32]) -> Vec<f32> {
+        self.transposed().forward(grad_y, &self.flipped(weight), None)
+    }
+
+    /// The input gradient's convolution: dy's channels in, x's out.
+    pub(crate) fn transposed(&self) -> SameConv {
+        SameConv { c_in: self.c_out, c_out: self.c_in, ..*self }
+    }
+
+    /// The kernel of the input gradient's convolution: flipped, with its channel axes swapped.
+    fn flipped(&self, weight: &[f32]) -> Vec<f32> {
         let k = self.kernel;
         let mut flipped = vec![0.0f32; weight.len()];
         for co in 0..self.c_out {
@@ -342,12 +376,7 @@ impl SameConv {
                 }
             }
         }
-        let transposed = SameConv {
-            c_in: self.c_out,
-            c_out: self.c_in,
-            ..*self
-        };
-        transposed.forward(grad_y, &flipped, None)
+        flipped
     }
 
     fn weight_gradient(&self, x: &[f32], grad_y: &[f32]) -> Vec<f32> {
@@ -402,19 +431,19 @@ impl SameConv {
     /// is one serial chain of adds, 5% of a training step) and over channels in parallel, each
     /// in a fixed order.
     fn bias_gradient(&self, grad_y: &[f32]) -> Vec<f32> {
+        (0..self.c_out).into_par_iter().map(|co| self.bias_channel(grad_y, co)).collect()
+    }
+
+    /// Output channel `co`'s bias gradient: its dy summed image by image.
+    fn bias_channel(&self, grad_y: &[f32], co: usize) -> f32 {
         let plane = self.plane();
-        (0..self.c_out)
-            .into_par_iter()
-            .map(|co| {
-                let total: f64 = (0..self.batch)
-                    .map(|image| {
-                        let start = (image * self.c_out + co) * plane;
-                        lane_sum(&grad_y[start..start + plane], |v| v)
-                    })
-                    .sum();
-                total as f32
+        let total: f64 = (0..self.batch)
+            .map(|image| {
+                let start = (image * self.c_out + co) * plane;
+                lane_sum(&grad_y[start..start + plane], |v| v)
             })
-            .collect()
+            .sum();
+        total as f32
     }
 }
 
@@ -613,6 +642,46 @@ mod tests {
         // A 1x1 kernel over rows of whole 16-lane vectors: its rows are read in place.
         SameConv { batch: 2, c_in: 5, c_out: 12, height: 9, width: 32, kernel: 1 },
     ];
+
+    /// The backward pass as one loop over all its items gives, on every copy here, the bits of its
+    /// three gradients computed apart: the input gradient as the direct forward of dy with the
+    /// flipped kernel, the weight gradient as the direct kernel's own call, the bias gradient
+    /// channel by channel; for every subset of the three.
+    #[test]
+    fn the_one_loop_backward_equals_its_gradients_computed_apart_bit_for_bit() {
+        let bits = |v: &Option<Vec<f32>>| v.as_ref().map(|v| v.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+        for copy in direct_copies_here() {
+            for (i, shape) in DIRECT_SHAPES.iter().enumerate() {
+                assert!(direct::fits_backward(shape), "{shape:?} is a direct shape");
+                let x = values(shape.input_len(), 40 + i as u32);
+                let weight = values(shape.weight_len(), 140 + i as u32);
+                let g = values(shape.output_len(), 340 + i as u32);
+                let flipped = shape.flipped(&weight);
+                let apart = [
+                    Some(direct::forward_on(copy, &shape.transposed(), &g, &flipped, None)),
+                    Some(direct::weight_gradient_on(copy, shape, &x, &g)),
+                    Some((0..shape.c_out).map(|co| shape.bias_channel(&g, co)).collect()),
+                ];
+                let bias_channel = |co: usize| shape.bias_channel(&g, co);
+                for want in 0..8u32 {
+                    let [want_x, want_weight, want_bias] = [want & 1 != 0, want & 2 != 0, want & 4 != 0];
+                    let together = direct::backward_on(
+                        copy,
+                        shape,
+                        &x,
+                        &g,
+                        want_x.then_some(&flipped[..]),
+                        want_weight,
+                        want_bias.then_some(&bias_channel as &(dyn Fn(usize) -> f32 + Sync)),
+                    );
+                    for (part, name) in [(0, "dx"), (1, "dW"), (2, "db")] {
+                        let expected = if [want_x, want_weight, want_bias][part] { bits(&apart[part]) } else { None };
+                        assert!(bits(&together[part]) == expected, "{copy:?} {shape:?} want {want:03b}: {name}");
+                    }
+                }
+            }
+        }
+    }
 
     /// Each copy of the direct kernels, called directly (not through the dispatch): the forward
     /// pass against the definition, the weight gradient against finite differences.

@@ -25,7 +25,7 @@
 
 use rayon::prelude::*;
 
-use super::conv::{sum_in_fixed_groups, written_by, SameConv, SharedOut};
+use super::conv::{add_partials, fixed_groups, sum_in_fixed_groups, written_by, SameConv, SharedOut};
 
 #[cfg(target_arch = "x86_64")]
 mod avx2;
@@ -417,25 +417,130 @@ pub fn forward(shape: &SameConv, x: &[f32], weight: &[f32], bias: Option<&[f32]>
 pub fn forward_on(copy: KernelPath, shape: &SameConv, x: &[f32], weight: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
     assert!(fits_forward(shape) && copy.runs_here(), "direct forward ({copy:?}) cannot run {shape:?} here");
     let packed = pack_weight(shape, weight);
-    let plane = shape.height * shape.width;
-    let image_len = shape.c_in * plane;
     let work = items(shape, FORWARD_ROWS, TARGET_ITEMS);
     // SAFETY: the items tile every (image, row) once and each writes all c_out channels of its
     // rows (every valid lane of every vector), reading none of the output.
     unsafe {
         written_by(shape.output_len(), |y| {
             let y = SharedOut(y);
-            work.par_iter().for_each(|&(image, row0, rows)| {
-                let y = y;
-                TILE.with_borrow_mut(|buffer| {
-                    let (tile, input) = Tile::of(shape, rows, &x[image * image_len..][..image_len], row0, buffer);
-                    let list = vectors(shape.width, rows);
-                    let out = y.0.add(image * shape.c_out * plane + row0 * shape.width);
-                    forward_item(copy, shape, &tile, input, &packed, bias, &list, out);
-                })
-            })
+            work.par_iter().for_each(|&item| forward_one(copy, shape, x, &packed, bias, item, y))
         })
     }
+}
+
+/// One forward work item: output rows `row0..row0 + rows` of `image`, every channel.
+///
+/// # Safety
+/// `y` points at the NCHW output of `shape`, whose item rows no other thread touches; `copy`
+/// runs here; `packed` is [`pack_weight`]'s.
+unsafe fn forward_one(
+    copy: KernelPath,
+    shape: &SameConv,
+    x: &[f32],
+    packed: &[f32],
+    bias: Option<&[f32]>,
+    (image, row0, rows): (usize, usize, usize),
+    y: SharedOut,
+) {
+    let plane = shape.height * shape.width;
+    let image_len = shape.c_in * plane;
+    TILE.with_borrow_mut(|buffer| {
+        let (tile, input) = Tile::of(shape, rows, &x[image * image_len..][..image_len], row0, buffer);
+        let list = vectors(shape.width, rows);
+        let out = y.0.add(image * shape.c_out * plane + row0 * shape.width);
+        forward_item(copy, shape, &tile, input, packed, bias, &list, out);
+    })
+}
+
+/// Whether [`backward`] takes `shape`: the direct forward kernel runs its input gradient and the
+/// direct weight-gradient kernel its weight gradient.
+pub fn fits_backward(shape: &SameConv) -> bool {
+    fits_forward(&shape.transposed()) && fits_weight_gradient(shape)
+}
+
+/// One unit of a backward pass's work: a group of the weight gradient's items, an item of the
+/// input gradient's convolution, or one output channel's bias gradient.
+#[derive(Debug, Clone, Copy)]
+enum BackwardItem {
+    WeightGroup(usize),
+    Input(usize),
+    Bias(usize),
+}
+
+/// The input gradient (when `flipped`, the kernel [`SameConv::backward`] convolves dy with, is
+/// given), the weight gradient (when `want_weight`) and the bias gradient (when `bias_channel`
+/// gives it channel by channel) of `shape`, on the kernel path this CPU runs.
+///
+/// Each is computed as on its own (the input gradient as [`forward`] of dy, the weight gradient
+/// as [`weight_gradient`], with the same groups summed in the same order), so the bits are the
+/// same; but all their work items go to one parallel loop, split down to single items. Run side
+/// by side as three loops, each split into a few large pieces, a thread that finished its own
+/// loop's pieces found none left to take in the others and waited.
+pub fn backward(
+    shape: &SameConv,
+    x: &[f32],
+    grad_y: &[f32],
+    flipped: Option<&[f32]>,
+    want_weight: bool,
+    bias_channel: Option<&(dyn Fn(usize) -> f32 + Sync)>,
+) -> [Option<Vec<f32>>; 3] {
+    backward_on(super::path::kernel_path(), shape, x, grad_y, flipped, want_weight, bias_channel)
+}
+
+/// [`backward`] on the given copy of the kernels.
+pub fn backward_on(
+    copy: KernelPath,
+    shape: &SameConv,
+    x: &[f32],
+    grad_y: &[f32],
+    flipped: Option<&[f32]>,
+    want_weight: bool,
+    bias_channel: Option<&(dyn Fn(usize) -> f32 + Sync)>,
+) -> [Option<Vec<f32>>; 3] {
+    let transposed = shape.transposed();
+    assert!(fits_backward(shape) && copy.runs_here(), "direct backward ({copy:?}) cannot run {shape:?} here");
+    let packed = flipped.map(|flipped| pack_weight(&transposed, flipped));
+    let input_work = if flipped.is_some() { items(&transposed, FORWARD_ROWS, TARGET_ITEMS) } else { Vec::new() };
+    let weight_work = if want_weight { items(shape, GRADIENT_ROWS, 1) } else { Vec::new() };
+    let groups: Vec<&[(usize, usize, usize)]> = fixed_groups(&weight_work).collect();
+    let biases = if bias_channel.is_some() { shape.c_out } else { 0 };
+    // The weight groups first: the largest pieces start while the rest can still be split.
+    let work: Vec<BackwardItem> = (0..groups.len())
+        .map(BackwardItem::WeightGroup)
+        .chain((0..input_work.len()).map(BackwardItem::Input))
+        .chain((0..biases).map(BackwardItem::Bias))
+        .collect();
+    let run = |dx: Option<SharedOut>| -> Vec<Option<Vec<f32>>> {
+        work.par_iter()
+            .with_max_len(1)
+            .map(|&item| match item {
+                BackwardItem::WeightGroup(group) => {
+                    let mut partial = vec![0.0f32; shape.weight_len()];
+                    weight_group(copy, shape, x, grad_y, groups[group], &mut partial);
+                    Some(partial)
+                }
+                BackwardItem::Input(index) => {
+                    let (dx, packed) = (dx.expect("an input item has its output"), packed.as_deref().expect("and its kernel"));
+                    // SAFETY: the input items tile every (image, row) of dx once, as in `forward`.
+                    unsafe { forward_one(copy, &transposed, grad_y, packed, None, input_work[index], dx) };
+                    None
+                }
+                BackwardItem::Bias(co) => Some(vec![bias_channel.expect("a bias item has its sum")(co)]),
+            })
+            .collect()
+    };
+    let mut results = Vec::new();
+    let dx = flipped.map(|_| {
+        // SAFETY: the input items write every value of dx (see `forward`) and read none of it.
+        unsafe { written_by(transposed.output_len(), |dx| results = run(Some(SharedOut(dx)))) }
+    });
+    if dx.is_none() {
+        results = run(None);
+    }
+    let (partials, rest) = results.split_at(groups.len());
+    let weight = want_weight.then(|| add_partials(partials.iter().map(|p| p.as_deref().expect("a weight group's partial")), shape.weight_len()));
+    let bias = bias_channel.map(|_| rest[input_work.len()..].iter().map(|b| b.as_ref().expect("a bias channel's sum")[0]).collect());
+    [dx, weight, bias]
 }
 
 /// # Safety
@@ -622,19 +727,23 @@ pub fn weight_gradient_on(copy: KernelPath, shape: &SameConv, x: &[f32], grad_y:
         fits_weight_gradient(shape) && copy.runs_here(),
         "direct weight gradient ({copy:?}) cannot run {shape:?} here"
     );
+    let work = items(shape, GRADIENT_ROWS, 1);
+    sum_in_fixed_groups(&work, shape.weight_len(), |group, partial| weight_group(copy, shape, x, grad_y, group, partial))
+}
+
+/// One group of the weight gradient's items, accumulated into `partial` item by item (`copy`
+/// runs here; the caller checked).
+fn weight_group(copy: KernelPath, shape: &SameConv, x: &[f32], grad_y: &[f32], group: &[(usize, usize, usize)], partial: &mut [f32]) {
     let plane = shape.height * shape.width;
     let image_len = shape.c_in * plane;
-    let work = items(shape, GRADIENT_ROWS, 1);
-    sum_in_fixed_groups(&work, shape.weight_len(), |group, partial| {
-        TILE.with_borrow_mut(|buffer| {
-            for &(image, row0, rows) in group {
-                let (tile, input) = Tile::of(shape, rows, &x[image * image_len..][..image_len], row0, buffer);
-                let list = vectors(shape.width, rows);
-                let dy = &grad_y[image * shape.c_out * plane + row0 * shape.width..];
-                // SAFETY: dy holds all c_out channels of the item's rows from this offset.
-                unsafe { weight_item(copy, shape, &tile, input, dy, &list, partial) };
-            }
-        })
+    TILE.with_borrow_mut(|buffer| {
+        for &(image, row0, rows) in group {
+            let (tile, input) = Tile::of(shape, rows, &x[image * image_len..][..image_len], row0, buffer);
+            let list = vectors(shape.width, rows);
+            let dy = &grad_y[image * shape.c_out * plane + row0 * shape.width..];
+            // SAFETY: dy holds all c_out channels of the item's rows from this offset.
+            unsafe { weight_item(copy, shape, &tile, input, dy, &list, partial) };
+        }
     })
 }
 
