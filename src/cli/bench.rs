@@ -54,6 +54,12 @@ pub struct BenchNetArgs {
     /// CPU's widest vectors, AVX-512 or AVX2, 0.3 s) and print the network's fraction of it.
     #[arg(long)]
     pub peak: bool,
+    /// Also time each fast operation and each phase of the step (forward, backward, optimizer)
+    /// and print them per step, largest first: `OP ms_per_step=.. calls_per_step=.. share=..
+    /// KIND | SHAPE`, each kind's total as `KIND | all`. Run with `--jobs 1` and `--jobs 2` to
+    /// see what the second thread speeds up.
+    #[arg(long)]
+    pub op_times: bool,
 }
 
 #[derive(Args, Debug)]
@@ -99,6 +105,7 @@ fn net(args: BenchNetArgs) -> Result<()> {
         steps: args.steps.max(1),
         kernels: args.kernels.into(),
         device: args.device,
+        op_times: args.op_times,
     };
     let pool = pushbox::progress::worker_pool(args.jobs)?;
     let result = pushbox::progress::install_with_awake_workers(&pool, || pushbox::tools::bench::bench_net(&options))?;
@@ -131,8 +138,14 @@ fn net(args: BenchNetArgs) -> Result<()> {
     } else {
         println!("RESULT {tag} infer median_ms={:.2} steps={} {flops}", result.median, options.steps);
     }
+    if let Some(times) = &result.op_times {
+        for row in pushbox::tools::bench::op_time_rows(times, options.steps) {
+            println!("OP ms_per_step={:.3} calls_per_step={} share={:.3} {}", row.ms_per_step, row.calls_per_step, row.share, row.name);
+        }
+    }
     Ok(())
 }
+
 
 fn sim(args: BenchSimArgs) -> Result<()> {
     let config = load_config(&args.config)?;

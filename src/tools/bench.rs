@@ -1,6 +1,7 @@
 //! `pushbox bench`: measured speed of the stages, reported as medians with ratios against a
 //! baseline run in the same process (absolute times on a shared machine are noisy).
 
+use std::collections::BTreeMap;
 use std::time::Instant;
 
 use rand::{Rng, SeedableRng};
@@ -9,6 +10,7 @@ use serde::Serialize;
 
 use crate::config::Config;
 use crate::error::{Error, Result};
+use crate::model::fast::profile::OpTime;
 use crate::sim::explore::Explorer;
 use crate::sim::shapes::SHAPE_COUNT;
 use crate::sim::world::{BoxPlacement, World};
@@ -197,6 +199,8 @@ pub struct NetBenchOptions {
     pub steps: usize,
     pub kernels: crate::model::fast::Kernels,
     pub device: crate::model::device::ComputeDevice,
+    /// Time each fast operation and each phase of the timed steps ([`crate::model::fast::profile`]).
+    pub op_times: bool,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -214,6 +218,9 @@ pub struct NetBenchResult {
     pub flop_per_sample: f64,
     /// `flop_per_sample * samples_per_s / 1e9`.
     pub gflop_per_s: f64,
+    /// With `op_times`: the timed steps' wall time by operation (`"kind | shape"`) and by phase
+    /// (`"step | forward"`, ...), summed over the steps.
+    pub op_times: Option<BTreeMap<String, OpTime>>,
 }
 
 /// Times training steps (forward, MSE on Q + BCE on M over all maps as the PyTorch script does,
@@ -223,7 +230,7 @@ pub fn bench_net(options: &NetBenchOptions) -> Result<NetBenchResult> {
     use burn::optim::{GradientsParams, ModuleOptimizer};
     use burn::tensor::{Distribution, Tensor};
 
-    use crate::model::fast::{count_multiply_adds, weighted_logistic_loss, weighted_square_error};
+    use crate::model::fast::{count_multiply_adds, profile, weighted_logistic_loss, weighted_square_error};
     use crate::model::network::{Encoding, NetworkConfig, PushNetwork};
 
     if options.resolution == 0 || options.resolution % 16 != 0 {
@@ -255,8 +262,11 @@ pub fn bench_net(options: &NetBenchOptions) -> Result<NetBenchResult> {
         let per_value = Tensor::<4>::full([b, 16, n, n], 1.0 / (b * 16 * n * n) as f32, &device);
         let first_layer = (b * n * n * options.front_channels * 49) as u64;
         for step in 0..options.warmup + options.steps {
+            if options.op_times && step == options.warmup {
+                profile::record(true);
+            }
             let started = Instant::now();
-            let (out, multiply_adds) = count_multiply_adds(|| net.forward(x.clone(), p_box.clone()));
+            let (out, multiply_adds) = profile::timed(|| "step | forward".into(), || count_multiply_adds(|| net.forward(x.clone(), p_box.clone())));
             flop_per_step = 2.0 * (3 * multiply_adds - first_layer) as f64;
             let q = out.q.clone().expect("Q head");
             let logits = out.mask_logits.clone().expect("mask head");
@@ -265,8 +275,14 @@ pub fn bench_net(options: &NetBenchOptions) -> Result<NetBenchResult> {
             let mse = weighted_square_error(q, tq.clone(), per_value.clone(), options.kernels).sum();
             let bce = weighted_logistic_loss(logits, tm.clone(), per_value.clone(), options.kernels).sum();
             let loss = mse + bce;
-            let grads = GradientsParams::from_grads(loss.backward(), &net);
-            net = optim.step(1e-4, net, grads);
+            let gradients = profile::timed(|| "step | backward".into(), || loss.backward());
+            net = profile::timed(
+                || "step | optimizer".into(),
+                || {
+                    let gradients = GradientsParams::from_grads(gradients, &net);
+                    optim.step(1e-4, net, gradients)
+                },
+            );
             let _: f32 = loss.into_scalar();
             if step >= options.warmup {
                 times.push(started.elapsed().as_secs_f64());
@@ -280,8 +296,11 @@ pub fn bench_net(options: &NetBenchOptions) -> Result<NetBenchResult> {
         let x = Tensor::<4>::random([b, 1, n, n], Distribution::Default, &device);
         let p_box = Tensor::<2>::zeros([b, 2], &device);
         for step in 0..options.warmup + options.steps {
+            if options.op_times && step == options.warmup {
+                profile::record(true);
+            }
             let started = Instant::now();
-            let (out, multiply_adds) = count_multiply_adds(|| net.forward(x.clone(), p_box.clone()));
+            let (out, multiply_adds) = profile::timed(|| "step | forward".into(), || count_multiply_adds(|| net.forward(x.clone(), p_box.clone())));
             flop_per_step = 2.0 * multiply_adds as f64;
             let _: f32 = out.q.expect("Q head").sum().into_scalar();
             let _: f32 = out.mask.expect("mask head").sum().into_scalar();
@@ -290,6 +309,8 @@ pub fn bench_net(options: &NetBenchOptions) -> Result<NetBenchResult> {
             }
         }
     }
+    let op_times = options.op_times.then(profile::recorded);
+    profile::record(false);
     let seconds = median(&mut times);
     let flop_per_sample = flop_per_step / b as f64;
     Ok(NetBenchResult {
@@ -300,7 +321,44 @@ pub fn bench_net(options: &NetBenchOptions) -> Result<NetBenchResult> {
         samples_per_s: b as f64 / seconds,
         flop_per_sample,
         gflop_per_s: flop_per_sample * b as f64 / seconds / 1e9,
+        op_times,
     })
+}
+
+/// One row of [`op_time_rows`].
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct OpTimeRow {
+    /// `KIND | SHAPE`, `KIND | all` for a kind's total, or `step | PHASE`.
+    pub name: String,
+    pub ms_per_step: f64,
+    pub calls_per_step: f64,
+    /// Of the steps' three phases (forward, backward, optimizer) together.
+    pub share: f64,
+}
+
+/// A profile's times per step, largest first: the phases, each operation, and each kind's total.
+pub fn op_time_rows(times: &BTreeMap<String, OpTime>, steps: usize) -> Vec<OpTimeRow> {
+    let kind = |name: &str| name.split(" | ").next().unwrap_or(name).to_string();
+    let mut kinds: BTreeMap<String, OpTime> = BTreeMap::new();
+    for (name, time) in times.iter().filter(|(name, _)| kind(name) != "step") {
+        let total = kinds.entry(format!("{} | all", kind(name))).or_default();
+        total.seconds += time.seconds;
+        total.calls += time.calls;
+    }
+    let step_seconds: f64 = times.iter().filter(|(name, _)| kind(name) == "step").map(|(_, t)| t.seconds).sum();
+    let steps = steps.max(1) as f64;
+    let mut rows: Vec<OpTimeRow> = times
+        .iter()
+        .chain(&kinds)
+        .map(|(name, time)| OpTimeRow {
+            name: name.clone(),
+            ms_per_step: time.seconds * 1e3 / steps,
+            calls_per_step: time.calls as f64 / steps,
+            share: if step_seconds > 0.0 { time.seconds / step_seconds } else { 0.0 },
+        })
+        .collect();
+    rows.sort_by(|a, b| b.ms_per_step.total_cmp(&a.ms_per_step).then_with(|| a.name.cmp(&b.name)));
+    rows
 }
 
 /// Seconds each thread spends in [`fma_peak_gflops`]'s loop.

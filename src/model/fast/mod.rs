@@ -14,6 +14,7 @@ pub mod direct;
 pub mod elementwise;
 pub mod norm;
 pub mod path;
+pub mod profile;
 pub mod resample;
 pub mod transcendental;
 
@@ -147,8 +148,16 @@ fn conv_shape(x: &FlexTensor, weight: &FlexTensor) -> SameConv {
 
 fn flex_same_conv2d(x: &FlexTensor, weight: &FlexTensor, bias: &FlexTensor) -> FlexTensor {
     let shape = conv_shape(x, weight);
-    let y = shape.forward(&contiguous_values(x), &contiguous_values(weight), Some(&contiguous_values(bias)));
+    let y = profile::timed(
+        || format!("conv forward | {}", conv_name(&shape)),
+        || shape.forward(&contiguous_values(x), &contiguous_values(weight), Some(&contiguous_values(bias))),
+    );
     flex_tensor(y, vec![shape.batch, shape.c_out, shape.height, shape.width])
+}
+
+/// "k x k c_in>c_out on b x h x w", for the profile.
+fn conv_name(shape: &SameConv) -> String {
+    format!("{0}x{0} {1}>{2} on {3}x{4}x{5}", shape.kernel, shape.c_in, shape.c_out, shape.batch, shape.height, shape.width)
 }
 
 fn channel_layout(x: &FlexTensor) -> ChannelLayout {
@@ -158,7 +167,10 @@ fn channel_layout(x: &FlexTensor) -> ChannelLayout {
 
 fn flex_batch_norm_train(x: &FlexTensor, gamma: &FlexTensor, beta: &FlexTensor, epsilon: f64, relu: bool) -> [FlexTensor; 3] {
     let layout = channel_layout(x);
-    let result = layout.forward(&contiguous_values(x), &contiguous_values(gamma), &contiguous_values(beta), epsilon, relu);
+    let result = profile::timed(
+        || format!("batch norm forward | {}", profile::shape(&dims4(x))),
+        || layout.forward(&contiguous_values(x), &contiguous_values(gamma), &contiguous_values(beta), epsilon, relu),
+    );
     [
         flex_tensor(result.y, dims4(x).to_vec()),
         flex_tensor(result.mean, vec![layout.channels]),
@@ -176,14 +188,19 @@ fn flex_batch_norm_infer(
     relu: bool,
 ) -> FlexTensor {
     let layout = channel_layout(x);
-    let y = layout.inference(
-        &contiguous_values(x),
-        &contiguous_values(gamma),
-        &contiguous_values(beta),
-        &contiguous_values(mean),
-        &contiguous_values(variance),
-        epsilon,
-        relu,
+    let y = profile::timed(
+        || format!("batch norm inference | {}", profile::shape(&dims4(x))),
+        || {
+            layout.inference(
+                &contiguous_values(x),
+                &contiguous_values(gamma),
+                &contiguous_values(beta),
+                &contiguous_values(mean),
+                &contiguous_values(variance),
+                epsilon,
+                relu,
+            )
+        },
     );
     flex_tensor(y, dims4(x).to_vec())
 }
@@ -195,7 +212,7 @@ fn planes(x: &FlexTensor) -> Planes {
 
 fn flex_max_pool2x2(x: &FlexTensor) -> (FlexTensor, Vec<u8>) {
     let [batch, channels, height, width] = dims4(x);
-    let (y, winner) = planes(x).max_pool2x2(&contiguous_values(x));
+    let (y, winner) = profile::timed(|| format!("max pool forward | {}", profile::shape(&dims4(x))), || planes(x).max_pool2x2(&contiguous_values(x)));
     (flex_tensor(y, vec![batch, channels, height / 2, width / 2]), winner)
 }
 
@@ -218,7 +235,8 @@ fn flex_map2(a: &FlexTensor, b: &FlexTensor, f: impl Fn(f32, f32) -> f32 + Sync)
 
 fn flex_add(a: &FlexTensor, b: &FlexTensor) -> FlexTensor {
     assert_eq!(shape_of(a), shape_of(b), "fast add: operands of different shapes");
-    flex_tensor(elementwise::add(&contiguous_values(a), &contiguous_values(b)), shape_of(a))
+    let sum = profile::timed(|| format!("add | {}", profile::shape(&shape_of(a))), || elementwise::add(&contiguous_values(a), &contiguous_values(b)));
+    flex_tensor(sum, shape_of(a))
 }
 
 fn flex_mul(a: &FlexTensor, b: &FlexTensor) -> FlexTensor {
@@ -238,7 +256,8 @@ fn flex_logistic_loss(x: &FlexTensor, z: &FlexTensor, w: &FlexTensor) -> FlexTen
 
 fn flex_upsample2x(x: &FlexTensor) -> FlexTensor {
     let [batch, channels, height, width] = dims4(x);
-    flex_tensor(planes(x).upsample2x(&contiguous_values(x)), vec![batch, channels, 2 * height, 2 * width])
+    let y = profile::timed(|| format!("upsample forward | {}", profile::shape(&dims4(x))), || planes(x).upsample2x(&contiguous_values(x)));
+    flex_tensor(y, vec![batch, channels, 2 * height, 2 * width])
 }
 
 impl FastOps for Flex {
@@ -329,15 +348,20 @@ impl Backward<Flex, 3> for BatchNormTrainBackward {
         let x: FlexTensor = checkpointer.retrieve_node_output(x_state);
         let gamma: FlexTensor = checkpointer.retrieve_node_output(gamma_state);
         let layout = channel_layout(&x);
-        let gradients = layout.backward(
-            &contiguous_values(&x),
-            &contiguous_values(&gamma),
-            &contiguous_values(&beta),
-            &contiguous_values(&mean),
-            &contiguous_values(&variance),
-            epsilon,
-            relu,
-            &contiguous_values(&grad_y),
+        let gradients = profile::timed(
+            || format!("batch norm backward | {}", profile::shape(&dims4(&x))),
+            || {
+                layout.backward(
+                    &contiguous_values(&x),
+                    &contiguous_values(&gamma),
+                    &contiguous_values(&beta),
+                    &contiguous_values(&mean),
+                    &contiguous_values(&variance),
+                    epsilon,
+                    relu,
+                    &contiguous_values(&grad_y),
+                )
+            },
         );
         if let Some(node) = node_x {
             grads.register::<Flex>(node.id, flex_tensor(gradients.x, dims4(&x).to_vec()));
@@ -366,7 +390,10 @@ impl Backward<Flex, 3> for SameConv2dBackward {
         let weight: FlexTensor = checkpointer.retrieve_node_output(weight_state);
         let shape = conv_shape(&x, &weight);
         let want = [node_x.is_some(), node_weight.is_some(), node_bias.is_some()];
-        let gradients = shape.backward(&contiguous_values(&x), &contiguous_values(&weight), &contiguous_values(&grad_y), want);
+        let gradients = profile::timed(
+            || format!("conv backward | {}", conv_name(&shape)),
+            || shape.backward(&contiguous_values(&x), &contiguous_values(&weight), &contiguous_values(&grad_y), want),
+        );
         if let (Some(node), Some(dx)) = (node_x, gradients.x) {
             grads.register::<Flex>(node.id, flex_tensor(dx, dims4(&x).to_vec()));
         }
@@ -393,7 +420,10 @@ impl Backward<Flex, 1> for MaxPool2x2Backward {
         if let Some(node) = node_x {
             let [batch, channels, height, width] = dims;
             let layout = Planes { planes: batch * channels, height, width };
-            let dx = layout.max_pool2x2_backward(&contiguous_values(&grad_y), &winner);
+            let dx = profile::timed(
+                || format!("max pool backward | {}", profile::shape(&dims)),
+                || layout.max_pool2x2_backward(&contiguous_values(&grad_y), &winner),
+            );
             grads.register::<Flex>(node.id, flex_tensor(dx, dims.to_vec()));
         }
     }
@@ -412,7 +442,10 @@ impl Backward<Flex, 1> for Upsample2xBackward {
         if let Some(node) = node_x {
             let [batch, channels, height, width] = ops.state;
             let layout = Planes { planes: batch * channels, height, width };
-            let dx = layout.upsample2x_backward(&contiguous_values(&grad_y));
+            let dx = profile::timed(
+                || format!("upsample backward | {}", profile::shape(&ops.state)),
+                || layout.upsample2x_backward(&contiguous_values(&grad_y)),
+            );
             grads.register::<Flex>(node.id, flex_tensor(dx, ops.state.to_vec()));
         }
     }
@@ -788,8 +821,13 @@ pub fn batch_norm(bn: &BatchNorm, x: Tensor<4>, relu: bool, kernels: Kernels) ->
     );
     let (mean, variance) = (Tensor::<1>::from_dispatch(mean), Tensor::<1>::from_dispatch(variance));
     let device = mean.device();
-    bn.running_mean.update(running_update(bn.running_mean.value_sync(), mean, bn.momentum, &device));
-    bn.running_var.update(running_update(bn.running_var.value_sync(), variance, bn.momentum, &device));
+    profile::timed(
+        || format!("batch norm running statistics | {} channels", bn.gamma.dims()[0]),
+        || {
+            bn.running_mean.update(running_update(bn.running_mean.value_sync(), mean, bn.momentum, &device));
+            bn.running_var.update(running_update(bn.running_var.value_sync(), variance, bn.momentum, &device));
+        },
+    );
     Tensor::from_dispatch(y)
 }
 
