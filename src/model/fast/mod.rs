@@ -820,7 +820,11 @@ pub fn batch_norm(bn: &BatchNorm, x: Tensor<4>, relu: bool, kernels: Kernels) ->
         relu,
     );
     let (mean, variance) = (Tensor::<1>::from_dispatch(mean), Tensor::<1>::from_dispatch(variance));
-    let device = mean.device();
+    // The running statistics are buffers, never differentiated: kept off autodiff, the
+    // operations burn's `RunningState` runs on them at every read (it averages the threads'
+    // updates, a division by one here) skip the autodiff layer. `valid()` and `train()` take
+    // tensors of either kind.
+    let device = mean.device().without_autodiff();
     profile::timed(
         || format!("batch norm running statistics | {} channels", bn.gamma.dims()[0]),
         || {
