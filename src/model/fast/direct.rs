@@ -467,6 +467,14 @@ enum BackwardItem {
     Bias(usize),
 }
 
+/// What one [`BackwardItem`] gives back: a weight group's partial sums, a bias channel's sum, or
+/// nothing (an input item writes its rows of dx in place).
+enum BackwardPart {
+    Partial(Vec<f32>),
+    Sum(f32),
+    Written,
+}
+
 /// The input gradient (when `flipped`, the kernel [`SameConv::backward`] convolves dy with, is
 /// given), the weight gradient (when `want_weight`) and the bias gradient (when `bias_channel`
 /// gives it channel by channel) of `shape`, on the kernel path this CPU runs.
@@ -510,36 +518,45 @@ pub fn backward_on(
         .chain((0..input_work.len()).map(BackwardItem::Input))
         .chain((0..biases).map(BackwardItem::Bias))
         .collect();
-    let run = |dx: Option<SharedOut>| -> Vec<Option<Vec<f32>>> {
+    let run = |dx: Option<(SharedOut, &[f32])>| -> Vec<BackwardPart> {
         work.par_iter()
             .with_max_len(1)
-            .map(|&item| match item {
-                BackwardItem::WeightGroup(group) => {
+            .map(|&item| match (item, dx, bias_channel) {
+                (BackwardItem::WeightGroup(group), _, _) => {
                     let mut partial = vec![0.0f32; shape.weight_len()];
                     weight_group(copy, shape, x, grad_y, groups[group], &mut partial);
-                    Some(partial)
+                    BackwardPart::Partial(partial)
                 }
-                BackwardItem::Input(index) => {
-                    let (dx, packed) = (dx.expect("an input item has its output"), packed.as_deref().expect("and its kernel"));
+                (BackwardItem::Input(index), Some((dx, packed)), _) => {
                     // SAFETY: the input items tile every (image, row) of dx once, as in `forward`.
                     unsafe { forward_one(copy, &transposed, grad_y, packed, None, input_work[index], dx) };
-                    None
+                    BackwardPart::Written
                 }
-                BackwardItem::Bias(co) => Some(vec![bias_channel.expect("a bias item has its sum")(co)]),
+                (BackwardItem::Bias(co), _, Some(bias_channel)) => BackwardPart::Sum(bias_channel(co)),
+                (BackwardItem::Input(_) | BackwardItem::Bias(_), _, _) => {
+                    unreachable!("input items are made only with dx, bias items only with their sums")
+                }
             })
             .collect()
     };
     let mut results = Vec::new();
-    let dx = flipped.map(|_| {
+    let dx = packed.as_deref().map(|packed| {
         // SAFETY: the input items write every value of dx (see `forward`) and read none of it.
-        unsafe { written_by(transposed.output_len(), |dx| results = run(Some(SharedOut(dx)))) }
+        unsafe { written_by(transposed.output_len(), |dx| results = run(Some((SharedOut(dx), packed)))) }
     });
     if dx.is_none() {
         results = run(None);
     }
-    let (partials, rest) = results.split_at(groups.len());
-    let weight = want_weight.then(|| add_partials(partials.iter().map(|p| p.as_deref().expect("a weight group's partial")), shape.weight_len()));
-    let bias = bias_channel.map(|_| rest[input_work.len()..].iter().map(|b| b.as_ref().expect("a bias channel's sum")[0]).collect());
+    let partials = results.iter().filter_map(|part| match part {
+        BackwardPart::Partial(partial) => Some(partial.as_slice()),
+        _ => None,
+    });
+    let weight = want_weight.then(|| add_partials(partials, shape.weight_len()));
+    let sums = results.iter().filter_map(|part| match part {
+        BackwardPart::Sum(sum) => Some(*sum),
+        _ => None,
+    });
+    let bias = bias_channel.map(|_| sums.collect());
     [dx, weight, bias]
 }
 
