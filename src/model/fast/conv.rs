@@ -324,7 +324,8 @@ impl SameConv {
         if direct::fits_backward(self) {
             let flipped = want_x.then(|| self.flipped(weight));
             let bias_channel = |co: usize| self.bias_channel(grad_y, co);
-            let [x, weight, bias] = direct::backward(
+            let [x, weight, bias] = direct::backward_on(
+                super::path::kernel_path(),
                 self,
                 x,
                 grad_y,

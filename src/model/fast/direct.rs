@@ -452,7 +452,7 @@ unsafe fn forward_one(
     })
 }
 
-/// Whether [`backward`] takes `shape`: the direct forward kernel runs its input gradient and the
+/// Whether [`backward_on`] takes `shape`: the direct forward kernel runs its input gradient and the
 /// direct weight-gradient kernel its weight gradient.
 pub fn fits_backward(shape: &SameConv) -> bool {
     fits_forward(&shape.transposed()) && fits_weight_gradient(shape)
@@ -477,25 +477,13 @@ enum BackwardPart {
 
 /// The input gradient (when `flipped`, the kernel [`SameConv::backward`] convolves dy with, is
 /// given), the weight gradient (when `want_weight`) and the bias gradient (when `bias_channel`
-/// gives it channel by channel) of `shape`, on the kernel path this CPU runs.
+/// gives it channel by channel) of `shape`, on the kernel copy `copy`.
 ///
 /// Each is computed as on its own (the input gradient as [`forward`] of dy, the weight gradient
 /// as [`weight_gradient`], with the same groups summed in the same order), so the bits are the
 /// same; but all their work items go to one parallel loop, split down to single items. Run side
 /// by side as three loops, each split into a few large pieces, a thread that finished its own
 /// loop's pieces found none left to take in the others and waited.
-pub fn backward(
-    shape: &SameConv,
-    x: &[f32],
-    grad_y: &[f32],
-    flipped: Option<&[f32]>,
-    want_weight: bool,
-    bias_channel: Option<&(dyn Fn(usize) -> f32 + Sync)>,
-) -> [Option<Vec<f32>>; 3] {
-    backward_on(super::path::kernel_path(), shape, x, grad_y, flipped, want_weight, bias_channel)
-}
-
-/// [`backward`] on the given copy of the kernels.
 pub fn backward_on(
     copy: KernelPath,
     shape: &SameConv,

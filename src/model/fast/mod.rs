@@ -42,6 +42,23 @@ pub(crate) unsafe fn with_avx2<R>(body: impl FnOnce() -> R) -> R {
     body()
 }
 
+/// Runs `body` (inlined) in a function compiled for the instruction set of the kernel path this
+/// CPU runs ([`path::kernel_path`]): AVX-512, AVX2 + FMA, or the portable build, so that its
+/// loops become vectors of that width. Plain Rust never fuses a multiply and an add, so every
+/// path rounds alike and the results are bit for bit equal.
+#[inline(always)]
+pub(crate) fn vectorized<R>(body: impl FnOnce() -> R) -> R {
+    match path::kernel_path() {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the path is selected only on a CPU that has its features.
+        path::KernelPath::Avx512 => unsafe { with_avx512(body) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: as above.
+        path::KernelPath::Avx2 => unsafe { with_avx2(body) },
+        _ => body(),
+    }
+}
+
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;

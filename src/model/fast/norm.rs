@@ -123,7 +123,9 @@ struct ChannelStats {
 /// Calls `self.$method(args)` through the copy compiled for the kernel path (AVX-512, AVX2 +
 /// FMA, or the portable build): the 16-lane sums and element loops then run as one or two
 /// vectors each. All perform the same operations in the same order, so the results are bit for
-/// bit equal.
+/// bit equal. A macro rather than [`super::vectorized`]: handed one closure for its three arms,
+/// LLVM compiled these large channel bodies out of line, without the vector features (quick
+/// training at 0.86x on one thread); here each arm gets a closure of its own.
 macro_rules! vectorized {
     ($self:ident . $method:ident ( $($arg:expr),* $(,)? )) => {{
         match super::path::kernel_path() {

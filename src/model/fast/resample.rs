@@ -170,7 +170,7 @@ impl Planes {
         let (oh, ow) = (2 * self.height, 2 * self.width);
         let mut y = vec![0.0f32; self.planes * oh * ow];
         y.par_chunks_mut(oh * ow).zip(x.par_chunks(self.plane())).for_each(|(y, x)| {
-            vectorized(|| {
+            super::vectorized(|| {
                 let mut across = vec![0.0f32; self.height * ow];
                 for (source, out) in x.chunks_exact(self.width).zip(across.chunks_exact_mut(ow)) {
                     cols.interpolate(source, out);
@@ -204,22 +204,6 @@ impl Planes {
             }
         });
         dx
-    }
-}
-
-/// Runs `body` (inlined) in a function compiled for the kernel path's instruction set, so that
-/// its row loops become vectors. Plain Rust never fuses a multiply and an add, so every path
-/// rounds alike.
-#[inline(always)]
-fn vectorized<R>(body: impl FnOnce() -> R) -> R {
-    match super::path::kernel_path() {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: the path is selected only on a CPU that has its features.
-        super::path::KernelPath::Avx512 => unsafe { super::with_avx512(body) },
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: as above.
-        super::path::KernelPath::Avx2 => unsafe { super::with_avx2(body) },
-        _ => body(),
     }
 }
 
