@@ -4,7 +4,7 @@
 //! Burn's batch norm computes its statistics through transposed copies of the activation and
 //! its backward through a dozen element-wise passes, each a new tensor; the ReLU after it is one
 //! more pass each way. Here each channel is two read passes for the statistics and one write pass
-//! forward, and backward two read passes for its sums and one write pass, each reading the
+//! forward, and backward one read pass for its two sums and one write pass, each reading the
 //! forward input and the output gradient (the ReLU's mask is recomputed from the input, not read
 //! from the output). Channels run in parallel and every sum runs in a fixed order, so results do
 //! not depend on threads or scheduling.
@@ -61,22 +61,32 @@ pub(crate) fn lane_sum(xs: &[f32], f: impl Fn(f32) -> f32) -> f64 {
     total
 }
 
-/// The same over pairs of slices.
+/// [`lane_sum`] of `f` and of `g` over pairs of slices, in one pass: each sum is formed exactly
+/// as `lane_sum` forms it over `f(x_i, y_i)` (16 lanes over the whole chunks in order, the lanes
+/// added up in f64, then the tail), so the results are its bits (a test checks). The two sums'
+/// chains of additions advance side by side, and the slices are read once.
 #[inline(always)]
-fn lane_sum2(xs: &[f32], ys: &[f32], f: impl Fn(f32, f32) -> f32) -> f64 {
-    let mut lanes = [0.0f32; LANES];
+fn lane_sums2(xs: &[f32], ys: &[f32], f: impl Fn(f32, f32) -> f32, g: impl Fn(f32, f32) -> f32) -> (f64, f64) {
+    let (mut lanes_f, mut lanes_g) = ([0.0f32; LANES], [0.0f32; LANES]);
     let (cx, cy) = (xs.chunks_exact(LANES), ys.chunks_exact(LANES));
     let (tx, ty) = (cx.remainder(), cy.remainder());
     for (a, b) in cx.zip(cy) {
-        for ((acc, &u), &v) in lanes.iter_mut().zip(a).zip(b) {
-            *acc += f(u, v);
+        // One lane loop for both sums: written as two, it stayed scalar in the kernel paths'
+        // target-feature functions.
+        for (((acc_f, acc_g), &u), &v) in lanes_f.iter_mut().zip(lanes_g.iter_mut()).zip(a).zip(b) {
+            *acc_f += f(u, v);
+            *acc_g += g(u, v);
         }
     }
-    let mut total: f64 = lanes.iter().map(|&v| v as f64).sum();
+    let mut total_f: f64 = lanes_f.iter().map(|&v| v as f64).sum();
     for (&u, &v) in tx.iter().zip(ty) {
-        total += f(u, v) as f64;
+        total_f += f(u, v) as f64;
     }
-    total
+    let mut total_g: f64 = lanes_g.iter().map(|&v| v as f64).sum();
+    for (&u, &v) in tx.iter().zip(ty) {
+        total_g += g(u, v) as f64;
+    }
+    (total_f, total_g)
 }
 
 /// The gradient reaching the normalization: `grad` where the ReLU let the output through. The
@@ -227,9 +237,14 @@ impl ChannelLayout {
         for b in 0..self.batch {
             let range = self.segment(b, c);
             let (xs, gs) = (&x[range.clone()], &grad_y[range]);
-            sum_g += lane_sum2(xs, gs, |xv, gv| passed(relu, xv, forward_scale, forward_shift, gv));
-            sum_gx += lane_sum2(xs, gs, |xv, gv| passed(relu, xv, forward_scale, forward_shift, gv) * (xv - m))
-                * inv_std as f64;
+            let (g, gx) = lane_sums2(
+                xs,
+                gs,
+                |xv, gv| passed(relu, xv, forward_scale, forward_shift, gv),
+                |xv, gv| passed(relu, xv, forward_scale, forward_shift, gv) * (xv - m),
+            );
+            sum_g += g;
+            sum_gx += gx * inv_std as f64;
         }
         let (mean_g, mean_gx) = ((sum_g / n) as f32, (sum_gx / n) as f32);
         let scale = stats.gamma * inv_std;
@@ -463,6 +478,35 @@ mod tests {
 
     fn bits(values: &[f32]) -> Vec<u32> {
         values.iter().map(|v| v.to_bits()).collect()
+    }
+
+    /// The two sums of one pass give each sum's own bits, as passes of their own would: with
+    /// whole chunks, tails and tail-only slices, over signed zeros, subnormals and values of
+    /// widely different sizes (so that each f32 lane's rounding depends on the order of its
+    /// terms).
+    #[test]
+    fn both_sums_in_one_pass_equal_each_sum_on_its_own_bit_for_bit() {
+        let special = [0.0, -0.0, 1e-40, -3e-39, 3.0e7, -1.1e7, 1.0 + f32::EPSILON];
+        let make = |len: usize, seed: u64| -> Vec<f32> {
+            let mut v = values(len, seed);
+            for (i, x) in v.iter_mut().enumerate().filter(|(i, _)| i % 7 == 3) {
+                *x = special[i / 7 % special.len()];
+            }
+            v
+        };
+        let f = |u: f32, v: f32| if u * 0.7 - 0.1 > 0.0 { v } else { 0.0 };
+        let g = |u: f32, v: f32| f(u, v) * (u - 0.25);
+        for len in [1, 9, 15, 16, 17, 36, 144, 2304, 2311] {
+            let (x, y) = (make(len, len as u64), make(len, len as u64 + 99));
+            // Each sum on its own: `lane_sum` of the terms.
+            let alone = |h: &dyn Fn(f32, f32) -> f32| {
+                let terms: Vec<f32> = x.iter().zip(&y).map(|(&u, &v)| h(u, v)).collect();
+                lane_sum(&terms, |t| t)
+            };
+            let (sum_f, sum_g) = lane_sums2(&x, &y, f, g);
+            assert_eq!(sum_f.to_bits(), alone(&f).to_bits(), "len {len}, first sum");
+            assert_eq!(sum_g.to_bits(), alone(&g).to_bits(), "len {len}, second sum");
+        }
     }
 
     /// The backward pass recomputes the ReLU's mask from the input: a gradient already masked by
