@@ -361,8 +361,9 @@ fn copy_dir(from: &Path, to: &Path) {
 }
 
 /// A SIGKILL, not a clean stop: once during an epoch and once as the next checkpoint appears,
-/// then every state a kill inside the checkpoint's write can leave on disk (the new one half
-/// written beside the old one, complete beside it, or complete alone). Each resumed run ends
+/// then every state a kill inside the checkpoint's write and swap can leave on disk (the new one
+/// half written beside the old one, complete beside it, complete beside the old one set aside,
+/// complete alone, or in place beside the set-aside old one half removed). Each resumed run ends
 /// with the bytes of the uninterrupted one.
 #[test]
 fn resume_after_a_kill_at_any_moment_reaches_the_same_bytes() {
@@ -379,7 +380,8 @@ fn resume_after_a_kill_at_any_moment_reaches_the_same_bytes() {
     let resumed_to_the_same_bytes = |out: &Path, what: &str| {
         run_ok(&mut command(out, &["--resume"]));
         assert!(std::fs::read(out.join("weights.safetensors")).unwrap() == weights, "{what}: other weights than the uninterrupted run");
-        assert!(!out.join("checkpoint").exists() && !out.join("checkpoint.tmp").exists(), "{what}: a checkpoint is left");
+        let left = ["checkpoint", "checkpoint.tmp", "checkpoint.old"].into_iter().filter(|name| out.join(name).exists()).collect::<Vec<_>>();
+        assert!(left.is_empty(), "{what}: {left:?} left");
     };
 
     // Real kills: after the first checkpoint (inside epoch 2), and as the second one is written.
@@ -426,13 +428,24 @@ fn resume_after_a_kill_at_any_moment_reaches_the_same_bytes() {
     };
     let (one, two) = (paused("1"), paused("2"));
     for (what, old, new_files) in [
-        ("the new checkpoint half written beside the old", true, Some(false)),
-        ("the new checkpoint complete beside the old", true, Some(true)),
-        ("the new checkpoint complete, the old removed", false, Some(true)),
+        ("the new checkpoint half written beside the old", Some("checkpoint"), Some(false)),
+        ("the new checkpoint complete beside the old", Some("checkpoint"), Some(true)),
+        ("the new checkpoint complete beside the old set aside", Some("checkpoint.old"), Some(true)),
+        ("the new checkpoint complete, the old removed", None, Some(true)),
+        ("the new checkpoint in place, the old set aside and half removed", Some("checkpoint.old"), None),
     ] {
         let out = dir.path().join(what.replace(' ', "-").replace(',', ""));
-        if old {
-            copy_dir(&one, &out.join("checkpoint"));
+        if let Some(old) = old {
+            copy_dir(&one, &out.join(old));
+        }
+        if new_files.is_none() {
+            copy_dir(&two, &out.join("checkpoint"));
+            // Killed while removing the set-aside checkpoint: some of its files gone.
+            for removed in ["model.bpk", "optimizer.bpk"] {
+                std::fs::remove_file(out.join("checkpoint.old").join(removed)).unwrap();
+            }
+            resumed_to_the_same_bytes(&out, what);
+            continue;
         }
         let temp = out.join("checkpoint.tmp");
         copy_dir(&two, &temp);

@@ -1,7 +1,7 @@
 //! Training's checkpoint: after every epoch the live, best, averaged and target weights, the
 //! optimizer and the loop's state go into `checkpoint.tmp/`, which is then swapped in for
-//! `checkpoint/`, so a kill at any moment leaves one complete checkpoint; `--resume` reads it back
-//! only when the run's fingerprint (data, [train], [world]) matches.
+//! `checkpoint/` by renames only, so a kill at any moment leaves one complete checkpoint; `--resume`
+//! reads it back only when the run's fingerprint (data, [train], [world]) matches.
 
 use std::path::{Path, PathBuf};
 
@@ -42,9 +42,13 @@ pub(super) struct CheckpointModels<'a> {
     pub(super) average: Option<&'a PushModel>,
 }
 
-/// Whether a name in a model directory belongs to the checkpoint (a finished or a half-written one).
+/// Where the previous checkpoint is set aside while the next one is swapped in.
+const SET_ASIDE_DIR: &str = "checkpoint.old";
+
+/// Whether a name in a model directory belongs to the checkpoint (a finished, a half-written or
+/// a set-aside one).
 pub(super) fn is_checkpoint_entry(name: &str) -> bool {
-    name == CHECKPOINT_DIR || name == format!("{CHECKPOINT_DIR}.tmp")
+    name == CHECKPOINT_DIR || name == format!("{CHECKPOINT_DIR}.tmp") || name == SET_ASIDE_DIR
 }
 
 /// What identifies a run for `--resume`: its data and every setting that shapes the weights.
@@ -101,7 +105,13 @@ pub(super) fn optimizer_path(dir: &Path) -> PathBuf {
 }
 
 /// Writes the checkpoint into `checkpoint.tmp/` and swaps it in, so a kill at any moment leaves
-/// one complete checkpoint.
+/// one complete checkpoint where [`find`] looks.
+///
+/// The swap is two renames: `checkpoint/` to `checkpoint.old/`, then `checkpoint.tmp/` (whose
+/// state.json, written last, marks it complete) to `checkpoint/`; only then is the old one
+/// removed. `checkpoint/` is thus never a directory being deleted: removed in place, a kill
+/// could leave it with its state.json but without some weights, and `find` would take it. A kill
+/// between the renames leaves the complete `checkpoint.tmp/`, which `find` takes.
 pub(super) fn save(out: &Path, models: CheckpointModels, optimizer: &[u8], state: &CheckpointState) -> Result<()> {
     let dir = out.join(CHECKPOINT_DIR);
     let temp = crate::output::temp_path(&dir);
@@ -120,19 +130,27 @@ pub(super) fn save(out: &Path, models: CheckpointModels, optimizer: &[u8], state
     }
     write(OPTIMIZER_CHECKPOINT, optimizer)?;
     write(STATE_FILE, &serde_json::to_vec_pretty(state).expect("state serializes"))?;
+    let set_aside = out.join(SET_ASIDE_DIR);
+    remove_dir(&set_aside)?;
     if dir.exists() {
-        std::fs::remove_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+        std::fs::rename(&dir, &set_aside).map_err(|e| Error::io(&dir, e))?;
     }
-    std::fs::rename(&temp, &dir).map_err(|e| Error::io(&dir, e))
+    std::fs::rename(&temp, &dir).map_err(|e| Error::io(&dir, e))?;
+    remove_dir(&set_aside)
 }
 
-/// Removes the checkpoint once the model directory is complete.
-pub(super) fn remove(out: &Path) -> Result<()> {
-    let checkpoint = out.join(CHECKPOINT_DIR);
-    if checkpoint.exists() {
-        std::fs::remove_dir_all(&checkpoint).map_err(|e| Error::io(&checkpoint, e))?;
+/// Removes `dir` and all it holds, when it exists.
+fn remove_dir(dir: &Path) -> Result<()> {
+    if dir.exists() {
+        std::fs::remove_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     }
     Ok(())
+}
+
+/// Removes the checkpoint once the model directory is complete, with a set-aside one a kill left.
+pub(super) fn remove(out: &Path) -> Result<()> {
+    remove_dir(&out.join(CHECKPOINT_DIR))?;
+    remove_dir(&out.join(SET_ASIDE_DIR))
 }
 
 
@@ -231,9 +249,16 @@ mod tests {
         let broken = find(out.path(), "abc").unwrap_err().to_string();
         assert!(broken.contains("is not a pushbox checkpoint"), "{broken}");
 
+        // A kill while the set-aside checkpoint was being removed: it is never read.
+        write_state(&out.path().join(SET_ASIDE_DIR), &state("abc", 1));
+        std::fs::write(out.path().join(CHECKPOINT_DIR).join(STATE_FILE), serde_json::to_vec(&state("abc", 4)).unwrap()).unwrap();
+        let (dir, found) = find(out.path(), "abc").unwrap();
+        assert_eq!((dir.file_name().unwrap().to_str().unwrap(), found.epochs_done), ("checkpoint", 4));
+
         remove(out.path()).unwrap();
-        assert!(!out.path().join(CHECKPOINT_DIR).exists());
-        assert!(is_checkpoint_entry("checkpoint") && is_checkpoint_entry("checkpoint.tmp") && !is_checkpoint_entry("config.json"));
+        assert!(!out.path().join(CHECKPOINT_DIR).exists() && !out.path().join(SET_ASIDE_DIR).exists());
+        assert!(["checkpoint", "checkpoint.tmp", "checkpoint.old"].iter().all(|name| is_checkpoint_entry(name)));
+        assert!(!is_checkpoint_entry("config.json"));
     }
 
     #[test]
