@@ -1,6 +1,7 @@
 //! `pushbox bench net --op-times` on a small network: the profile's rows are the network's
 //! operations (as many convolutions and batch norms per step as the hourglass has), each kind's
-//! total is the sum of its rows, and the three phases of a training step make up the step.
+//! total is the sum of its rows, and the three phases of a training step make up the step; and
+//! `--peak`'s figures.
 
 mod common;
 
@@ -65,4 +66,23 @@ fn the_op_profile_lists_the_networks_operations_and_adds_up() {
     let inference = op_rows(&bench("infer", &["--op-times"]));
     assert_eq!(inference["conv forward | all"].1, 96.0, "inference convolutions");
     assert!(inference.contains_key("batch norm inference | all") && !inference.contains_key("conv backward | all"), "{inference:?}");
+}
+
+/// `--peak` adds this machine's FMA peak and memory bandwidth on the run's threads, as positive
+/// figures, after the network's own; without it neither is printed.
+#[test]
+fn the_peaks_are_printed_only_when_asked_for() {
+    let plain = bench("infer", &[]);
+    assert!(!plain.contains("peak_"), "{plain}");
+    let stdout = bench("infer", &["--peak"]);
+    let result = stdout.lines().find(|l| l.starts_with("RESULT ")).unwrap_or_else(|| panic!("{stdout}"));
+    let field = |key: &str| -> f64 {
+        let value = result.split(' ').find_map(|f| f.strip_prefix(key)).unwrap_or_else(|| panic!("no {key} in {result}"));
+        value.parse().unwrap_or_else(|_| panic!("{key}{value} in {result}"))
+    };
+    let bandwidth = field("peak_gb_per_s=");
+    assert!(bandwidth.is_finite() && bandwidth > 0.0, "{result}");
+    if result.contains("peak_gflop_per_s=") {
+        assert!(field("peak_gflop_per_s=") > 0.0 && field("of_peak=") > 0.0, "{result}");
+    }
 }

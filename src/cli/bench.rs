@@ -51,7 +51,9 @@ pub struct BenchNetArgs {
     #[arg(long)]
     pub jobs: Option<usize>,
     /// Also measure this machine's multiply-add peak on the same threads (an FMA loop at the
-    /// CPU's widest vectors, AVX-512 or AVX2, 0.3 s) and print the network's fraction of it.
+    /// CPU's widest vectors, AVX-512 or AVX2, 0.3 s) and print the network's fraction of it, and
+    /// its memory bandwidth on the same threads (`peak_gb_per_s`: each thread adds two 32 MiB
+    /// arrays into a third, counted as STREAM's "add" counts it).
     #[arg(long)]
     pub peak: bool,
     /// Also time each fast operation and each phase of the step (forward, backward, optimizer)
@@ -110,6 +112,7 @@ fn net(args: BenchNetArgs) -> Result<()> {
     let pool = pushbox::progress::worker_pool(args.jobs)?;
     let result = pushbox::progress::install_with_awake_workers(&pool, || pushbox::tools::bench::bench_net(&options))?;
     let peak = if args.peak { pool.install(pushbox::tools::bench::fma_peak_gflops) } else { None };
+    let bandwidth = args.peak.then(|| pool.install(pushbox::tools::bench::memory_peak_gb_per_s));
     let tag = format!(
         "pushbox-{} device={} kernels={} threads={} mode={} res={} F={} C={} head_k={} batch={} params={}",
         pushbox::provenance::VERSION,
@@ -132,6 +135,10 @@ fn net(args: BenchNetArgs) -> Result<()> {
             result.gflop_per_s / peak
         ),
         None => format!("gflop_per_sample={:.4} gflop_per_s={:.1}", result.flop_per_sample / 1e9, result.gflop_per_s),
+    };
+    let flops = match bandwidth {
+        Some(bandwidth) => format!("{flops} peak_gb_per_s={bandwidth:.1}"),
+        None => flops,
     };
     if options.train {
         println!("RESULT {tag} train median_step_s={:.4} samples_per_s={:.3} steps={} {flops}", result.median, result.samples_per_s, options.steps);

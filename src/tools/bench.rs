@@ -397,6 +397,38 @@ pub fn fma_peak_gflops() -> Option<f64> {
     }
 }
 
+/// f32 values of each of the three arrays of every thread in [`memory_peak_gb_per_s`]: 32 MiB
+/// each, so that one thread's arrays alone outgrow a 32 MiB L3.
+const STREAM_VALUES: usize = 8 << 20;
+
+/// Passes each thread makes over its arrays in [`memory_peak_gb_per_s`] (the fastest counts).
+const STREAM_PASSES: usize = 10;
+
+/// This machine's memory bandwidth in GB/s on every thread of the current rayon pool at once,
+/// as STREAM's "add" counts it: each thread adds two arrays of its own into a third
+/// (c = a + b), and the bytes read and written (three arrays, not the cache's write-allocate
+/// reads of `c`) are divided by the time of the slowest thread's fastest pass. Data that does not
+/// stay in cache between the operations of a step moves at this rate, so a second thread speeds
+/// up such work by this rate's ratio, not by the FMA peak's.
+pub fn memory_peak_gb_per_s() -> f64 {
+    let best_pass: Vec<f64> = rayon::broadcast(|_| {
+        let (a, b) = (vec![1.0f32; STREAM_VALUES], vec![2.0f32; STREAM_VALUES]);
+        let mut c = vec![0.0f32; STREAM_VALUES];
+        (0..STREAM_PASSES)
+            .map(|_| {
+                let started = Instant::now();
+                for ((c, a), b) in c.iter_mut().zip(&a).zip(&b) {
+                    *c = a + b;
+                }
+                std::hint::black_box(&mut c);
+                started.elapsed().as_secs_f64()
+            })
+            .fold(f64::INFINITY, f64::min)
+    });
+    let slowest = best_pass.iter().copied().fold(0.0, f64::max);
+    (3 * STREAM_VALUES * std::mem::size_of::<f32>() * best_pass.len()) as f64 / slowest / 1e9
+}
+
 /// `rounds` rounds of 16 independent 16-lane FMAs; returns the floating-point operations done.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
