@@ -94,6 +94,7 @@ pub fn dataset_stats(path: &Path) -> Result<DatasetStats> {
     let mut stats = table_stats(path)?;
     let probes = path.with_file_name(crate::formats::experience::PROBES);
     if path.file_name().is_some_and(|n| n == crate::formats::experience::EXPERIENCES) && probes.is_file() {
+        crate::formats::experience::check_probes_belong(path, &probes)?;
         stats.probes = Some(Box::new(table_stats(&probes)?));
     }
     Ok(stats)

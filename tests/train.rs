@@ -624,4 +624,33 @@ fn training_on_counterfactual_probes_is_reproducible_recorded_and_refused_withou
     );
     assert_refused(&train_on(&out, &["--probe-weight=-1"]), &["train.probe_weight"]);
     assert!(!out.exists());
+
+    // Probes of another extraction beside the table (a kill between extract's renames, or a
+    // copy) are refused by train and by stats, naming the probes file, not joined by index.
+    let other_logs = dir.path().join("other-episodes");
+    simulate(&other_logs, &config, 4, 6);
+    let other = dir.path().join("other-data");
+    run_ok(pushbox().args(["extract", "--episodes"]).arg(&other_logs).arg("--out").arg(&other));
+    let mixed = dir.path().join("mixed");
+    std::fs::create_dir_all(&mixed).unwrap();
+    std::fs::copy(data.join("experiences.parquet"), mixed.join("experiences.parquet")).unwrap();
+    std::fs::copy(other.join("probes.parquet"), mixed.join("probes.parquet")).unwrap();
+    let mixed_out = dir.path().join("mixed-model");
+    assert_refused(
+        &pushbox()
+            .args(["train", "--config"])
+            .arg(tiny_config())
+            .arg("--data")
+            .arg(mixed.join("experiences.parquet"))
+            .arg("--out")
+            .arg(&mixed_out)
+            .args(["--probe-weight", "0.5"])
+            .output()
+            .unwrap(),
+        &["probes.parquet", "another extraction"],
+    );
+    assert!(!mixed_out.exists());
+    assert_refused(&pushbox().arg("stats").arg(mixed.join("experiences.parquet")).output().unwrap(), &["probes.parquet", "another extraction"]);
+    // The table's own probes pass the same check.
+    run_ok(pushbox().arg("stats").arg(data.join("experiences.parquet")));
 }

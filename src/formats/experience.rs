@@ -15,6 +15,28 @@ pub const EPISODES: &str = "episodes.parquet";
 pub const DATASET: &str = "dataset.json";
 /// The counterfactual probes' table, written when the logs hold probes.
 pub const PROBES: &str = "probes.parquet";
+/// Refuses a probes table that another extraction wrote than the experience table at `table`.
+/// A probe is joined to its state by the experience index alone, so probes of another run (left
+/// beside a new table by a kill between extract's renames, or copied in) would label the wrong
+/// states without a word; extract gives both tables the same provenance (their `pushbox`
+/// metadata), which this compares. Tables without it (written by other tools) are taken as they
+/// are.
+pub fn check_probes_belong(table: &std::path::Path, probes: &std::path::Path) -> crate::error::Result<()> {
+    use crate::formats::parquet_read::pushbox_metadata;
+    match (pushbox_metadata(table)?, pushbox_metadata(probes)?) {
+        (Some(of_table), Some(of_probes)) if of_table != of_probes => Err(crate::error::Error::Input {
+            path: probes.to_path_buf(),
+            problem: format!(
+                "was written by another extraction than {} (their `pushbox` provenance metadata differ): a probe \
+                 joins its state by experience index, so these would label the wrong states; extract again, or \
+                 remove this file",
+                table.display()
+            ),
+        }),
+        _ => Ok(()),
+    }
+}
+
 /// Format tag of the three files.
 pub const FORMAT: &str = "pushbox.dataset/1";
 /// Push sources, in dictionary order (the proto enum's values 1, 2, 3).

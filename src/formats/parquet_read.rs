@@ -11,6 +11,18 @@ use parquet::arrow::ProjectionMask;
 
 use crate::error::{Error, Result};
 
+/// The `pushbox` key-value metadata of the Parquet file at `path` (the provenance JSON that
+/// pushbox's writers put in a table's footer), or `None` for a table written without it.
+pub fn pushbox_metadata(path: &Path) -> Result<Option<String>> {
+    let file = File::open(path).map_err(|e| Error::io(path, e))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| Error::Input {
+        path: path.to_path_buf(),
+        problem: format!("is not a readable Parquet file: {e}"),
+    })?;
+    let metadata = builder.metadata().file_metadata().key_value_metadata();
+    Ok(metadata.and_then(|kv| kv.iter().find(|kv| kv.key == "pushbox")).and_then(|kv| kv.value.clone()))
+}
+
 /// Batches of the requested columns of one Parquet file.
 pub struct ProjectedTable {
     path: PathBuf,

@@ -127,6 +127,7 @@ fn load_probes(options: &TrainOptions, train: &TrainConfig, resolution: usize) -
             ),
         });
     }
+    crate::formats::experience::check_probes_belong(&options.data, &path)?;
     let probes = ProbeLabels::open(&path, resolution)?;
     tracing::info!("training on {} counterfactual probes (up to {} per state) from {}", probes.total, probes.per_state, path.display());
     Ok(Some(probes))
