@@ -778,14 +778,17 @@ pub fn run(options: &ExtractOptions) -> Result<ExtractSummary> {
     let dataset_tmp = temp_path(&outputs[2]);
     std::fs::write(&dataset_tmp, serde_json::to_vec_pretty(&info).expect("dataset info serializes"))
         .map_err(|e| Error::io(&dataset_tmp, e))?;
-    for path in &outputs {
-        std::fs::rename(temp_path(path), path).map_err(|e| Error::io(path, e))?;
-    }
+    // The probes first: the three tables are make's targets, so until the last of them is
+    // renamed, make reruns the extraction, and by then the probes beside them are this run's.
+    // (train refuses probes of another extraction in any case: see `check_probes_belong`.)
     if with_probes {
         std::fs::rename(&probes_tmp, &probes_path).map_err(|e| Error::io(&probes_path, e))?;
     } else if probes_path.exists() {
         // An earlier run's probes (replaced with --force) do not belong to this dataset.
         std::fs::remove_file(&probes_path).map_err(|e| Error::io(&probes_path, e))?;
+    }
+    for path in &outputs {
+        std::fs::rename(temp_path(path), path).map_err(|e| Error::io(path, e))?;
     }
     guard.0.clear();
     Ok(ExtractSummary {
