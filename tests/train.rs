@@ -427,35 +427,43 @@ fn resume_after_a_kill_at_any_moment_reaches_the_same_bytes() {
         out.join("checkpoint")
     };
     let (one, two) = (paused("1"), paused("2"));
-    for (what, old, new_files) in [
-        ("the new checkpoint half written beside the old", Some("checkpoint"), Some(false)),
-        ("the new checkpoint complete beside the old", Some("checkpoint"), Some(true)),
-        ("the new checkpoint complete beside the old set aside", Some("checkpoint.old"), Some(true)),
-        ("the new checkpoint complete, the old removed", None, Some(true)),
-        ("the new checkpoint in place, the old set aside and half removed", Some("checkpoint.old"), None),
+    /// Where the kill left the new checkpoint.
+    #[derive(PartialEq)]
+    enum New {
+        /// In checkpoint.tmp/, cut short while the live weights were written.
+        HalfWritten,
+        /// In checkpoint.tmp/, complete.
+        Complete,
+        /// Renamed to checkpoint/, while the set-aside old one was being removed.
+        InPlace,
+    }
+    for (what, old, new) in [
+        ("the new checkpoint half written beside the old", Some("checkpoint"), New::HalfWritten),
+        ("the new checkpoint complete beside the old", Some("checkpoint"), New::Complete),
+        ("the new checkpoint complete beside the old set aside", Some("checkpoint.old"), New::Complete),
+        ("the new checkpoint complete, the old removed", None, New::Complete),
+        ("the new checkpoint in place, the old set aside and half removed", Some("checkpoint.old"), New::InPlace),
     ] {
         let out = dir.path().join(what.replace(' ', "-").replace(',', ""));
         if let Some(old) = old {
             copy_dir(&one, &out.join(old));
         }
-        if new_files.is_none() {
+        if new == New::InPlace {
             copy_dir(&two, &out.join("checkpoint"));
-            // Killed while removing the set-aside checkpoint: some of its files gone.
             for removed in ["model.bpk", "optimizer.bpk"] {
                 std::fs::remove_file(out.join("checkpoint.old").join(removed)).unwrap();
             }
-            resumed_to_the_same_bytes(&out, what);
-            continue;
-        }
-        let temp = out.join("checkpoint.tmp");
-        copy_dir(&two, &temp);
-        if new_files == Some(false) {
-            // Killed while writing the live weights: that file cut short, the later ones missing.
-            let model = temp.join("model.bpk");
-            let bytes = std::fs::read(&model).unwrap();
-            std::fs::write(&model, &bytes[..bytes.len() / 2]).unwrap();
-            for later in ["best.bpk", "average.bpk", "target.bpk", "optimizer.bpk", "state.json"] {
-                let _ = std::fs::remove_file(temp.join(later));
+        } else {
+            let temp = out.join("checkpoint.tmp");
+            copy_dir(&two, &temp);
+            if new == New::HalfWritten {
+                // That file cut short, the later ones missing.
+                let model = temp.join("model.bpk");
+                let bytes = std::fs::read(&model).unwrap();
+                std::fs::write(&model, &bytes[..bytes.len() / 2]).unwrap();
+                for later in ["best.bpk", "average.bpk", "target.bpk", "optimizer.bpk", "state.json"] {
+                    let _ = std::fs::remove_file(temp.join(later));
+                }
             }
         }
         resumed_to_the_same_bytes(&out, what);
