@@ -661,4 +661,21 @@ fn training_on_counterfactual_probes_is_reproducible_recorded_and_refused_withou
     assert_refused(&pushbox().arg("stats").arg(mixed.join("experiences.parquet")).output().unwrap(), &["probes.parquet", "another extraction"]);
     // The table's own probes pass the same check.
     run_ok(pushbox().arg("stats").arg(data.join("experiences.parquet")));
+    // The experience table copied to the probes' name has the same provenance and every column
+    // a probe needs but `probe`: refused too, not read as one probe per state.
+    std::fs::copy(data.join("experiences.parquet"), mixed.join("probes.parquet")).unwrap();
+    assert_refused(
+        &pushbox()
+            .args(["train", "--config"])
+            .arg(tiny_config())
+            .arg("--data")
+            .arg(mixed.join("experiences.parquet"))
+            .arg("--out")
+            .arg(&mixed_out)
+            .args(["--probe-weight", "0.5"])
+            .output()
+            .unwrap(),
+        &["probes.parquet", "lacks the required columns probe"],
+    );
+    assert_refused(&pushbox().arg("stats").arg(mixed.join("experiences.parquet")).output().unwrap(), &["probes.parquet", "lacks the required columns probe"]);
 }

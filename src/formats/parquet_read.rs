@@ -51,7 +51,7 @@ impl ProjectedTable {
             .collect();
         if !missing.is_empty() {
             return Err(input(format!(
-                "lacks the required columns {} (not a pushbox experience table?)",
+                "lacks the required columns {} (not a pushbox table of the kind expected here?)",
                 missing.join(", ")
             )));
         }

@@ -445,11 +445,13 @@ pub struct ProbeLabels {
 }
 
 impl ProbeLabels {
-    /// Reads `path`, refusing actions outside the `resolution` x `resolution` x 16 action space.
+    /// Reads `path`, refusing actions outside the `resolution` x `resolution` x 16 action space,
+    /// and a table without the `probe` column: an experience table holds every other column read
+    /// here, and taken for probes it would add each state's own push again as a probe.
     pub fn open(path: &Path, resolution: usize) -> Result<Self> {
         let mut table = ProjectedTable::open(
             path,
-            &[column::INDEX, column::ACTION_ROT, column::ACTION_ROW, column::ACTION_COL, column::REWARD_PUSH, column::REWARD_CHANGE],
+            &[column::INDEX, column::PROBE, column::ACTION_ROT, column::ACTION_ROW, column::ACTION_COL, column::REWARD_PUSH, column::REWARD_CHANGE],
         )?;
         let mut by_index: std::collections::BTreeMap<u64, Vec<ProbeLabel>> = Default::default();
         let mut total = 0;
