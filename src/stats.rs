@@ -95,8 +95,6 @@ pub fn dataset_stats(path: &Path) -> Result<DatasetStats> {
     let probes = path.with_file_name(crate::formats::experience::PROBES);
     if path.file_name().is_some_and(|n| n == crate::formats::experience::EXPERIENCES) && probes.is_file() {
         crate::formats::experience::check_probes_belong(path, &probes)?;
-        // The probe column as well: an experience table copied to that name has every other.
-        ProjectedTable::open(&probes, &[column::PROBE])?;
         stats.probes = Some(Box::new(table_stats(&probes)?));
     }
     Ok(stats)

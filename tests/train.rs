@@ -644,8 +644,9 @@ fn training_on_counterfactual_probes_is_reproducible_recorded_and_refused_withou
     std::fs::copy(data.join("experiences.parquet"), mixed.join("experiences.parquet")).unwrap();
     std::fs::copy(other.join("probes.parquet"), mixed.join("probes.parquet")).unwrap();
     let mixed_out = dir.path().join("mixed-model");
-    assert_refused(
-        &pushbox()
+    // train and stats on the mixed table both refuse it with `wanted` in the message.
+    let both_refuse = |wanted: &[&str]| {
+        let train = pushbox()
             .args(["train", "--config"])
             .arg(tiny_config())
             .arg("--data")
@@ -654,28 +655,16 @@ fn training_on_counterfactual_probes_is_reproducible_recorded_and_refused_withou
             .arg(&mixed_out)
             .args(["--probe-weight", "0.5"])
             .output()
-            .unwrap(),
-        &["probes.parquet", "another extraction"],
-    );
-    assert!(!mixed_out.exists());
-    assert_refused(&pushbox().arg("stats").arg(mixed.join("experiences.parquet")).output().unwrap(), &["probes.parquet", "another extraction"]);
+            .unwrap();
+        assert_refused(&train, wanted);
+        assert!(!mixed_out.exists());
+        assert_refused(&pushbox().arg("stats").arg(mixed.join("experiences.parquet")).output().unwrap(), wanted);
+    };
+    both_refuse(&["probes.parquet", "another extraction"]);
     // The table's own probes pass the same check.
     run_ok(pushbox().arg("stats").arg(data.join("experiences.parquet")));
     // The experience table copied to the probes' name has the same provenance and every column
     // a probe needs but `probe`: refused too, not read as one probe per state.
     std::fs::copy(data.join("experiences.parquet"), mixed.join("probes.parquet")).unwrap();
-    assert_refused(
-        &pushbox()
-            .args(["train", "--config"])
-            .arg(tiny_config())
-            .arg("--data")
-            .arg(mixed.join("experiences.parquet"))
-            .arg("--out")
-            .arg(&mixed_out)
-            .args(["--probe-weight", "0.5"])
-            .output()
-            .unwrap(),
-        &["probes.parquet", "lacks the required columns probe"],
-    );
-    assert_refused(&pushbox().arg("stats").arg(mixed.join("experiences.parquet")).output().unwrap(), &["probes.parquet", "lacks the required columns probe"]);
+    both_refuse(&["probes.parquet", "lacks the required columns probe"]);
 }

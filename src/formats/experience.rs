@@ -15,24 +15,28 @@ pub const EPISODES: &str = "episodes.parquet";
 pub const DATASET: &str = "dataset.json";
 /// The counterfactual probes' table, written when the logs hold probes.
 pub const PROBES: &str = "probes.parquet";
-/// Refuses a probes table that another extraction wrote than the experience table at `table`.
-/// A probe is joined to its state by the experience index alone, so probes of another run (left
-/// beside a new table by a kill between extract's renames, or copied in) would label the wrong
-/// states without a word; extract gives both tables the same provenance (their `pushbox`
-/// metadata), which this compares. Tables without it (written by other tools) are taken as they
-/// are.
+/// Refuses a `probes` table that is not the probes of the experience table at `table`, from
+/// the two footers. A probe is joined to its state by the experience index alone, so probes of
+/// another run (left beside a new table by a kill inside an extraction, or copied in) would label
+/// the wrong states without a word; extract gives both tables the same provenance (their
+/// `pushbox` metadata), which this compares, and tables without it (written by other tools) are
+/// taken as they are. A table without the `probe` column is refused too: an experience table
+/// under that name holds every other column a probe is read from, and would add each state's own
+/// push again as a probe.
 pub fn check_probes_belong(table: &std::path::Path, probes: &std::path::Path) -> crate::error::Result<()> {
-    use crate::formats::parquet_read::pushbox_metadata;
-    match (pushbox_metadata(table)?, pushbox_metadata(probes)?) {
-        (Some(of_table), Some(of_probes)) if of_table != of_probes => Err(crate::error::Error::Input {
-            path: probes.to_path_buf(),
-            problem: format!(
-                "was written by another extraction than {} (their `pushbox` provenance metadata differ): a probe \
-                 joins its state by experience index, so these would label the wrong states; extract again, or \
-                 remove this file",
-                table.display()
-            ),
-        }),
+    use crate::formats::parquet_read::read_footer;
+    let refuse = |problem: String| Err(crate::error::Error::Input { path: probes.to_path_buf(), problem });
+    let (of_table, of_probes) = (read_footer(table)?, read_footer(probes)?);
+    if !of_probes.columns.iter().any(|name| name == column::PROBE) {
+        return refuse(format!("lacks the required columns {} (not a pushbox probes table?)", column::PROBE));
+    }
+    match (of_table.pushbox, of_probes.pushbox) {
+        (Some(of_table), Some(of_probes)) if of_table != of_probes => refuse(format!(
+            "was written by another extraction than {} (their `pushbox` provenance metadata differ): a probe \
+             joins its state by experience index, so these would label the wrong states; extract again, or \
+             remove this file",
+            table.display()
+        )),
         _ => Ok(()),
     }
 }

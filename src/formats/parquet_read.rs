@@ -11,16 +11,31 @@ use parquet::arrow::ProjectionMask;
 
 use crate::error::{Error, Result};
 
-/// The `pushbox` key-value metadata of the Parquet file at `path` (the provenance JSON that
-/// pushbox's writers put in a table's footer), or `None` for a table written without it.
-pub fn pushbox_metadata(path: &Path) -> Result<Option<String>> {
+/// What a Parquet file's footer says of it, without reading its data.
+pub struct Footer {
+    /// The `pushbox` key-value metadata (the provenance JSON that pushbox's writers put in a
+    /// table's footer), `None` for a table written without it.
+    pub pushbox: Option<String>,
+    /// The names of its columns.
+    pub columns: Vec<String>,
+}
+
+/// Reads the footer of the Parquet file at `path`.
+pub fn read_footer(path: &Path) -> Result<Footer> {
     let file = File::open(path).map_err(|e| Error::io(path, e))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| Error::Input {
         path: path.to_path_buf(),
         problem: format!("is not a readable Parquet file: {e}"),
     })?;
-    let metadata = builder.metadata().file_metadata().key_value_metadata();
-    Ok(metadata.and_then(|kv| kv.iter().find(|kv| kv.key == "pushbox")).and_then(|kv| kv.value.clone()))
+    Ok(Footer {
+        pushbox: pushbox_value(builder.metadata().file_metadata()),
+        columns: builder.schema().fields().iter().map(|field| field.name().clone()).collect(),
+    })
+}
+
+/// The `pushbox` key-value metadata of a file's footer.
+pub fn pushbox_value(metadata: &parquet::file::metadata::FileMetaData) -> Option<String> {
+    metadata.key_value_metadata()?.iter().find(|kv| kv.key == "pushbox")?.value.clone()
 }
 
 /// Batches of the requested columns of one Parquet file.

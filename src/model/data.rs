@@ -262,11 +262,7 @@ impl ExperienceTable {
             }
         }
         let metadata = builder.metadata().file_metadata();
-        let provenance = metadata
-            .key_value_metadata()
-            .and_then(|kv| kv.iter().find(|kv| kv.key == "pushbox"))
-            .and_then(|kv| kv.value.as_deref())
-            .and_then(|json| serde_json::from_str(json).ok());
+        let provenance = crate::formats::parquet_read::pushbox_value(metadata).and_then(|json| serde_json::from_str(&json).ok());
         let row_group_rows = builder.metadata().row_groups().iter().map(|g| g.num_rows() as usize).collect();
         let mut reader = ProjectedTable::open(path, &[column::EPISODE_INDEX])?;
         let mut episodes = Vec::new();
@@ -445,13 +441,12 @@ pub struct ProbeLabels {
 }
 
 impl ProbeLabels {
-    /// Reads `path`, refusing actions outside the `resolution` x `resolution` x 16 action space,
-    /// and a table without the `probe` column: an experience table holds every other column read
-    /// here, and taken for probes it would add each state's own push again as a probe.
+    /// Reads `path`, refusing actions outside the `resolution` x `resolution` x 16 action space
+    /// (that it is a probes table of the experiences is `check_probes_belong`'s check).
     pub fn open(path: &Path, resolution: usize) -> Result<Self> {
         let mut table = ProjectedTable::open(
             path,
-            &[column::INDEX, column::PROBE, column::ACTION_ROT, column::ACTION_ROW, column::ACTION_COL, column::REWARD_PUSH, column::REWARD_CHANGE],
+            &[column::INDEX, column::ACTION_ROT, column::ACTION_ROW, column::ACTION_COL, column::REWARD_PUSH, column::REWARD_CHANGE],
         )?;
         let mut by_index: std::collections::BTreeMap<u64, Vec<ProbeLabel>> = Default::default();
         let mut total = 0;
