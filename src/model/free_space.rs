@@ -116,10 +116,22 @@ impl FreeSpace {
             out.fill(1.0);
             return;
         };
-        for (i, value) in out.iter_mut().enumerate() {
-            let (k, pixel) = (i / (n * n), i % (n * n));
-            let free = self.stroke_is_clear(&clear, k, (pixel / n) as i32, (pixel % n) as i32);
-            *value = if free { 1.0 } else { 0.0 };
+        // `stroke_is_clear` of every push, a row of starts at a time: the row's verdicts are the
+        // AND, over the stroke's offsets, of one map row shifted by the offset's column (starts
+        // whose sample falls off the map read the clamped edge pixel, as `stroke_is_clear` does).
+        // Each offset is then a pass over contiguous bytes instead of a lookup per push and offset.
+        let mut free = vec![true; n];
+        for (stroke, plane) in self.strokes.iter().zip(out.chunks_exact_mut(n * n)) {
+            for (row, verdicts) in plane.chunks_exact_mut(n).enumerate() {
+                free.fill(true);
+                for &(dr, dc) in stroke {
+                    let r = (row as i32 + dr).clamp(0, n as i32 - 1) as usize;
+                    and_shifted_row(&mut free, &clear[r * n..(r + 1) * n], dc);
+                }
+                for (value, &f) in verdicts.iter_mut().zip(&free) {
+                    *value = if f { 1.0 } else { 0.0 };
+                }
+            }
         }
     }
 
@@ -136,6 +148,30 @@ impl FreeSpace {
             None => true,
             Some(clear) => self.stroke_is_clear(&clear, rotation as usize, row as i32, col as i32),
         }
+    }
+}
+
+/// `free[c] &= row[clamp(c + shift)]` for every start column c (`row` has `free`'s length).
+fn and_shifted_row(free: &mut [bool], row: &[bool], shift: i32) {
+    let n = free.len() as i32;
+    // Starts before `lo` read the row's first pixel, from `hi` on its last, between them row[c + shift].
+    let lo = (-shift).clamp(0, n) as usize;
+    let hi = (n - shift).clamp(lo as i32, n) as usize;
+    let (before, rest) = free.split_at_mut(lo);
+    let (inside, after) = rest.split_at_mut(hi - lo);
+    if !row[0] {
+        before.fill(false);
+    }
+    if !inside.is_empty() {
+        // Here lo + shift is in 0..n: lo is 0 or -shift.
+        let start = (lo as i32 + shift) as usize;
+        let len = inside.len();
+        for (f, &r) in inside.iter_mut().zip(&row[start..start + len]) {
+            *f &= r;
+        }
+    }
+    if !row[row.len() - 1] {
+        after.fill(false);
     }
 }
 
@@ -164,6 +200,46 @@ mod tests {
             }
         }
         map
+    }
+
+    /// The row-at-a-time map equals `stroke_is_clear` push by push, objects on the map's edges
+    /// and corners included (where the clamped samples matter), at resolutions down to a stroke
+    /// longer than the map is wide.
+    #[test]
+    fn the_map_equals_the_push_by_push_test_everywhere() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        for resolution in [4, 8, 16, 33, 48] {
+            let w = world(resolution);
+            let space = FreeSpace::new(&w);
+            let n = resolution as usize;
+            let frame = HeightmapFrame::of_world(&w);
+            let base = background(&frame, &w);
+            let mut blocked_total = 0;
+            for scene in 0..12 {
+                let mut hm1 = base.clone();
+                // Scattered object pixels, and in some scenes one on an edge or corner only.
+                let count = if scene % 3 == 0 { 1 } else { rng.random_range(1..6) };
+                for _ in 0..count {
+                    let (row, col) = match scene % 3 {
+                        0 => [(0, 0), (0, n - 1), (n - 1, 0), (n - 1, n - 1)][scene / 3 % 4],
+                        1 => (rng.random_range(0..n), [0, n - 1][rng.random_range(0..2)]),
+                        _ => (rng.random_range(0..n), rng.random_range(0..n)),
+                    };
+                    hm1[row * n + col] += 0.04;
+                }
+                let map = space.map(&hm1);
+                let clear = space.clear_pixels(&hm1).expect("an object pixel");
+                for (i, &value) in map.iter().enumerate() {
+                    let (k, pixel) = (i / (n * n), i % (n * n));
+                    let want = space.stroke_is_clear(&clear, k, (pixel / n) as i32, (pixel % n) as i32);
+                    assert_eq!(value == 1.0, want, "res {resolution} scene {scene}: push {k} ({}, {})", pixel / n, pixel % n);
+                    assert!(value == 0.0 || value == 1.0);
+                    blocked_total += (!want) as usize;
+                }
+            }
+            assert!(blocked_total > 0, "res {resolution}: the scenes block some pushes");
+        }
     }
 
     #[test]
