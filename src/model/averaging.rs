@@ -13,18 +13,34 @@ use burn::tensor::{Tensor, TensorData};
 
 use super::saved::PushModel;
 
-/// Collects every float tensor's values by parameter id.
-struct Collect(HashMap<ParamId, TensorData>);
+/// Collects every float tensor by parameter id (a tensor is a shared handle to its values, which
+/// no later update changes in place: an update makes a new tensor).
+struct Collect(HashMap<ParamId, LiveTensor>);
+
+/// A live float tensor of any rank.
+enum LiveTensor {
+    /// Its values, for a tensor off the CPU backend.
+    Data(TensorData),
+    /// The tensor itself, reshaped to one dimension to be held without its rank.
+    Flat(Tensor<1>),
+}
 
 impl ModuleVisitor for Collect {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        self.0.insert(param.id, param.val().into_data());
+        let tensor = param.val();
+        let live = if tensor.clone().try_into_primitive::<burn::backend::Flex>().is_ok() {
+            let len = tensor.shape().num_elements();
+            LiveTensor::Flat(tensor.reshape([len]))
+        } else {
+            LiveTensor::Data(tensor.into_data())
+        };
+        self.0.insert(param.id, live);
     }
 }
 
 /// Moves every float tensor toward the collected live values.
 struct Blend {
-    live: HashMap<ParamId, TensorData>,
+    live: HashMap<ParamId, LiveTensor>,
     decay: f32,
     missing: Vec<ParamId>,
 }
@@ -37,8 +53,13 @@ impl ModuleMapper for Blend {
         };
         let decay = self.decay;
         param.map(|average| {
-            let live = Tensor::<D>::from_data(live, &average.device());
-            average.mul_scalar(decay) + live.mul_scalar(1.0 - decay)
+            let live = match live {
+                LiveTensor::Flat(flat) => flat.reshape(average.shape()),
+                LiveTensor::Data(data) => Tensor::<D>::from_data(data, &average.device()),
+            };
+            // One pass on the CPU; elsewhere the same arithmetic as three tensor operations.
+            crate::model::fast::blend_on_flex(&average, &live, decay)
+                .unwrap_or_else(|| average.mul_scalar(decay) + live.mul_scalar(1.0 - decay))
         })
     }
 }
@@ -69,14 +90,36 @@ mod tests {
     use crate::model::saved::network_configs;
     use burn::tensor::Device;
 
+    /// Every float tensor's values, by parameter id.
+    struct Values(HashMap<ParamId, TensorData>);
+
+    impl ModuleVisitor for Values {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            self.0.insert(param.id, param.val().into_data());
+        }
+    }
+
     fn floats(model: &PushModel) -> Vec<f32> {
-        let mut collect = Collect(HashMap::new());
-        model.visit(&mut collect);
-        let mut ids: Vec<_> = collect.0.keys().copied().collect();
+        let mut values = Values(HashMap::new());
+        model.visit(&mut values);
+        let mut ids: Vec<_> = values.0.keys().copied().collect();
         ids.sort_by_key(|id| id.val());
         ids.iter()
-            .flat_map(|id| collect.0[id].try_to_vec::<f32>().expect("f32 tensors"))
+            .flat_map(|id| values.0[id].try_to_vec::<f32>().expect("f32 tensors"))
             .collect()
+    }
+
+    /// The blend as burn's three tensor operations per tensor.
+    struct ReferenceBlend(HashMap<ParamId, TensorData>, f32);
+
+    impl ModuleMapper for ReferenceBlend {
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let (live, decay) = (self.0.remove(&param.id).expect("the same parameters"), self.1);
+            param.map(|average| {
+                let live = Tensor::<D>::from_data(live, &average.device());
+                average.mul_scalar(decay) + live.mul_scalar(1.0 - decay)
+            })
+        }
     }
 
     #[test]
@@ -102,6 +145,14 @@ mod tests {
         for ((x, y), z) in a.iter().zip(&b).zip(&blended) {
             let want = 0.75 * x + 0.25 * y;
             assert!((z - want).abs() <= 1e-6 * (1.0 + want.abs()), "{z} vs {want}");
+        }
+        // Bit for bit burn's tensor operations, at decays whose products round.
+        for decay in [0.75, 0.99, 0.123] {
+            let mut live = Values(HashMap::new());
+            second.visit(&mut live);
+            let reference = first.valid().map(&mut ReferenceBlend(live.0, decay as f32));
+            let bits = |values: Vec<f32>| values.into_iter().map(f32::to_bits).collect::<Vec<_>>();
+            assert_eq!(bits(floats(&blend(first.valid(), &second, decay))), bits(floats(&reference)), "decay {decay}");
         }
         // Decay 0 is the live model itself.
         assert_eq!(floats(&blend(first.valid(), &second, 0.0)), b);

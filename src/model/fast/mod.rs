@@ -865,6 +865,24 @@ fn running_update(running: Tensor<1>, batch: Tensor<1>, momentum: f64, device: &
     Tensor::from_data(TensorData::new(updated, [len]), device)
 }
 
+/// `average * decay + live * (1 - decay)` of two Flex tensors of the same shape, each product
+/// and the sum rounded once in f32 (with `1 - decay` formed in f32), which are the bits of burn's
+/// `mul_scalar`, `mul_scalar` and `add` on them, in one pass and without the three operations'
+/// dispatch and buffers; None off Flex or for tensors of different shapes.
+pub fn blend_on_flex<const D: usize>(average: &Tensor<D>, live: &Tensor<D>, decay: f32) -> Option<Tensor<D>> {
+    let flex = |t: &Tensor<D>| t.clone().try_into_primitive::<Flex>().ok();
+    let (average, live) = (flex(average)?, flex(live)?);
+    let shape = shape_of(&average);
+    if shape != shape_of(&live) {
+        return None;
+    }
+    let take = 1.0 - decay;
+    let blended = vectorized(|| {
+        contiguous_values(&average).iter().zip(contiguous_values(&live).iter()).map(|(&a, &l)| a * decay + l * take).collect()
+    });
+    Some(Tensor::from_primitive::<Flex>(flex_tensor(blended, shape)))
+}
+
 /// `a + b` through the chosen kernels: on the fast path in parallel chunks, with the same bits.
 /// Operands of different shapes (burn broadcasts them) take burn's addition.
 pub fn add(a: Tensor<4>, b: Tensor<4>, kernels: Kernels) -> Tensor<4> {
