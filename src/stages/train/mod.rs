@@ -175,6 +175,24 @@ fn receive_batch(
     }
 }
 
+/// The moving average from its job on the pool, running the pool's waiting jobs meanwhile (it
+/// may be one of them, queued on this thread).
+fn receive_average(receiver: &std::sync::mpsc::Receiver<PushModel>) -> Result<PushModel> {
+    loop {
+        match receiver.try_recv() {
+            Ok(average) => return Ok(average),
+            Err(std::sync::mpsc::TryRecvError::Empty) => {
+                if rayon::yield_now() != Some(rayon::Yield::Executed) {
+                    std::hint::spin_loop();
+                }
+            }
+            Err(std::sync::mpsc::TryRecvError::Disconnected) => {
+                return Err(Error::Invalid("the job that updates the moving average of the weights stopped".into()))
+            }
+        }
+    }
+}
+
 struct Trainer<'o> {
     options: &'o TrainOptions,
     train_config: TrainConfig,
@@ -541,6 +559,12 @@ impl<'o> Trainer<'o> {
         // The pool's producer: the batches and the augmentation stream, one job at a time.
         let producer = std::sync::Mutex::new(in_pool.then(|| (new_batches(), augment_rng.clone())));
         let (sender, receiver) = std::sync::mpsc::sync_channel::<Result<Option<Prepared>>>(1);
+        // The moving average's update after a step needs that step's weights and the previous
+        // average only, so it is a job of the pool too, beside the next step (one at a time, in
+        // order: each waits for the one before). The same values wherever it runs. Each job
+        // holds the only sender of its channel, so a job that failed disconnects it.
+        let mut average_in_flight: Option<std::sync::mpsc::Receiver<PushModel>> = None;
+        let ema_decay = self.train_config.ema_decay;
         let result = std::thread::scope(|scope| -> Result<()> {
             rayon::in_place_scope(|jobs| -> Result<()> {
                 let request_batch = || {
@@ -632,8 +656,20 @@ impl<'o> Trainer<'o> {
                     // Not `learning_rate_at`: the batch thread holds fields of `self`.
                     let rate = scheduled_rate(&self.train_config, total_batches, self.state.optimizer_steps);
                     self.model = self.optimizer.step(rate, model, grads);
-                    if let Some(average) = self.average.take() {
-                        self.average = Some(crate::model::averaging::blend(average, &self.model.valid(), self.train_config.ema_decay));
+                    let previous = match average_in_flight.take() {
+                        Some(receiver) => Some(receive_average(&receiver)?),
+                        None => self.average.take(),
+                    };
+                    if let Some(average) = previous {
+                        // A copy taken now: the next step's forward pass changes the live
+                        // model's running statistics in place.
+                        let live = self.model.valid();
+                        let (sender, receiver) = std::sync::mpsc::sync_channel(1);
+                        jobs.spawn(move |_| {
+                            // The receiver is dropped only when the training stopped early.
+                            let _ = sender.send(crate::model::averaging::blend(average, &live, ema_decay));
+                        });
+                        average_in_flight = Some(receiver);
                     }
                     self.state.optimizer_steps += 1;
                     if self.target.is_some() && self.state.optimizer_steps % self.train_config.target_update_steps == 0 {
@@ -647,6 +683,9 @@ impl<'o> Trainer<'o> {
                         self.train_config.epochs,
                         sums.total / batches_done as f64
                     ));
+                }
+                if let Some(receiver) = average_in_flight.take() {
+                    self.average = Some(receive_average(&receiver)?);
                 }
                 Ok(())
             })
