@@ -227,7 +227,6 @@ pub struct NetBenchResult {
 /// backward, Adam) or inference forward passes of the MHead VisEnc network on random input.
 pub fn bench_net(options: &NetBenchOptions) -> Result<NetBenchResult> {
     use burn::module::Module;
-    use burn::optim::{GradientsParams, ModuleOptimizer};
     use burn::tensor::{Distribution, Tensor};
 
     use crate::model::fast::{count_multiply_adds, profile, weighted_logistic_loss, weighted_square_error};
@@ -254,7 +253,7 @@ pub fn bench_net(options: &NetBenchOptions) -> Result<NetBenchResult> {
         device.seed(42);
         let mut net = PushNetwork::new(&config, &device).with_kernels(options.kernels);
         parameters = net.num_params();
-        let mut optim = ModuleOptimizer::from(crate::model::fast::adam::FastAdam::default());
+        let mut optim = crate::model::fast::adam::ModuleAdam::new(&device);
         let x = Tensor::<4>::random([b, 1, n, n], Distribution::Default, &device);
         let p_box = Tensor::<2>::zeros([b, 2], &device);
         let tq = Tensor::<4>::random([b, 16, n, n], Distribution::Default, &device);
@@ -278,10 +277,7 @@ pub fn bench_net(options: &NetBenchOptions) -> Result<NetBenchResult> {
             let gradients = profile::timed(|| "step | backward".into(), || loss.backward());
             net = profile::timed(
                 || "step | optimizer".into(),
-                || {
-                    let gradients = GradientsParams::from_grads(gradients, &net);
-                    optim.step(1e-4, net, gradients)
-                },
+                || optim.step(1e-4, net, gradients),
             );
             let _: f32 = loss.into_scalar();
             if step >= options.warmup {

@@ -10,8 +10,13 @@
 //! bit; its state is burn's `AdamState`, so checkpoints read and write as before. Off Flex (a GPU
 //! device) it is burn's `Adam`.
 
-use burn::optim::{AdaptiveMomentumState, Adam, AdamConfig, AdamState, LearningRate, Optimizer};
-use burn::tensor::{Device, Tensor};
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
+use burn::optim::{AdaptiveMomentumState, Adam, AdamConfig, AdamState, GradientsParams, LearningRate, ModuleOptimizer, Optimizer};
+use burn::store::RecordError;
+use burn::tensor::{Bytes, Device, Gradients, Tensor, TensorData};
 use rayon::prelude::*;
 
 use burn::backend::flex::FlexTensor;
@@ -151,6 +156,236 @@ fn flex_update(
     [super::flex_tensor(p, shape.clone()), super::flex_tensor(m, shape.clone()), super::flex_tensor(v, shape)]
 }
 
+/// One parameter's moments, as [`FastAdam`]'s `AdamState` holds them.
+#[derive(Debug, Clone)]
+struct Moments {
+    /// Updates so far.
+    time: usize,
+    first: Vec<f32>,
+    second: Vec<f32>,
+}
+
+/// Adam over a whole module in one walk of it: [`FastAdam`] under burn's `ModuleOptimizer`, the
+/// same bits and the same records, without that optimizer's bookkeeping per parameter tensor (a
+/// joined path string, a type-erased state and its device move, a gradient container filled by
+/// a walk of its own), which the push network's hundreds of small tensors pay at every step on
+/// the one thread that runs it. The moments are plain vectors updated in place. Off Flex (a
+/// GPU device) it is burn's `ModuleOptimizer` with [`FastAdam`], which is burn's `Adam` there.
+pub struct ModuleAdam {
+    moments: HashMap<ParamId, Moments>,
+    /// burn's, off Flex.
+    reference: Option<ModuleOptimizer>,
+}
+
+impl ModuleAdam {
+    /// A fresh optimizer for a module on `device`.
+    pub fn new(device: &Device) -> Self {
+        let reference = (*device != Device::flex()).then(|| ModuleOptimizer::from(FastAdam::default()));
+        Self { moments: HashMap::new(), reference }
+    }
+
+    /// One update of `module` with step size `learning_rate` from the gradients of a backward
+    /// pass, as `ModuleOptimizer::step` with `GradientsParams::from_grads` makes it.
+    pub fn step<M: Module>(&mut self, learning_rate: LearningRate, module: M, mut gradients: Gradients) -> M {
+        if let Some(reference) = &mut self.reference {
+            let gradients = GradientsParams::from_grads(gradients, &module);
+            return reference.step(learning_rate, module, gradients);
+        }
+        module.map(&mut AdamMapper { gradients: &mut gradients, moments: &mut self.moments, learning_rate })
+    }
+
+    /// The state as burn's `ModuleOptimizer` over [`FastAdam`] serializes it, for `module` (the
+    /// module it updates).
+    pub fn to_bytes<M: Module>(&self, module: &M) -> Result<Bytes, RecordError> {
+        if let Some(reference) = &self.reference {
+            return reference.into_bytes();
+        }
+        // burn's optimizer takes each state from a step of a handover optimizer that returns the
+        // parameter unchanged with its state; the states go in the order its walk meets them.
+        let mut ids = ParamOrder::default();
+        module.visit(&mut ids);
+        let mut gradients = GradientsParams::new();
+        let mut queue = std::collections::VecDeque::new();
+        for (id, zeros) in ids.0 {
+            if let Some(moments) = self.moments.get(&id) {
+                zeros.register(&mut gradients, id);
+                queue.push_back(moments.clone());
+            }
+        }
+        let handover = Handover { moments: Arc::new(Mutex::new(HandoverMoments::Give(queue))) };
+        let mut optimizer = ModuleOptimizer::from(handover);
+        let _ = optimizer.step(0.0, module.clone(), gradients);
+        optimizer.into_bytes()
+    }
+
+    /// This optimizer with the state of the burn optimizer record at `path` (written by
+    /// [`Self::to_bytes`] or by burn's `ModuleOptimizer` over [`FastAdam`] or `Adam`), for
+    /// `module`.
+    pub fn load<M: Module>(mut self, path: &std::path::Path, module: &M) -> Result<Self, RecordError> {
+        if let Some(reference) = self.reference.take() {
+            self.reference = Some(reference.load(path)?);
+            return Ok(self);
+        }
+        let taken = Arc::new(Mutex::new(HandoverMoments::Take(Vec::new())));
+        let mut optimizer = ModuleOptimizer::from(Handover { moments: taken.clone() }).load(path)?;
+        let mut ids = ParamOrder::default();
+        module.visit(&mut ids);
+        let mut gradients = GradientsParams::new();
+        for (id, zeros) in &ids.0 {
+            zeros.register(&mut gradients, *id);
+        }
+        let _ = optimizer.step(0.0, module.clone(), gradients);
+        let HandoverMoments::Take(states) = std::mem::replace(&mut *lock(&taken), HandoverMoments::Take(Vec::new())) else {
+            unreachable!("a taking handover stays one")
+        };
+        self.moments = ids.0.into_iter().zip(states).filter_map(|((id, _), state)| state.map(|m| (id, m))).collect();
+        Ok(self)
+    }
+}
+
+fn lock<T>(mutex: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    mutex.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+/// [`ModuleAdam`]'s walk: each trainable tensor with a gradient updated in place of burn's
+/// `ModuleOptimizer` step (the parameter keeps its autodiff settings, as there).
+struct AdamMapper<'a> {
+    gradients: &'a mut Gradients,
+    moments: &'a mut HashMap<ParamId, Moments>,
+    learning_rate: LearningRate,
+}
+
+impl ModuleMapper for AdamMapper<'_> {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let (id, tensor, mapper) = param.consume();
+        // Buffers (batch norm's running statistics) have no gradient; `grad_remove` needs autodiff.
+        let gradient = if tensor.is_require_grad() { tensor.grad_remove(self.gradients) } else { None };
+        let Some(gradient) = gradient else {
+            return Param::from_mapped_value(id, tensor, mapper);
+        };
+        let (strategy, distributed) = (tensor.gradient_checkpointing_strategy(), tensor.is_distributed());
+        let (Ok(value), Ok(gradient)) = (tensor.inner().try_into_primitive::<Flex>(), gradient.try_into_primitive::<Flex>()) else {
+            panic!("ModuleAdam: a parameter or its gradient is not on Flex, which the optimizer was made for");
+        };
+        let shape = super::shape_of(&value);
+        assert_eq!(shape, super::shape_of(&gradient), "Adam: the gradient's shape is not the parameter's");
+        let (value, gradient) = (super::contiguous_values(&value), super::contiguous_values(&gradient));
+        let moments = self.moments.entry(id).or_insert_with(|| Moments { time: 0, first: vec![0.0; value.len()], second: vec![0.0; value.len()] });
+        moments.time += 1;
+        let scalars = AdamScalars::new(BETA_1, BETA_2, EPSILON, moments.time, self.learning_rate);
+        let updated = update_in_place(&value, &gradient, moments.time > 1, &mut moments.first, &mut moments.second, &scalars);
+        let updated = Tensor::<D>::from_primitive::<Flex>(super::flex_tensor(updated, shape));
+        // What burn's `ModuleOptimizer` restores on an updated parameter.
+        let mut updated = Tensor::from_inner(updated);
+        if let Some(strategy) = strategy {
+            updated = updated.with_gradient_checkpointing_strategy(strategy);
+        }
+        updated = updated.require_grad();
+        if distributed {
+            updated = updated.set_distributed(id);
+        }
+        Param::from_mapped_value(id, updated, mapper)
+    }
+}
+
+/// [`update_value`] of every value, the moments in place (`with_moments` false at the first
+/// update): the new parameter. In parallel chunks where a tensor has more than one.
+fn update_in_place(param: &[f32], grad: &[f32], with_moments: bool, first: &mut [f32], second: &mut [f32], s: &AdamScalars) -> Vec<f32> {
+    let n = param.len();
+    assert!(grad.len() == n && first.len() == n && second.len() == n, "Adam: operands differ in length");
+    let mut out = vec![0.0f32; n];
+    let chunk = |start: usize, out: &mut [f32], first: &mut [f32], second: &mut [f32]| {
+        for i in 0..out.len() {
+            let before = with_moments.then(|| (first[i], second[i]));
+            (out[i], first[i], second[i]) = update_value(param[start + i], grad[start + i], before, s);
+        }
+    };
+    if n <= CHUNK {
+        chunk(0, &mut out, first, second);
+    } else {
+        out.par_chunks_mut(CHUNK)
+            .zip(first.par_chunks_mut(CHUNK).zip(second.par_chunks_mut(CHUNK)))
+            .enumerate()
+            .for_each(|(index, (out, (first, second)))| chunk(index * CHUNK, out, first, second));
+    }
+    out
+}
+
+/// A module's trainable float tensors in the order a walk meets them, each with a zero tensor of
+/// its shape (a stand-in gradient).
+#[derive(Default)]
+struct ParamOrder(Vec<(ParamId, ZeroGradient)>);
+
+/// A zero tensor of some rank.
+struct ZeroGradient(Box<dyn Fn(&mut GradientsParams, ParamId)>);
+
+impl ZeroGradient {
+    fn register(&self, gradients: &mut GradientsParams, id: ParamId) {
+        (self.0)(gradients, id)
+    }
+}
+
+impl ModuleVisitor for ParamOrder {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let value = param.val();
+        if value.is_require_grad() {
+            let zeros = value.inner().zeros_like();
+            self.0.push((param.id, ZeroGradient(Box::new(move |gradients, id| gradients.register(id, zeros.clone())))));
+        }
+    }
+}
+
+/// The moments handed to or taken from burn's optimizer (see [`ModuleAdam::to_bytes`]).
+enum HandoverMoments {
+    /// Given to each step in turn.
+    Give(std::collections::VecDeque<Moments>),
+    /// Taken from each step in turn (None for a parameter without a state).
+    Take(Vec<Option<Moments>>),
+}
+
+/// An optimizer whose step leaves the parameter as it is and gives it the next queued state, or
+/// takes the state it is given.
+#[derive(Clone)]
+struct Handover {
+    moments: Arc<Mutex<HandoverMoments>>,
+}
+
+impl Optimizer for Handover {
+    type State<const D: usize> = AdamState<D>;
+
+    fn step<const D: usize>(
+        &self,
+        _lr: LearningRate,
+        tensor: Tensor<D>,
+        _grad: Tensor<D>,
+        state: Option<Self::State<D>>,
+    ) -> (Tensor<D>, Option<Self::State<D>>) {
+        let values = |t: Tensor<D>| t.into_data().try_to_vec::<f32>().expect("the moments are f32");
+        match &mut *lock(&self.moments) {
+            HandoverMoments::Give(queue) => {
+                let moments = queue.pop_front().expect("a state for every parameter given a gradient");
+                let (device, shape) = (tensor.device(), tensor.shape());
+                let moment = |values: Vec<f32>| Tensor::<D>::from_data(TensorData::new(values, shape.clone()), &device);
+                let momentum = AdaptiveMomentumState::new(moments.time, moment(moments.first), moment(moments.second));
+                (tensor, Some(AdamState::new(momentum)))
+            }
+            HandoverMoments::Take(taken) => {
+                let moments = state.map(|state| Moments {
+                    time: state.momentum.time,
+                    first: values(state.momentum.moment_1),
+                    second: values(state.momentum.moment_2),
+                });
+                taken.push(moments);
+                (tensor, None)
+            }
+        }
+    }
+
+    fn to_device<const D: usize>(state: Self::State<D>, device: &Device) -> Self::State<D> {
+        <Adam as Optimizer>::to_device(state, device)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -191,6 +426,45 @@ mod tests {
         let (rest_toy, _) = run_from(resumed, 3, 2, half_toy, &input);
         let (whole_toy, _) = run_from(ModuleOptimizer::from(FastAdam::default()), 0, 5, start, &input);
         assert_eq!(bits(&rest_toy), bits(&whole_toy), "a resumed run differs");
+    }
+
+    /// ModuleAdam gives FastAdam's (burn's) parameters bit for bit, and its records and burn's
+    /// resume in each other.
+    #[test]
+    fn module_adam_equals_burns_optimizer_bit_for_bit_and_shares_its_records() {
+        let device = Device::flex().autodiff();
+        let draw = |shape: [usize; 2]| Tensor::<2>::random(shape, burn::tensor::Distribution::Default, &device) * 2.0 - 1.0;
+        let start = Toy { weight: Param::from_tensor(draw([97, 131])), bias: Param::from_tensor(draw([1, 97]).reshape([97])) };
+        let input = draw([5, 131]);
+        let bits = |toy: &Toy| -> Vec<u32> {
+            let mut all: Vec<u32> = toy.weight.val().into_data().try_to_vec::<f32>().unwrap().into_iter().map(f32::to_bits).collect();
+            all.extend(toy.bias.val().into_data().try_to_vec::<f32>().unwrap().into_iter().map(f32::to_bits));
+            all
+        };
+        let lean = |mut optim: ModuleAdam, first: usize, steps: usize, mut toy: Toy| {
+            for step in first..first + steps {
+                let y = input.clone().matmul(toy.weight.val().transpose()) + toy.bias.val().unsqueeze::<2>();
+                let loss = (y.clone() * y).sum().sqrt();
+                toy = optim.step(0.01 / (1.0 + step as f64), toy, loss.backward());
+            }
+            (toy, optim)
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("optimizer.bpk");
+        let (burn_toy, burn_optim) = run_from(ModuleOptimizer::from(FastAdam::default()), 0, 5, start.clone(), &input);
+        let (lean_toy, lean_optim) = lean(ModuleAdam::new(&device), 0, 5, start.clone());
+        assert_eq!(bits(&burn_toy), bits(&lean_toy), "parameters differ");
+        // Its record resumes burn's optimizer, and burn's resumes it, where each would have gone on.
+        std::fs::write(&path, &*lean_optim.to_bytes(&lean_toy).unwrap()).unwrap();
+        let (from_lean, _) = run_from(AdamConfig::new().init().load(&path).unwrap(), 5, 2, lean_toy.clone(), &input);
+        let (lean_on, _) = lean(lean_optim, 5, 2, lean_toy);
+        assert_eq!(bits(&from_lean), bits(&lean_on), "burn's optimizer resumed from ModuleAdam's record differs");
+        burn_optim.save(&path).unwrap();
+        let resumed = ModuleAdam::new(&device).load(&path, &burn_toy).unwrap();
+        let (from_burn, _) = lean(resumed, 5, 2, burn_toy.clone());
+        let (burn_on, _) = run_from(burn_optim, 5, 2, burn_toy, &input);
+        assert_eq!(bits(&from_burn), bits(&burn_on), "ModuleAdam resumed from burn's record differs");
+        assert_eq!(bits(&from_burn), bits(&lean_on));
     }
 
     /// `steps` steps from step number `first` (the step size falls with it, as in the test).

@@ -16,7 +16,6 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use burn::module::Module;
-use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -28,6 +27,7 @@ use crate::config::{LoadedConfig, TrainConfig};
 use crate::error::{Error, Result};
 use crate::model::data::{split_by_episode, split_extending, ExperienceTable, Experiences, ProbeLabels};
 use crate::model::device::ComputeDevice;
+use crate::model::fast::adam::ModuleAdam;
 use crate::model::fast::Kernels;
 use crate::formats::experience::DatasetProvenance;
 use crate::model::free_space::FreeSpace;
@@ -221,7 +221,7 @@ struct Trainer<'o> {
     /// With train.ema_decay > 0: the moving average of the weights, which is validated and kept.
     average: Option<PushModel>,
     target: Option<PushModel>,
-    optimizer: ModuleOptimizer,
+    optimizer: ModuleAdam,
     state: CheckpointState,
 }
 
@@ -350,13 +350,13 @@ impl<'o> Trainer<'o> {
         let mut best = model.valid();
         let mut target = (train_config.gamma > 0.0).then(|| model.valid());
         let mut average = (train_config.ema_decay > 0.0).then(|| model.valid());
-        // burn's Adam, its update fused (the same bits and records).
-        let mut optimizer = ModuleOptimizer::from(crate::model::fast::adam::FastAdam::default());
+        // burn's Adam in one walk of the model, its update fused (the same bits and records).
+        let mut optimizer = ModuleAdam::new(&device);
         let state = match resume_from {
             Some((dir, state)) => {
                 checkpoint::load_models(&dir, &mut model, &mut best, target.as_mut(), average.as_mut())?;
                 let path = checkpoint::optimizer_path(&dir);
-                optimizer = optimizer.load(&path).map_err(|e| Error::Input {
+                optimizer = optimizer.load(&path, &model).map_err(|e| Error::Input {
                     path: path.clone(),
                     problem: format!("is not a readable optimizer checkpoint: {e}"),
                 })?;
@@ -651,7 +651,7 @@ impl<'o> Trainer<'o> {
                         )));
                     }
                     sums.total += value as f64;
-                    let grads = GradientsParams::from_grads(loss.backward(), &self.model);
+                    let grads = loss.backward();
                     let model = std::mem::replace(&mut self.model, self.best.clone());
                     // Not `learning_rate_at`: the batch thread holds fields of `self`.
                     let rate = scheduled_rate(&self.train_config, total_batches, self.state.optimizer_steps);
@@ -786,7 +786,7 @@ impl<'o> Trainer<'o> {
     fn save_checkpoint(&self) -> Result<()> {
         let optimizer = self
             .optimizer
-            .into_bytes()
+            .to_bytes(&self.model)
             .map_err(|e| Error::Invalid(format!("cannot serialize the optimizer state: {e}")))?;
         let live = self.model.valid();
         let models = CheckpointModels {
