@@ -206,7 +206,7 @@ impl ModuleAdam {
         module.visit(&mut ids);
         let mut gradients = GradientsParams::new();
         let mut queue = std::collections::VecDeque::new();
-        for (id, zeros) in ids.0 {
+        for (id, zeros, _) in ids.0 {
             if let Some(moments) = self.moments.get(&id) {
                 zeros.register(&mut gradients, id);
                 queue.push_back(moments.clone());
@@ -231,14 +231,30 @@ impl ModuleAdam {
         let mut ids = ParamOrder::default();
         module.visit(&mut ids);
         let mut gradients = GradientsParams::new();
-        for (id, zeros) in &ids.0 {
+        for (id, zeros, _) in &ids.0 {
             zeros.register(&mut gradients, *id);
         }
         let _ = optimizer.step(0.0, module.clone(), gradients);
         let HandoverMoments::Take(states) = std::mem::replace(&mut *lock(&taken), HandoverMoments::Take(Vec::new())) else {
             unreachable!("a taking handover stays one")
         };
-        self.moments = ids.0.into_iter().zip(states).filter_map(|((id, _), state)| state.map(|m| (id, m))).collect();
+        let mut moments = HashMap::new();
+        for ((id, _, len), state) in ids.0.into_iter().zip(states) {
+            match state {
+                None => {}
+                Some(Err(problem)) => return Err(RecordError::Validation(format!("parameter {id}: {problem}"))),
+                Some(Ok(state)) if state.first.len() != len => {
+                    return Err(RecordError::Validation(format!(
+                        "parameter {id}: Adam moments of {} values for a parameter of {len}",
+                        state.first.len()
+                    )))
+                }
+                Some(Ok(state)) => {
+                    moments.insert(id, state);
+                }
+            }
+        }
+        self.moments = moments;
         Ok(self)
     }
 }
@@ -312,9 +328,9 @@ fn update_in_place(param: &[f32], grad: &[f32], with_moments: bool, first: &mut 
 }
 
 /// A module's trainable float tensors in the order a walk meets them, each with a zero tensor of
-/// its shape (a stand-in gradient).
+/// its shape (a stand-in gradient) and its number of values.
 #[derive(Default)]
-struct ParamOrder(Vec<(ParamId, ZeroGradient)>);
+struct ParamOrder(Vec<(ParamId, ZeroGradient, usize)>);
 
 /// A zero tensor of some rank.
 struct ZeroGradient(Box<dyn Fn(&mut GradientsParams, ParamId)>);
@@ -329,8 +345,9 @@ impl ModuleVisitor for ParamOrder {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         let value = param.val();
         if value.is_require_grad() {
+            let len = value.shape().num_elements();
             let zeros = value.inner().zeros_like();
-            self.0.push((param.id, ZeroGradient(Box::new(move |gradients, id| gradients.register(id, zeros.clone())))));
+            self.0.push((param.id, ZeroGradient(Box::new(move |gradients, id| gradients.register(id, zeros.clone()))), len));
         }
     }
 }
@@ -339,8 +356,9 @@ impl ModuleVisitor for ParamOrder {
 enum HandoverMoments {
     /// Given to each step in turn.
     Give(std::collections::VecDeque<Moments>),
-    /// Taken from each step in turn (None for a parameter without a state).
-    Take(Vec<Option<Moments>>),
+    /// Taken from each step in turn (None for a parameter without a state; what is wrong with a
+    /// state that [`ModuleAdam`] cannot take).
+    Take(Vec<Option<Result<Moments, String>>>),
 }
 
 /// An optimizer whose step leaves the parameter as it is and gives it the next queued state, or
@@ -370,10 +388,16 @@ impl Optimizer for Handover {
                 (tensor, Some(AdamState::new(momentum)))
             }
             HandoverMoments::Take(taken) => {
-                let moments = state.map(|state| Moments {
-                    time: state.momentum.time,
-                    first: values(state.momentum.moment_1),
-                    second: values(state.momentum.moment_2),
+                let moments = state.map(|state| {
+                    let momentum = state.momentum;
+                    if momentum.max_moment_2.is_some() {
+                        return Err("an AMSGrad state, which this Adam does not keep".to_string());
+                    }
+                    let (first, second) = (values(momentum.moment_1), values(momentum.moment_2));
+                    if first.len() != second.len() {
+                        return Err(format!("Adam moments of {} and {} values", first.len(), second.len()));
+                    }
+                    Ok(Moments { time: momentum.time, first, second })
                 });
                 taken.push(moments);
                 (tensor, None)
@@ -465,6 +489,13 @@ mod tests {
         let (burn_on, _) = run_from(burn_optim, 5, 2, burn_toy, &input);
         assert_eq!(bits(&from_burn), bits(&burn_on), "ModuleAdam resumed from burn's record differs");
         assert_eq!(bits(&from_burn), bits(&lean_on));
+        // A record whose moments do not fit the module's parameters is refused, not used.
+        let other = Toy {
+            weight: Param::initialized(from_burn.weight.id, draw([3, 4]).require_grad()),
+            bias: Param::initialized(from_burn.bias.id, draw([1, 3]).reshape([3]).require_grad()),
+        };
+        let refused = ModuleAdam::new(&device).load(&path, &other).err().expect("moments of another shape");
+        assert!(refused.to_string().contains("Adam moments of"), "{refused}");
     }
 
     /// `steps` steps from step number `first` (the step size falls with it, as in the test).
