@@ -2,13 +2,15 @@
 //!
 //! burn's `Adam` updates a parameter through about a dozen tensor operations (the two moments,
 //! the bias correction, the step), each a serial pass of Flex's and a dispatch of its own; the
-//! push network has some sixty parameter tensors, most of a few dozen values, so a training step
+//! push network has hundreds of parameter tensors, most of a few dozen values, so a training step
 //! spends more time in those operations' overhead than in their arithmetic, on the one thread
 //! that runs the step. [`FastAdam`] computes the same values, each rounded where burn's
 //! operations round it (the scalars formed as burn forms them, each product, sum, square root
 //! and quotient in f32 in the same order), so the weights and the moments are burn's bit for
 //! bit; its state is burn's `AdamState`, so checkpoints read and write as before. Off Flex (a GPU
-//! device) it is burn's `Adam`.
+//! device) it is burn's `Adam`. [`ModuleAdam`] runs the same update over a whole module in one
+//! walk of its own instead of through burn's `ModuleOptimizer`, and reads and writes that
+//! optimizer's records; training uses it.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
