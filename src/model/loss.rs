@@ -171,6 +171,16 @@ impl PreparedLabels {
         }
     }
 
+    /// The maps as tensors on `device`, moved rather than copied.
+    pub fn into_tensors(self, device: &Device) -> LabelTensors {
+        LabelTensors {
+            weight: Tensor::from_data(TensorData::new(self.weight, self.shape), device),
+            target: Tensor::from_data(TensorData::new(self.target, self.shape), device),
+            size: self.shape[0] as f32,
+            mse_constant: self.mse_constant,
+        }
+    }
+
     /// The sum of every label's weighted squared error, mean over the batch.
     pub fn mse(&self, prediction: Tensor<4>) -> Tensor<1> {
         self.on(&prediction.device()).mse(prediction)

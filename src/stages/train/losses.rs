@@ -73,7 +73,7 @@ impl LossAssembly {
     /// Each term's labels (the performed push, the probes, the free-space pushes) are folded into
     /// one weight and one target map ([`LabelMaps`]), so probes add no pass over the outputs.
     pub(super) fn terms(&self, outputs: &Outputs, batch: &Batch, y: Vec<f32>, kernel: bool) -> Vec<(LossTerm, Tensor<1>)> {
-        self.terms_with(outputs, &self.labels(batch, &y, kernel))
+        self.terms_with(outputs, self.labels(batch, &y, kernel))
     }
 
     /// Each trained term's labels for one batch, built from the batch and its targets alone (no
@@ -126,9 +126,10 @@ impl LossAssembly {
     }
 
     /// The loss terms on one batch's outputs, from labels [`LossAssembly::labels`] built; each
-    /// set of maps goes to the device once, for every term that reads it.
-    pub(super) fn terms_with(&self, outputs: &Outputs, labels: &BatchLabels) -> Vec<(LossTerm, Tensor<1>)> {
+    /// set of maps goes to the device once (moved, not copied), for every term that reads it.
+    pub(super) fn terms_with(&self, outputs: &Outputs, labels: BatchLabels) -> Vec<(LossTerm, Tensor<1>)> {
         let mut on_device: Vec<Option<LabelTensors>> = labels.maps.iter().map(|_| None).collect();
+        let mut maps: Vec<Option<PreparedLabels>> = labels.maps.into_iter().map(Some).collect();
         labels
             .terms
             .iter()
@@ -138,7 +139,9 @@ impl LossAssembly {
                     LossTerm::Qm => outputs.q_masked().expect("both heads"),
                     LossTerm::M => outputs.mask_logits.clone().expect("mask head"),
                 };
-                let maps = on_device[index].get_or_insert_with(|| labels.maps[index].on(&prediction.device()));
+                let maps = on_device[index].get_or_insert_with(|| {
+                    maps[index].take().expect("each set of maps goes to the device once").into_tensors(&prediction.device())
+                });
                 let value = match term {
                     LossTerm::M => maps.bce_with_logits(prediction),
                     LossTerm::Q | LossTerm::Qm => maps.mse(prediction),

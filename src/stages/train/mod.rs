@@ -621,7 +621,7 @@ impl<'o> Trainer<'o> {
                         batch.heightmaps(&batch.input, self.resolution, &device),
                         batch.p_box(&device),
                     );
-                    let terms = self.loss.terms_with(&outputs, &labels);
+                    let terms = self.loss.terms_with(&outputs, labels);
                     let mut loss: Option<Tensor<1>> = None;
                     for (term, value) in &terms {
                         let scalar: f32 = value.clone().into_scalar();
