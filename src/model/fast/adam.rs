@@ -204,16 +204,9 @@ impl ModuleAdam {
         }
         // burn's optimizer takes each state from a step of a handover optimizer that returns the
         // parameter unchanged with its state; the states go in the order its walk meets them.
-        let mut ids = ParamOrder::default();
-        module.visit(&mut ids);
-        let mut gradients = GradientsParams::new();
-        let mut queue = std::collections::VecDeque::new();
-        for (id, zeros, _) in ids.0 {
-            if let Some(moments) = self.moments.get(&id) {
-                zeros.register(&mut gradients, id);
-                queue.push_back(moments.clone());
-            }
-        }
+        let stand_ins = StandIns::of(module, |id| self.moments.contains_key(&id));
+        let queue = stand_ins.order.iter().map(|(id, _)| self.moments[id].clone()).collect();
+        let gradients = stand_ins.gradients;
         let handover = Handover { moments: Arc::new(Mutex::new(HandoverMoments::Give(queue))) };
         let mut optimizer = ModuleOptimizer::from(handover);
         let _ = optimizer.step(0.0, module.clone(), gradients);
@@ -230,18 +223,13 @@ impl ModuleAdam {
         }
         let taken = Arc::new(Mutex::new(HandoverMoments::Take(Vec::new())));
         let mut optimizer = ModuleOptimizer::from(Handover { moments: taken.clone() }).load(path)?;
-        let mut ids = ParamOrder::default();
-        module.visit(&mut ids);
-        let mut gradients = GradientsParams::new();
-        for (id, zeros, _) in &ids.0 {
-            zeros.register(&mut gradients, *id);
-        }
+        let StandIns { gradients, order, .. } = StandIns::of(module, |_| true);
         let _ = optimizer.step(0.0, module.clone(), gradients);
         let HandoverMoments::Take(states) = std::mem::replace(&mut *lock(&taken), HandoverMoments::Take(Vec::new())) else {
             unreachable!("a taking handover stays one")
         };
         let mut moments = HashMap::new();
-        for ((id, _, len), state) in ids.0.into_iter().zip(states) {
+        for ((id, len), state) in order.into_iter().zip(states) {
             match state {
                 None => {}
                 Some(Err(problem)) => return Err(RecordError::Validation(format!("parameter {id}: {problem}"))),
@@ -329,27 +317,28 @@ fn update_in_place(param: &[f32], grad: &[f32], with_moments: bool, first: &mut 
     out
 }
 
-/// A module's trainable float tensors in the order a walk meets them, each with a zero tensor of
-/// its shape (a stand-in gradient) and its number of values.
-#[derive(Default)]
-struct ParamOrder(Vec<(ParamId, ZeroGradient, usize)>);
+/// Zero stand-in gradients for a module's trainable float tensors that `keep` picks, and those
+/// tensors' ids and numbers of values in the order a walk (burn's optimizer's too) meets them.
+struct StandIns<F> {
+    keep: F,
+    gradients: GradientsParams,
+    order: Vec<(ParamId, usize)>,
+}
 
-/// A zero tensor of some rank.
-struct ZeroGradient(Box<dyn Fn(&mut GradientsParams, ParamId)>);
-
-impl ZeroGradient {
-    fn register(&self, gradients: &mut GradientsParams, id: ParamId) {
-        (self.0)(gradients, id)
+impl<F: Fn(ParamId) -> bool> StandIns<F> {
+    fn of<M: Module>(module: &M, keep: F) -> Self {
+        let mut stand_ins = Self { keep, gradients: GradientsParams::new(), order: Vec::new() };
+        module.visit(&mut stand_ins);
+        stand_ins
     }
 }
 
-impl ModuleVisitor for ParamOrder {
+impl<F: Fn(ParamId) -> bool> ModuleVisitor for StandIns<F> {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         let value = param.val();
-        if value.is_require_grad() {
-            let len = value.shape().num_elements();
-            let zeros = value.inner().zeros_like();
-            self.0.push((param.id, ZeroGradient(Box::new(move |gradients, id| gradients.register(id, zeros.clone()))), len));
+        if value.is_require_grad() && (self.keep)(param.id) {
+            self.order.push((param.id, value.shape().num_elements()));
+            self.gradients.register(param.id, value.inner().zeros_like());
         }
     }
 }
@@ -380,7 +369,7 @@ impl Optimizer for Handover {
         _grad: Tensor<D>,
         state: Option<Self::State<D>>,
     ) -> (Tensor<D>, Option<Self::State<D>>) {
-        let values = |t: Tensor<D>| t.into_data().try_to_vec::<f32>().expect("the moments are f32");
+        let values = |t: Tensor<D>| t.into_data().try_to_vec::<f32>().map_err(|_| "Adam moments that are not f32".to_string());
         match &mut *lock(&self.moments) {
             HandoverMoments::Give(queue) => {
                 let moments = queue.pop_front().expect("a state for every parameter given a gradient");
@@ -395,7 +384,7 @@ impl Optimizer for Handover {
                     if momentum.max_moment_2.is_some() {
                         return Err("an AMSGrad state, which this Adam does not keep".to_string());
                     }
-                    let (first, second) = (values(momentum.moment_1), values(momentum.moment_2));
+                    let (first, second) = (values(momentum.moment_1)?, values(momentum.moment_2)?);
                     if first.len() != second.len() {
                         return Err(format!("Adam moments of {} and {} values", first.len(), second.len()));
                     }

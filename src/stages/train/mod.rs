@@ -160,35 +160,26 @@ fn receive_batch(
     if !in_pool {
         return receiver.recv().map_err(|_| Error::Invalid("the thread that builds training batches stopped".into()));
     }
-    loop {
-        match receiver.try_recv() {
-            Ok(next) => return Ok(next),
-            Err(std::sync::mpsc::TryRecvError::Empty) => {
-                if rayon::yield_now() != Some(rayon::Yield::Executed) {
-                    std::hint::spin_loop();
-                }
-            }
-            Err(std::sync::mpsc::TryRecvError::Disconnected) => {
-                return Err(Error::Invalid("the job that builds training batches stopped".into()))
-            }
-        }
-    }
+    receive_from_job(receiver, "the job that builds training batches stopped")
 }
 
-/// The moving average from its job on the pool, running the pool's waiting jobs meanwhile (it
-/// may be one of them, queued on this thread).
+/// The moving average from its job on the pool.
 fn receive_average(receiver: &std::sync::mpsc::Receiver<PushModel>) -> Result<PushModel> {
+    receive_from_job(receiver, "the job that updates the moving average of the weights stopped")
+}
+
+/// What a job of the pool sends, running the pool's waiting jobs meanwhile (the sender may be
+/// one of them, queued on this thread); `stopped` when the job ended without sending.
+fn receive_from_job<T>(receiver: &std::sync::mpsc::Receiver<T>, stopped: &str) -> Result<T> {
     loop {
         match receiver.try_recv() {
-            Ok(average) => return Ok(average),
+            Ok(value) => return Ok(value),
             Err(std::sync::mpsc::TryRecvError::Empty) => {
                 if rayon::yield_now() != Some(rayon::Yield::Executed) {
                     std::hint::spin_loop();
                 }
             }
-            Err(std::sync::mpsc::TryRecvError::Disconnected) => {
-                return Err(Error::Invalid("the job that updates the moving average of the weights stopped".into()))
-            }
+            Err(std::sync::mpsc::TryRecvError::Disconnected) => return Err(Error::Invalid(stopped.into())),
         }
     }
 }
