@@ -624,8 +624,8 @@ mod tests {
 
     /// Shapes of every kind the network has and more: partial 16-pixel vectors, a kernel wider
     /// than the image, several row tiles and channel blocks, 1x1 kernels, and channel counts
-    /// that are not a multiple of the register blocks (8 forward, 16 / 8 / 4 for the weight
-    /// gradient of 1 / 3 / 5-7 kernels; in the AVX2 copy 4 forward, 8 / 2 / 1), widths whose
+    /// that are not a multiple of the register blocks (8 forward, 8 / 4 / 4 / 3 for the weight
+    /// gradient of 1 / 3 / 5 / 7 kernels; in the AVX2 copy 4 forward, 8 / 2 / 1), widths whose
     /// last vector's upper 8 lanes are empty (5, 7, 21) or partial (9), and a 9x9 kernel (the
     /// weight gradient's unblocked copy).
     const DIRECT_SHAPES: [SameConv; 12] = [

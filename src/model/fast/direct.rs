@@ -279,12 +279,14 @@ pub fn fits_weight_gradient(shape: &SameConv) -> bool {
 }
 
 /// Output channels per weight-gradient block: CB x k sums stay in the registers (for a 1x1
-/// kernel, CB x [`GRADIENT_INPUTS_1X1`]).
+/// kernel, CB x [`GRADIENT_INPUTS_1X1`]). A 7x7 block of 3 takes 21 sums, 7 shifted inputs and
+/// a dy vector, 29 of AVX-512's 32 registers; a block of 4 would keep some of its 28 sums on the
+/// stack, stored and reloaded for every vector.
 fn gradient_block(kernel: usize) -> usize {
     match kernel {
         1 => 8,
-        3 => 4,
-        _ => 4,
+        3 | 5 => 4,
+        _ => 3,
     }
 }
 
@@ -794,7 +796,7 @@ unsafe fn weight_kernel<V: Lanes>(shape: &SameConv, tile: &Tile, buffer: &[f32],
             weight_blocks::<V, 5, 1>(shape, tile, buffer, dy, list, partial, blocked..shape.c_out);
         }
         7 => {
-            weight_blocks::<V, 7, 4>(shape, tile, buffer, dy, list, partial, 0..blocked);
+            weight_blocks::<V, 7, 3>(shape, tile, buffer, dy, list, partial, 0..blocked);
             weight_blocks::<V, 7, 1>(shape, tile, buffer, dy, list, partial, blocked..shape.c_out);
         }
         _ => weight_any_kernel::<V>(shape, tile, buffer, dy, list, partial),
@@ -897,21 +899,45 @@ unsafe fn item_sums<V: Lanes, const N: usize, const CB: usize>(
 ) -> [[V; N]; CB] {
     let plane = shape.height * shape.width;
     let mut acc = [[V::zero(); N]; CB];
-    for v in list {
-        let x_at = rows.add(v.row * tile.stride + v.col);
-        let mut xv = [V::zero(); N];
-        for n in 0..N {
-            xv[n] = V::load(x_at.add(n * tap_stride));
+    // The list's vectors row by row, a row's whole vectors and then its partial one: the list's
+    // order, with no per-vector loads of its positions and masks in the loop.
+    let (whole, partial_lanes) = (shape.width / LANES, shape.width % LANES);
+    let rows_here = list.len() / shape.width.div_ceil(LANES);
+    for row in 0..rows_here {
+        let x_row = rows.add(row * tile.stride);
+        let dy_row = dy_block.add(row * shape.width);
+        for j in 0..whole {
+            accumulate::<V, N, CB, false>(&mut acc, x_row.add(j * LANES), tap_stride, dy_row.add(j * LANES), plane, u16::MAX);
         }
-        let dy_at = dy_block.add(v.row * shape.width + v.col);
-        for c in 0..CB {
-            let g = V::load_masked(v.mask, dy_at.add(c * plane));
-            for n in 0..N {
-                acc[c][n] = V::mul_add(g, xv[n], acc[c][n]);
-            }
+        if partial_lanes > 0 {
+            let mask = (1u16 << partial_lanes) - 1;
+            accumulate::<V, N, CB, true>(&mut acc, x_row.add(whole * LANES), tap_stride, dy_row.add(whole * LANES), plane, mask);
         }
     }
     acc
+}
+
+/// One vector's terms of [`item_sums`]: `acc[c][n] += dy[c] * x[n]`, dy read under `mask` when
+/// `MASKED` (a row's partial last vector).
+#[inline(always)]
+unsafe fn accumulate<V: Lanes, const N: usize, const CB: usize, const MASKED: bool>(
+    acc: &mut [[V; N]; CB],
+    x_at: *const f32,
+    tap_stride: usize,
+    dy_at: *const f32,
+    plane: usize,
+    mask: u16,
+) {
+    let mut xv = [V::zero(); N];
+    for n in 0..N {
+        xv[n] = V::load(x_at.add(n * tap_stride));
+    }
+    for c in 0..CB {
+        let g = if MASKED { V::load_masked(mask, dy_at.add(c * plane)) } else { V::load(dy_at.add(c * plane)) };
+        for n in 0..N {
+            acc[c][n] = V::mul_add(g, xv[n], acc[c][n]);
+        }
+    }
 }
 
 /// For each block of CB output channels in `channels` (a multiple of CB long), input channel and
