@@ -16,7 +16,7 @@ use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
-use crate::model::fast::{add, batch_norm, conv2d, max_pool2x2, mul, sigmoid, upsample2x, Kernels};
+use crate::model::fast::{add, batch_norm, batch_norm_add, conv2d, max_pool2x2, mul, sigmoid, upsample2x, Kernels};
 use crate::sim::ROTATIONS;
 
 /// Hourglass levels: the bottleneck is res / 2^LEVELS.
@@ -85,12 +85,12 @@ impl Residual {
     pub fn forward(&self, x: Tensor<4>, kernels: Kernels) -> Tensor<4> {
         let body = batch_norm(&self.reduce_bn, conv2d(&self.reduce, x.clone(), kernels), true, kernels);
         let body = batch_norm(&self.spatial_bn, conv2d(&self.spatial, body, kernels), true, kernels);
-        let body = batch_norm(&self.expand_bn, conv2d(&self.expand, body, kernels), false, kernels);
+        let expanded = conv2d(&self.expand, body, kernels);
         let shortcut = match &self.shortcut {
             Some(c) => conv2d(c, x, kernels),
             None => x,
         };
-        batch_norm(&self.out_bn, add(body, shortcut, kernels), true, kernels)
+        batch_norm(&self.out_bn, batch_norm_add(&self.expand_bn, expanded, shortcut, kernels), true, kernels)
     }
 }
 

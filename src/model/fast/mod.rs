@@ -99,6 +99,17 @@ pub trait FastOps: Backend {
         relu: bool,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
 
+    /// Training-mode batch norm over [b, c, h, w] without a ReLU, plus `residual` (the same
+    /// shape): a residual block's last normalization and its shortcut's sum as one operation, with
+    /// the bits of the two apart; returns (output, mean, biased variance).
+    fn batch_norm_train_add(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        epsilon: f64,
+        residual: FloatTensor<Self>,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+
     /// Inference-mode batch norm over [b, c, h, w] with the given statistics, then ReLU when
     /// `relu` (burn's `batch_norm` and `relu`, bit for bit).
     fn batch_norm_infer(
@@ -187,6 +198,20 @@ fn flex_batch_norm_train(x: &FlexTensor, gamma: &FlexTensor, beta: &FlexTensor, 
     let result = profile::timed(
         || format!("batch norm forward | {}", profile::shape(&dims4(x))),
         || layout.forward(&contiguous_values(x), &contiguous_values(gamma), &contiguous_values(beta), epsilon, relu),
+    );
+    [
+        flex_tensor(result.y, dims4(x).to_vec()),
+        flex_tensor(result.mean, vec![layout.channels]),
+        flex_tensor(result.variance, vec![layout.channels]),
+    ]
+}
+
+fn flex_batch_norm_train_add(x: &FlexTensor, gamma: &FlexTensor, beta: &FlexTensor, epsilon: f64, residual: &FlexTensor) -> [FlexTensor; 3] {
+    assert_eq!(dims4(x), dims4(residual), "fast batch norm and add: operands of different shapes");
+    let layout = channel_layout(x);
+    let result = profile::timed(
+        || format!("batch norm forward | {} + residual", profile::shape(&dims4(x))),
+        || layout.forward_add(&contiguous_values(x), &contiguous_values(gamma), &contiguous_values(beta), epsilon, &contiguous_values(residual)),
     );
     [
         flex_tensor(result.y, dims4(x).to_vec()),
@@ -336,6 +361,17 @@ impl FastOps for Flex {
         let [y, mean, variance] = flex_batch_norm_train(&x, &gamma, &beta, epsilon, relu);
         (y, mean, variance)
     }
+
+    fn batch_norm_train_add(
+        x: FlexTensor,
+        gamma: FlexTensor,
+        beta: FlexTensor,
+        epsilon: f64,
+        residual: FlexTensor,
+    ) -> (FlexTensor, FlexTensor, FlexTensor) {
+        let [y, mean, variance] = flex_batch_norm_train_add(&x, &gamma, &beta, epsilon, &residual);
+        (y, mean, variance)
+    }
 }
 
 /// The inference normalization's autodiff marker (it is never tracked; see its `FastOps` impl).
@@ -350,44 +386,78 @@ impl Backward<Flex, 3> for BatchNormInferUntracked {
     }
 }
 
+/// What a training-mode batch norm's backward pass keeps: the checkpointed input and gamma, then
+/// beta, and the mean and variance as the forward pass computed them (with gamma and beta they
+/// give back the ReLU's mask), epsilon and whether a ReLU followed.
+type NormState = (NodeId, NodeId, FlexTensor, FlexTensor, FlexTensor, f64, bool);
+
+/// A training-mode batch norm's gradients for the output gradient `grad_y`, registered for the
+/// parents (input, gamma, beta) that take them.
+fn register_norm_gradients(
+    parents: [Option<NodeId>; 3],
+    state: NormState,
+    grad_y: &FlexTensor,
+    grads: &mut Gradients,
+    checkpointer: &mut Checkpointer,
+) {
+    let [node_x, node_gamma, node_beta] = parents;
+    let (x_state, gamma_state, beta, mean, variance, epsilon, relu) = state;
+    let x: FlexTensor = checkpointer.retrieve_node_output(x_state);
+    let gamma: FlexTensor = checkpointer.retrieve_node_output(gamma_state);
+    let layout = channel_layout(&x);
+    let gradients = profile::timed(
+        || format!("batch norm backward | {}", profile::shape(&dims4(&x))),
+        || {
+            layout.backward(
+                &contiguous_values(&x),
+                &contiguous_values(&gamma),
+                &contiguous_values(&beta),
+                &contiguous_values(&mean),
+                &contiguous_values(&variance),
+                epsilon,
+                relu,
+                &contiguous_values(grad_y),
+            )
+        },
+    );
+    if let Some(id) = node_x {
+        grads.register::<Flex>(id, flex_tensor(gradients.x, dims4(&x).to_vec()));
+    }
+    if let Some(id) = node_gamma {
+        grads.register::<Flex>(id, flex_tensor(gradients.gamma, vec![layout.channels]));
+    }
+    if let Some(id) = node_beta {
+        grads.register::<Flex>(id, flex_tensor(gradients.beta, vec![layout.channels]));
+    }
+}
+
 #[derive(Debug)]
 struct BatchNormTrainBackward;
 
 impl Backward<Flex, 3> for BatchNormTrainBackward {
-    /// The checkpointed input and gamma, then beta, and the mean and variance as the forward pass
-    /// computed them (with gamma and beta they give back the ReLU's mask).
-    type State = (NodeId, NodeId, FlexTensor, FlexTensor, FlexTensor, f64, bool);
+    type State = NormState;
 
     fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, checkpointer: &mut Checkpointer) {
-        let [node_x, node_gamma, node_beta] = ops.parents;
         let grad_y: FlexTensor = grads.consume::<Flex>(&ops.node);
-        let (x_state, gamma_state, beta, mean, variance, epsilon, relu) = ops.state;
-        let x: FlexTensor = checkpointer.retrieve_node_output(x_state);
-        let gamma: FlexTensor = checkpointer.retrieve_node_output(gamma_state);
-        let layout = channel_layout(&x);
-        let gradients = profile::timed(
-            || format!("batch norm backward | {}", profile::shape(&dims4(&x))),
-            || {
-                layout.backward(
-                    &contiguous_values(&x),
-                    &contiguous_values(&gamma),
-                    &contiguous_values(&beta),
-                    &contiguous_values(&mean),
-                    &contiguous_values(&variance),
-                    epsilon,
-                    relu,
-                    &contiguous_values(&grad_y),
-                )
-            },
-        );
-        if let Some(node) = node_x {
-            grads.register::<Flex>(node.id, flex_tensor(gradients.x, dims4(&x).to_vec()));
-        }
-        if let Some(node) = node_gamma {
-            grads.register::<Flex>(node.id, flex_tensor(gradients.gamma, vec![layout.channels]));
-        }
-        if let Some(node) = node_beta {
-            grads.register::<Flex>(node.id, flex_tensor(gradients.beta, vec![layout.channels]));
+        register_norm_gradients(ops.parents.map(|node| node.map(|node| node.id)), ops.state, &grad_y, grads, checkpointer);
+    }
+}
+
+/// The batch norm plus residual: the normalization's gradients as [`BatchNormTrainBackward`]'s,
+/// and the output gradient itself for the residual.
+#[derive(Debug)]
+struct BatchNormTrainAddBackward;
+
+impl Backward<Flex, 4> for BatchNormTrainAddBackward {
+    type State = NormState;
+
+    fn backward(self, ops: Ops<Self::State, 4>, grads: &mut Gradients, checkpointer: &mut Checkpointer) {
+        let [node_x, node_gamma, node_beta, node_residual] = ops.parents;
+        let grad_y: FlexTensor = grads.consume::<Flex>(&ops.node);
+        let ids = [node_x, node_gamma, node_beta].map(|node| node.map(|node| node.id));
+        register_norm_gradients(ids, ops.state, &grad_y, grads, checkpointer);
+        if let Some(node) = node_residual {
+            grads.register::<Flex>(node.id, grad_y);
         }
     }
 }
@@ -743,6 +813,30 @@ impl<C: CheckpointStrategy> FastOps for Autodiff<Flex, C> {
             }
         }
     }
+
+    fn batch_norm_train_add(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        epsilon: f64,
+        residual: FloatTensor<Self>,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let nodes = [x.node(), gamma.node(), beta.node(), residual.node()];
+        let run = || flex_batch_norm_train_add(x.primitive(), gamma.primitive(), beta.primitive(), epsilon, residual.primitive());
+        match BatchNormTrainAddBackward.prepare::<C>(nodes).compute_bound().stateful() {
+            OpsKind::Tracked(mut prep) => {
+                let x_state = prep.checkpoint(&x);
+                let gamma_state = prep.checkpoint(&gamma);
+                let [y, mean, variance] = run();
+                let state = (x_state, gamma_state, beta.primitive().clone(), mean.clone(), variance.clone(), epsilon, false);
+                (prep.finish(state, y), Self::from_inner(mean), Self::from_inner(variance))
+            }
+            OpsKind::UnTracked(prep) => {
+                let [y, mean, variance] = run();
+                (prep.finish(y), Self::from_inner(mean), Self::from_inner(variance))
+            }
+        }
+    }
 }
 
 /// Whether the fast path can take `x`: the kernels exist for Flex (and autodiff over it) only, so
@@ -836,6 +930,30 @@ pub fn batch_norm(bn: &BatchNorm, x: Tensor<4>, relu: bool, kernels: Kernels) ->
         bn.epsilon,
         relu,
     );
+    update_running_statistics(bn, mean, variance);
+    Tensor::from_dispatch(y)
+}
+
+/// `batch_norm(bn, x, false) + residual` through the chosen kernels: in training on the fast
+/// kernels one operation, whose write pass adds the residual (the same bits as the two apart).
+pub fn batch_norm_add(bn: &BatchNorm, x: Tensor<4>, residual: Tensor<4>, kernels: Kernels) -> Tensor<4> {
+    let training = x.device().is_autodiff() && bn.training.is_enabled();
+    if !(fast_on(kernels, &x) && training && on_flex(&residual) && x.dims() == residual.dims()) {
+        return add(batch_norm(bn, x, false, kernels), residual, kernels);
+    }
+    let (y, mean, variance) = <Dispatch as FastOps>::batch_norm_train_add(
+        x.into_dispatch(),
+        bn.gamma.val().into_dispatch(),
+        bn.beta.val().into_dispatch(),
+        bn.epsilon,
+        residual.into_dispatch(),
+    );
+    update_running_statistics(bn, mean, variance);
+    Tensor::from_dispatch(y)
+}
+
+/// A training-mode batch norm's update of its running statistics from the batch's.
+fn update_running_statistics(bn: &BatchNorm, mean: burn::backend::tensor::FloatTensor<Dispatch>, variance: burn::backend::tensor::FloatTensor<Dispatch>) {
     let (mean, variance) = (Tensor::<1>::from_dispatch(mean), Tensor::<1>::from_dispatch(variance));
     // The running statistics are buffers, never differentiated: kept off autodiff, the
     // operations burn's `RunningState` runs on them at every read (it averages the threads'
@@ -849,7 +967,6 @@ pub fn batch_norm(bn: &BatchNorm, x: Tensor<4>, relu: bool, kernels: Kernels) ->
             bn.running_var.update(running_update(bn.running_var.value_sync(), variance, bn.momentum, &device));
         },
     );
-    Tensor::from_dispatch(y)
 }
 
 /// burn's `BatchNorm` update of a running statistic, `running * (1 - momentum) + batch *
@@ -1147,6 +1264,59 @@ mod tests {
     /// The fused logistic loss gives the bits of the operations it replaces (with the fast
     /// softplus, which the loss used) in values and in every operand's gradient, including values
     /// at and around the clamp's and the softplus's kinks.
+    /// A residual block's last batch norm and its shortcut's sum as one operation give the two
+    /// operations' bits: the output, the gradients of the input, gamma, beta and the residual,
+    /// and the running statistics; with the residual tracked and not, on shapes with partial
+    /// 16-value chunks. Fails if the write pass rounds the sum differently (the shift and the
+    /// residual added first, tried) or the residual's gradient is not the output's.
+    #[test]
+    fn the_batch_norm_with_its_residual_equals_the_two_operations_bit_for_bit() {
+        use burn::module::Module;
+        use burn::nn::BatchNormConfig;
+        let device = Device::flex().autodiff();
+        let bits1 = |t: Tensor<1>| -> Vec<u32> { t.into_data().try_to_vec::<f32>().unwrap().into_iter().map(f32::to_bits).collect() };
+        let bits = |t: Tensor<4>| -> Vec<u32> { t.into_data().try_to_vec::<f32>().unwrap().into_iter().map(f32::to_bits).collect() };
+        for (batch, channels, size) in [(2, 3, 8), (4, 16, 5), (1, 2, 33)] {
+            let shape = [batch, channels, size, size];
+            let draw = || Tensor::<4>::random(shape, Distribution::Default, &device) * 3.0 - 1.0;
+            let (x0, r0, g) = (draw(), draw(), draw());
+            let gamma0 = Tensor::<1>::random([channels], Distribution::Default, &device) + 0.5;
+            let beta0 = Tensor::<1>::random([channels], Distribution::Default, &device) - 0.5;
+            for track_residual in [true, false] {
+                let run = |fused: bool| {
+                    let bn = BatchNormConfig::new(channels).init(&device);
+                    let bn = BatchNorm {
+                        gamma: burn::module::Param::from_tensor(gamma0.clone()),
+                        beta: burn::module::Param::from_tensor(beta0.clone()),
+                        ..bn
+                    };
+                    let x = x0.clone().require_grad();
+                    let r = if track_residual { r0.clone().require_grad() } else { r0.clone() };
+                    let y = if fused {
+                        batch_norm_add(&bn, x.clone(), r.clone(), Kernels::Fast)
+                    } else {
+                        add(batch_norm(&bn, x.clone(), false, Kernels::Fast), r.clone(), Kernels::Fast)
+                    };
+                    let grads = (y.clone() * g.clone()).sum().backward();
+                    let dx = x.grad(&grads).map(bits);
+                    let dr = r.grad(&grads).map(bits);
+                    let dgamma = bn.gamma.val().grad(&grads).map(bits1);
+                    let dbeta = bn.beta.val().grad(&grads).map(bits1);
+                    let bn = bn.valid();
+                    (bits(y.inner()), dx, dr, dgamma, dbeta, bits1(bn.running_mean.value()), bits1(bn.running_var.value()))
+                };
+                let (fused, parts) = (run(true), run(false));
+                let what = format!("b{batch} c{channels} {size}px, residual tracked {track_residual}");
+                assert!(fused.0 == parts.0, "{what}: values differ");
+                assert!(fused.1.is_some() && fused.1 == parts.1, "{what}: input gradients differ");
+                assert!(fused.2.is_some() == track_residual && fused.2 == parts.2, "{what}: residual gradients differ");
+                assert!(fused.3.is_some() && fused.3 == parts.3, "{what}: gamma gradients differ");
+                assert!(fused.4.is_some() && fused.4 == parts.4, "{what}: beta gradients differ");
+                assert!(fused.5 == parts.5 && fused.6 == parts.6, "{what}: running statistics differ");
+            }
+        }
+    }
+
     #[test]
     fn the_fused_logistic_loss_equals_its_operations_bit_for_bit() {
         let device = Device::flex().autodiff();

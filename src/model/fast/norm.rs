@@ -184,6 +184,7 @@ impl ChannelLayout {
         beta: f32,
         epsilon: f64,
         relu: bool,
+        residual: Option<&[f32]>,
         out: *mut f32,
     ) -> (f32, f32) {
         let mut sum = 0.0f64;
@@ -201,12 +202,19 @@ impl ChannelLayout {
             let range = self.segment(b, c);
             let seg = &x[range.clone()];
             let dst = std::slice::from_raw_parts_mut(out.add(range.start), range.len());
-            if relu {
-                dst.iter_mut()
+            match (relu, residual) {
+                (true, _) => dst
+                    .iter_mut()
                     .zip(seg)
-                    .for_each(|(d, &v)| *d = (v * scale + shift).max(0.0));
-            } else {
-                dst.iter_mut().zip(seg).for_each(|(d, &v)| *d = v * scale + shift);
+                    .for_each(|(d, &v)| *d = (v * scale + shift).max(0.0)),
+                (false, None) => dst.iter_mut().zip(seg).for_each(|(d, &v)| *d = v * scale + shift),
+                // The normalized value, rounded, then the residual added: the bits of the two
+                // operations apart.
+                (false, Some(residual)) => dst
+                    .iter_mut()
+                    .zip(seg)
+                    .zip(&residual[range.clone()])
+                    .for_each(|((d, &v), &r)| *d = (v * scale + shift) + r),
             }
         }
         (mean, variance)
@@ -282,6 +290,27 @@ impl ChannelLayout {
         epsilon: f64,
         relu: bool,
     ) -> NormForward {
+        self.forward_then_add(x, gamma, beta, epsilon, relu, None)
+    }
+
+    /// [`Self::forward`] without the ReLU, plus `residual` ([b, c, h, w] as `x`) added to every
+    /// output: a residual block's last normalization and its shortcut's sum in the one write pass,
+    /// with the bits of the normalization and an addition apart.
+    pub fn forward_add(&self, x: &[f32], gamma: &[f32], beta: &[f32], epsilon: f64, residual: &[f32]) -> NormForward {
+        assert_eq!(residual.len(), self.len(), "batch norm residual length for {self:?}");
+        self.forward_then_add(x, gamma, beta, epsilon, false, Some(residual))
+    }
+
+    fn forward_then_add(
+        &self,
+        x: &[f32],
+        gamma: &[f32],
+        beta: &[f32],
+        epsilon: f64,
+        relu: bool,
+        residual: Option<&[f32]>,
+    ) -> NormForward {
+        assert!(!(relu && residual.is_some()), "batch norm with a residual has no ReLU");
         assert_eq!(x.len(), self.len(), "batch norm input length for {self:?}");
         assert!(
             gamma.len() == self.channels && beta.len() == self.channels,
@@ -295,7 +324,7 @@ impl ChannelLayout {
                 .map(|c| {
                     let out = out;
                     // SAFETY: channel c's segments are written by this task only.
-                    unsafe { vectorized!(self.forward_channel(c, x, gamma[c], beta[c], epsilon, relu, out.0)) }
+                    unsafe { vectorized!(self.forward_channel(c, x, gamma[c], beta[c], epsilon, relu, residual, out.0)) }
                 })
                 .collect();
         };
@@ -589,8 +618,8 @@ mod tests {
                 for c in 0..layout.channels {
                     let (out_a, mut out_b) = (std::cell::RefCell::new(vec![0.0f32; layout.len()]), vec![0.0f32; layout.len()]);
                     // SAFETY: each output is this test's own.
-                    let a = on!(|l| l.forward_channel(c, &x, 1.3, -0.2, 1e-5, relu, out_a.borrow_mut().as_mut_ptr()));
-                    let b = unsafe { layout.forward_channel(c, &x, 1.3, -0.2, 1e-5, relu, out_b.as_mut_ptr()) };
+                    let a = on!(|l| l.forward_channel(c, &x, 1.3, -0.2, 1e-5, relu, None, out_a.borrow_mut().as_mut_ptr()));
+                    let b = unsafe { layout.forward_channel(c, &x, 1.3, -0.2, 1e-5, relu, None, out_b.as_mut_ptr()) };
                     assert_eq!((a.0.to_bits(), a.1.to_bits()), (b.0.to_bits(), b.1.to_bits()), "{copy:?}");
                     assert_eq!(bits(&out_a.borrow()), bits(&out_b), "{copy:?}");
                     let stats = ChannelStats { gamma: 1.3, beta: -0.2, mean: a.0, variance: a.1 };
