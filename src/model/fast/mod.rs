@@ -953,7 +953,7 @@ pub fn batch_norm_add(bn: &BatchNorm, x: Tensor<4>, residual: Tensor<4>, kernels
 }
 
 /// A training-mode batch norm's update of its running statistics from the batch's.
-fn update_running_statistics(bn: &BatchNorm, mean: burn::backend::tensor::FloatTensor<Dispatch>, variance: burn::backend::tensor::FloatTensor<Dispatch>) {
+fn update_running_statistics(bn: &BatchNorm, mean: FloatTensor<Dispatch>, variance: FloatTensor<Dispatch>) {
     let (mean, variance) = (Tensor::<1>::from_dispatch(mean), Tensor::<1>::from_dispatch(variance));
     // The running statistics are buffers, never differentiated: kept off autodiff, the
     // operations burn's `RunningState` runs on them at every read (it averages the threads'
