@@ -194,29 +194,30 @@ fn channel_layout(x: &FlexTensor) -> ChannelLayout {
 }
 
 fn flex_batch_norm_train(x: &FlexTensor, gamma: &FlexTensor, beta: &FlexTensor, epsilon: f64, relu: bool) -> [FlexTensor; 3] {
-    let layout = channel_layout(x);
     let result = profile::timed(
         || format!("batch norm forward | {}", profile::shape(&dims4(x))),
-        || layout.forward(&contiguous_values(x), &contiguous_values(gamma), &contiguous_values(beta), epsilon, relu),
+        || channel_layout(x).forward(&contiguous_values(x), &contiguous_values(gamma), &contiguous_values(beta), epsilon, relu),
     );
-    [
-        flex_tensor(result.y, dims4(x).to_vec()),
-        flex_tensor(result.mean, vec![layout.channels]),
-        flex_tensor(result.variance, vec![layout.channels]),
-    ]
+    norm_outputs(x, result)
 }
 
 fn flex_batch_norm_train_add(x: &FlexTensor, gamma: &FlexTensor, beta: &FlexTensor, epsilon: f64, residual: &FlexTensor) -> [FlexTensor; 3] {
     assert_eq!(dims4(x), dims4(residual), "fast batch norm and add: operands of different shapes");
-    let layout = channel_layout(x);
     let result = profile::timed(
         || format!("batch norm forward | {} + residual", profile::shape(&dims4(x))),
-        || layout.forward_add(&contiguous_values(x), &contiguous_values(gamma), &contiguous_values(beta), epsilon, &contiguous_values(residual)),
+        || channel_layout(x).forward_add(&contiguous_values(x), &contiguous_values(gamma), &contiguous_values(beta), epsilon, &contiguous_values(residual)),
     );
+    norm_outputs(x, result)
+}
+
+/// A training-mode normalization's output (shaped as its input `x`), mean and variance as
+/// tensors.
+fn norm_outputs(x: &FlexTensor, result: norm::NormForward) -> [FlexTensor; 3] {
+    let channels = result.mean.len();
     [
         flex_tensor(result.y, dims4(x).to_vec()),
-        flex_tensor(result.mean, vec![layout.channels]),
-        flex_tensor(result.variance, vec![layout.channels]),
+        flex_tensor(result.mean, vec![channels]),
+        flex_tensor(result.variance, vec![channels]),
     ]
 }
 
